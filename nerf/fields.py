@@ -1,0 +1,132 @@
+"""Radiance fields: ``(positions (..., 3), directions (..., 3)) -> (rgb (..., 3), sigma (...))``.
+
+A field knows nothing of rays or samples; the renderer calls it on flat batches of points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .encoding import PositionalEncoding
+
+__all__ = ["PAPER_NERF_PARAMETERS", "NeRFField", "NeRFFieldOptions"]
+
+PAPER_NERF_PARAMETERS = 595_844
+"""Trainable parameters of one network of the NeRF paper (8 x 256, skip at layer 4, L = 10 / 4):
+63->256, 3 x 256->256, (256+63)->256, 3 x 256->256, sigma 256->1, feature 256->256,
+(256+27)->128, 128->3."""
+
+
+@dataclass
+class NeRFFieldOptions:
+    """The NeRF MLP (the ``field`` section of a config when ``field.kind = mlp``)."""
+
+    depth: int = 8
+    """Number of fully connected layers of the trunk."""
+    width: int = 256
+    """Neurons per trunk layer."""
+    skips: list[int] = field(default_factory=lambda: [4])
+    """Trunk layers whose input is concatenated with the encoded position."""
+    position_frequencies: int = 10
+    """Octaves ``L`` of the position encoding."""
+    direction_frequencies: int = 4
+    """Octaves of the view-direction encoding."""
+    view_dependent: bool = True
+    """Colour depends on the viewing direction (a separate head); otherwise only on position."""
+    head_width: int = 128
+    """Width of the view-dependent colour layer."""
+    use_pi: bool = False
+    """Scale encoding frequencies by pi (paper equation) instead of 1 (reference code)."""
+    density_activation: str = "relu"
+    """``relu`` (paper) or ``softplus`` (smoother gradients when density starts at zero)."""
+    density_bias: float = 0.0
+    """Added to the raw density before the activation; negative values start the scene empty."""
+
+    @classmethod
+    def paper(cls) -> NeRFFieldOptions:
+        """The network of the NeRF paper (Mildenhall et al. 2020)."""
+        return cls()
+
+
+class NeRFField(nn.Module):
+    """The NeRF MLP with positional encoding, skip connections and a view-dependent colour head.
+
+    ``sigma = act(density_head(h) + bias)`` with ``act`` ReLU or softplus, so ``sigma >= 0``;
+    ``rgb = sigmoid(...)`` in ``(0, 1)``.
+    """
+
+    def __init__(self, options: NeRFFieldOptions | None = None) -> None:
+        super().__init__()
+        self.options = options = options or NeRFFieldOptions()
+        if options.depth < 1 or options.width < 1:
+            raise ValueError(
+                f"depth and width must be positive, got {options.depth}, {options.width}"
+            )
+        bad = [s for s in options.skips if not 0 < s < options.depth]
+        if bad:
+            raise ValueError(f"skip layers must be in 1..{options.depth - 1}, got {bad}")
+        if options.density_activation not in ("relu", "softplus"):
+            raise ValueError(
+                f"density_activation must be relu or softplus, got {options.density_activation!r}"
+            )
+        self.position_encoding = PositionalEncoding(
+            3, options.position_frequencies, use_pi=options.use_pi
+        )
+        in_dim = self.position_encoding.out_dim
+        self.skips = set(options.skips)
+        layers = []
+        for i in range(options.depth):
+            fan_in = in_dim if i == 0 else options.width
+            if i in self.skips:
+                fan_in += in_dim
+            layers.append(nn.Linear(fan_in, options.width))
+        self.trunk = nn.ModuleList(layers)
+        self.density_head = nn.Linear(options.width, 1)
+        if options.view_dependent:
+            self.direction_encoding = PositionalEncoding(
+                3, options.direction_frequencies, use_pi=options.use_pi
+            )
+            self.feature = nn.Linear(options.width, options.width)
+            self.color_hidden = nn.Linear(
+                options.width + self.direction_encoding.out_dim, options.head_width
+            )
+            self.color_out = nn.Linear(options.head_width, 3)
+        else:
+            self.color_out = nn.Linear(options.width, 3)
+
+    def _trunk(self, positions: torch.Tensor) -> torch.Tensor:
+        encoded = self.position_encoding(positions)
+        h = encoded
+        for i, layer in enumerate(self.trunk):
+            if i in self.skips:
+                h = torch.cat([h, encoded], dim=-1)
+            h = F.relu(layer(h))
+        return h
+
+    def _sigma(self, h: torch.Tensor) -> torch.Tensor:
+        raw = self.density_head(h)[..., 0] + self.options.density_bias
+        return F.relu(raw) if self.options.density_activation == "relu" else F.softplus(raw)
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        """Density ``sigma`` ``(...)`` at ``positions`` ``(..., 3)``."""
+        return self._sigma(self._trunk(positions))
+
+    def forward(
+        self, positions: torch.Tensor, directions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args: positions ``(..., 3)``, unit directions ``(..., 3)``.
+
+        Returns: ``(rgb (..., 3) in (0, 1), sigma (...) >= 0)``.
+        """
+        h = self._trunk(positions)
+        sigma = self._sigma(h)
+        if self.options.view_dependent:
+            feature = self.feature(h)
+            h = torch.cat([feature, self.direction_encoding(directions.to(feature.dtype))], dim=-1)
+            h = F.relu(self.color_hidden(h))
+        rgb = torch.sigmoid(self.color_out(h))
+        return rgb, sigma
