@@ -17,6 +17,20 @@ from .cameras import (
 )
 from .encoding import PositionalEncoding
 from .fields import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
+from .io import (
+    ImageReadError,
+    ImageWriteError,
+    apply_colormap,
+    image_grid,
+    linear_to_srgb,
+    read_depth_exr,
+    read_image,
+    save_video_or_gif,
+    srgb_to_linear,
+    write_depth_exr,
+    write_image,
+)
+from .metrics import kornia_ssim, mse_to_psnr, psnr, ssim
 from .render import (
     RenderOptions,
     RenderOutput,
@@ -44,6 +58,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "PAPER_NERF_PARAMETERS",
+    "ImageReadError",
+    "ImageWriteError",
     "Intrinsics",
     "NeRFField",
     "NeRFFieldOptions",
@@ -54,25 +70,38 @@ __all__ = [
     "__version__",
     "accumulate_along_rays",
     "alpha_from_density",
+    "apply_colormap",
     "background_color",
     "composite_background",
     "hemisphere_poses",
     "hierarchical_samples",
+    "image_grid",
     "interval_midpoints",
+    "kornia_ssim",
+    "linear_to_srgb",
     "look_at",
+    "mse_to_psnr",
     "optical_depth",
     "orbit_poses",
     "pixel_rays",
     "project_points",
+    "psnr",
     "ray_aabb_intersect",
+    "read_depth_exr",
+    "read_image",
     "render_from_samples",
     "render_rays",
     "render_rays_chunked",
     "sample_pdf",
+    "save_video_or_gif",
     "spiral_poses",
+    "srgb_to_linear",
+    "ssim",
     "stratified_samples",
     "transmittance_from_density",
     "uniform_edges",
     "weights_from_alpha",
     "weights_from_density",
+    "write_depth_exr",
+    "write_image",
 ]
