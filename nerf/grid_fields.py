@@ -1,0 +1,330 @@
+"""An explicit voxel-grid radiance field for fast training on the CPU (DVGO-style).
+
+Two dense grids over the scene box, stored channels-last as tables of ``R^3`` vertices:
+
+* a density grid ``(R^3, 1)`` of raw (pre-activation) values, trilinearly interpolated and then
+  activated, ``sigma = softplus(raw + shift)`` ("post-activation" interpolation, which can
+  represent a surface sharper than one voxel);
+* a feature grid ``(R^3, n_features)``, interpolated and decoded with the view direction by a
+  tiny MLP into ``rgb``.
+
+Interpolation is one ``F.embedding_bag`` over the eight corners with the trilinear weights as
+per-sample weights, and its backward one ``index_add_``: on this CPU (2 cores, AVX-512) it is
+~2-3x faster than ``F.grid_sample`` for multi-channel grids, and the eight corner indices and
+weights are computed once for both grids. ``grid_sample`` wins only for a single channel, so it
+is not used at all. Measured on 393k ray-ordered points (fwd+bwd): ``grid_sample`` 12 channels at
+96^3 ~526 ms, this path ~210 ms; 1 channel at 128^3 ~50 ms either way.
+
+Coarse-to-fine: the grids start at ``initial_resolution`` and are upsampled (trilinearly, in
+place of the parameters) at the steps of ``upsample_steps`` up to ``resolution``; the optimiser
+must then be rebuilt (:meth:`GridField.maybe_upsample` says when). Regularisers:
+:func:`total_variation` of a grid and :func:`cauchy_sparsity` of densities.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .encoding import PositionalEncoding
+
+__all__ = [
+    "GridField",
+    "GridFieldOptions",
+    "cauchy_sparsity",
+    "total_variation",
+    "trilinear_corners",
+    "trilinear_interpolate",
+]
+
+
+@dataclass
+class GridFieldOptions:
+    """The voxel-grid field (the ``field.grid`` section of a config when ``field.kind = grid``)."""
+
+    aabb: list[float] = field(default_factory=lambda: [-1.5, -1.5, -1.5, 1.5, 1.5, 1.5])
+    """Scene box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` covered by the grids; zero density
+    outside."""
+    resolution: int = 128
+    """Final vertices per side of both grids."""
+    initial_resolution: int = 64
+    """Vertices per side at the start of training."""
+    upsample_steps: list[int] = field(default_factory=lambda: [300, 600])
+    """Training steps at which the grids grow; resolutions are spaced geometrically from
+    ``initial_resolution`` to ``resolution`` over these steps."""
+    n_features: int = 12
+    """Channels of the feature grid decoded into colour."""
+    view_dependent: bool = True
+    """Colour depends on the view direction (through the MLP); otherwise only on features."""
+    direction_frequencies: int = 2
+    """Octaves of the view-direction encoding fed to the colour MLP."""
+    mlp_width: int = 64
+    """Hidden width of the colour MLP."""
+    mlp_depth: int = 2
+    """Hidden layers of the colour MLP."""
+    initial_alpha: float = 1e-4
+    """Opacity of one ``initial_step`` interval at initialisation (sets the softplus shift)."""
+    initial_step: float = 0.01
+    """Interval length (scene units) that ``initial_alpha`` refers to."""
+    grid_lr: float = 0.1
+    """Learning rate suggested for the grids by :meth:`GridField.param_groups`."""
+    mlp_lr: float = 1e-3
+    """Learning rate suggested for the colour MLP."""
+    tv_density: float = 1e-5
+    """Weight of the total variation of the density grid in :meth:`GridField.regularization`."""
+    tv_features: float = 1e-6
+    """Weight of the total variation of the feature grid."""
+
+    def __post_init__(self) -> None:
+        if len(self.aabb) != 6 or not all(
+            hi > lo for lo, hi in zip(self.aabb[:3], self.aabb[3:], strict=True)
+        ):
+            raise ValueError(f"aabb must be [xmin, ymin, zmin, xmax, ymax, zmax], got {self.aabb}")
+        if not 2 <= self.initial_resolution <= self.resolution:
+            raise ValueError(
+                f"need 2 <= initial_resolution <= resolution, got {self.initial_resolution}, "
+                f"{self.resolution}"
+            )
+        if self.n_features < 1 or self.mlp_width < 1 or self.mlp_depth < 0:
+            raise ValueError(
+                f"need n_features >= 1, mlp_width >= 1, mlp_depth >= 0, got {self.n_features}, "
+                f"{self.mlp_width}, {self.mlp_depth}"
+            )
+        if not 0.0 < self.initial_alpha < 1.0 or self.initial_step <= 0:
+            raise ValueError(
+                f"need 0 < initial_alpha < 1 and initial_step > 0, got {self.initial_alpha}, "
+                f"{self.initial_step}"
+            )
+        if sorted(self.upsample_steps) != list(self.upsample_steps):
+            raise ValueError(f"upsample_steps must be increasing, got {self.upsample_steps}")
+
+
+_CORNERS = torch.tensor(
+    [[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.bool
+)  # (8, 3)
+
+
+def trilinear_corners(
+    positions: torch.Tensor, aabb: torch.Tensor, resolution: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Corner indices and trilinear weights of points in a vertex grid over a box.
+
+    The grid has ``resolution`` vertices per side, the first and last on the box faces
+    (``align_corners=True``); vertex ``(i, j, k)`` is row ``(i R + j) R + k`` of a table.
+
+    Args:
+        positions: ``(N, 3)`` points.
+        aabb: ``(6,)`` box.
+        resolution: vertices per side ``R >= 2``.
+
+    Returns:
+        ``(indices (N, 8) int64, weights (N, 8), inside (N,) bool)``; weights sum to one, points
+        outside the box are clamped to it and flagged.
+    """
+    lo, hi = aabb[:3], aabb[3:]
+    x = (positions - lo) * ((resolution - 1) / (hi - lo))  # (N, 3) in vertex units
+    inside = ((x >= 0) & (x <= resolution - 1)).all(dim=-1)
+    x = x.clamp(0.0, resolution - 1)
+    base = x.floor().clamp_max(resolution - 2)
+    frac = x - base  # (N, 3) in [0, 1]
+    base = base.long()
+    flat = (base[:, 0] * resolution + base[:, 1]) * resolution + base[:, 2]
+    corners = _CORNERS.to(positions.device)
+    step = torch.tensor([resolution * resolution, resolution, 1], device=positions.device)
+    offsets = (corners.long() * step).sum(-1)  # (8,)
+    indices = flat[:, None] + offsets  # (N, 8)
+    weights = torch.where(corners, frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=-1)
+    return indices, weights, inside
+
+
+class _Trilinear(torch.autograd.Function):
+    """``sum_c w_c table[i_c]`` with a scatter-add backward (the table's gradient only)."""
+
+    @staticmethod
+    def forward(ctx, table, indices, weights):
+        ctx.save_for_backward(indices, weights)
+        ctx.table_shape = table.shape
+        return F.embedding_bag(indices, table, per_sample_weights=weights, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        indices, weights = ctx.saved_tensors
+        grad_table = None
+        if ctx.needs_input_grad[0]:
+            channels = ctx.table_shape[1]
+            src = (weights[..., None] * grad_out[:, None, :]).reshape(-1, channels)
+            grad_table = grad_out.new_zeros(ctx.table_shape)
+            grad_table.index_add_(0, indices.reshape(-1), src)
+        return grad_table, None, None
+
+
+def trilinear_interpolate(
+    table: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor
+) -> torch.Tensor:
+    """Interpolate a channels-last vertex table at points given by :func:`trilinear_corners`.
+
+    Args:
+        table: ``(R^3, C)`` vertex values.
+        indices, weights: ``(N, 8)`` corners and trilinear weights.
+
+    Returns:
+        ``(N, C)``; differentiable with respect to ``table`` (not to the weights).
+    """
+    if indices.shape != weights.shape or indices.shape[-1] != 8:
+        raise ValueError(
+            f"indices {tuple(indices.shape)} and weights {tuple(weights.shape)} must be (N, 8)"
+        )
+    return _Trilinear.apply(table, indices, weights.to(table.dtype))
+
+
+def total_variation(table: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Mean squared difference between neighbouring vertices of a grid, summed over the 3 axes.
+
+    ``TV = sum_axes mean((v[i+1] - v[i])^2)`` over all channels.
+
+    Args:
+        table: ``(R^3, C)`` vertex values.
+        resolution: ``R``.
+
+    Returns:
+        Scalar loss.
+    """
+    grid = table.reshape(resolution, resolution, resolution, -1)
+    return (
+        (grid[1:] - grid[:-1]).square().mean()
+        + (grid[:, 1:] - grid[:, :-1]).square().mean()
+        + (grid[:, :, 1:] - grid[:, :, :-1]).square().mean()
+    )
+
+
+def cauchy_sparsity(sigma: torch.Tensor, scale: float = 2.0) -> torch.Tensor:
+    """Plenoxels' sparsity prior on densities, ``mean(log(1 + scale sigma^2))`` (scalar)."""
+    return torch.log1p(scale * sigma.square()).mean()
+
+
+class GridField(nn.Module):
+    """Dense voxel grids of density and features with a tiny view-dependent colour MLP.
+
+    ``sigma = softplus(interp(density_grid) + shift)`` (zero outside the box) and
+    ``rgb = sigmoid(MLP([features, PE(direction)]))``. The shift makes the initial density give
+    opacity ``initial_alpha`` over ``initial_step``: ``shift = log(expm1(-log1p(-a) / step))``.
+    """
+
+    def __init__(self, options: GridFieldOptions | None = None) -> None:
+        super().__init__()
+        self.options = options = options or GridFieldOptions()
+        self.register_buffer("aabb", torch.tensor(options.aabb, dtype=torch.float32))
+        res = options.initial_resolution
+        self.resolution = res
+        self.density_grid = nn.Parameter(torch.zeros(res**3, 1))
+        self.feature_grid = nn.Parameter(torch.zeros(res**3, options.n_features))
+        with torch.no_grad():
+            # Small random features break the symmetry of the colour MLP's inputs.
+            self.feature_grid.normal_(0.0, 0.1)
+        sigma0 = -math.log1p(-options.initial_alpha) / options.initial_step
+        self.shift = math.log(math.expm1(sigma0))
+        in_dim = options.n_features
+        if options.view_dependent:
+            self.direction_encoding = PositionalEncoding(3, options.direction_frequencies)
+            in_dim += self.direction_encoding.out_dim
+        layers: list[nn.Module] = []
+        for _ in range(options.mlp_depth):
+            layers += [nn.Linear(in_dim, options.mlp_width), nn.ReLU(inplace=True)]
+            in_dim = options.mlp_width
+        layers.append(nn.Linear(in_dim, 3))
+        self.color_mlp = nn.Sequential(*layers)
+
+    # ------------------------------------------------------------------ evaluation
+    def _corners(self, positions: torch.Tensor):
+        flat = positions.reshape(-1, 3).float()
+        return trilinear_corners(flat, self.aabb, self.resolution)
+
+    def _sigma(self, indices, weights, inside) -> torch.Tensor:
+        raw = trilinear_interpolate(self.density_grid, indices, weights)[:, 0]
+        return F.softplus(raw + self.shift) * inside
+
+    def density(self, positions: torch.Tensor) -> torch.Tensor:
+        """Density ``sigma`` ``(...)`` at ``positions`` ``(..., 3)``; zero outside the box."""
+        indices, weights, inside = self._corners(positions)
+        return self._sigma(indices, weights, inside).reshape(positions.shape[:-1])
+
+    def forward(
+        self, positions: torch.Tensor, directions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args: positions ``(..., 3)``, unit directions ``(..., 3)``.
+
+        Returns: ``(rgb (..., 3) in (0, 1), sigma (...) >= 0)``.
+        """
+        shape = positions.shape[:-1]
+        indices, weights, inside = self._corners(positions)
+        sigma = self._sigma(indices, weights, inside)
+        features = trilinear_interpolate(self.feature_grid, indices, weights)  # (N, C)
+        if self.options.view_dependent:
+            encoded = self.direction_encoding(directions.reshape(-1, 3).to(features.dtype))
+            features = torch.cat([features, encoded], dim=-1)
+        rgb = torch.sigmoid(self.color_mlp(features).float())
+        return rgb.reshape(*shape, 3), sigma.reshape(shape)
+
+    # ------------------------------------------------------------------ training helpers
+    def param_groups(self, scale: float = 1.0) -> list[dict]:
+        """Adam parameter groups: the grids at ``grid_lr``, the MLP at ``mlp_lr`` (times scale)."""
+        return [
+            {"params": [self.density_grid, self.feature_grid], "lr": self.options.grid_lr * scale},
+            {"params": list(self.color_mlp.parameters()), "lr": self.options.mlp_lr * scale},
+        ]
+
+    def resolution_at(self, step: int) -> int:
+        """The scheduled grid resolution after ``step`` training steps."""
+        opts = self.options
+        n = len(opts.upsample_steps)
+        done = sum(step >= s for s in opts.upsample_steps)
+        if n == 0 or done == 0:
+            return opts.initial_resolution if n else opts.resolution
+        ratio = opts.resolution / opts.initial_resolution
+        return round(opts.initial_resolution * ratio ** (done / n))
+
+    def maybe_upsample(self, step: int) -> bool:
+        """Upsample to the scheduled resolution; True when the grids changed (rebuild the
+        optimiser then: the grid parameters are new tensors)."""
+        target = self.resolution_at(step)
+        if target == self.resolution:
+            return False
+        self.upsample(target)
+        return True
+
+    @torch.no_grad()
+    def upsample(self, resolution: int) -> None:
+        """Resample both grids trilinearly to ``resolution`` vertices per side."""
+        old = self.resolution
+
+        def resize(table: torch.Tensor) -> torch.Tensor:
+            grid = table.detach().reshape(old, old, old, -1).permute(3, 0, 1, 2)[None]
+            grid = F.interpolate(grid, size=(resolution,) * 3, mode="trilinear", align_corners=True)
+            return grid[0].permute(1, 2, 3, 0).reshape(resolution**3, -1).contiguous()
+
+        self.density_grid = nn.Parameter(resize(self.density_grid))
+        self.feature_grid = nn.Parameter(resize(self.feature_grid))
+        self.resolution = resolution
+
+    def regularization(self) -> torch.Tensor:
+        """Weighted total variation of both grids (scalar), with the weights of the options."""
+        opts = self.options
+        loss = self.density_grid.new_zeros(())
+        if opts.tv_density > 0:
+            loss = loss + opts.tv_density * total_variation(self.density_grid, self.resolution)
+        if opts.tv_features > 0:
+            loss = loss + opts.tv_features * total_variation(self.feature_grid, self.resolution)
+        return loss
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # A checkpoint may hold grids of another (upsampled) resolution: adopt its size.
+        key = prefix + "density_grid"
+        if key in state_dict:
+            res = round(state_dict[key].shape[0] ** (1.0 / 3.0))
+            if res != self.resolution:
+                self.upsample(res)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
