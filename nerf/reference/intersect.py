@@ -1,0 +1,154 @@
+"""Ray–mesh intersection for all surfaces of a scene, through trimesh.
+
+Backends (``backend=``):
+
+* ``"embree"``: ``trimesh.ray.ray_pyembree.RayMeshIntersector`` (needs ``embreex``).
+* ``"triangle"``: trimesh's pure-numpy ``ray_triangle.RayMeshIntersector`` (needs ``rtree``).
+* ``"torch"``: a brute-force vectorised Möller–Trumbore test in this module (no dependency;
+  ``O(rays x faces)``, fine for the small meshes of tests).
+* ``"auto"``: embree when it imports, else torch.
+
+Measured on this machine (2 cores, shared with other jobs), first hit against a 5120-face
+icosphere: embree 1.7 M rays/s (100k rays in 0.06 s; 0.75 M rays/s on 10k rays); trimesh
+``ray_triangle`` ~670 rays/s (10k rays in 15 s: it tests each ray against rtree candidates one
+at a time); the torch brute force ~610 rays/s. Embree is three orders of magnitude faster:
+install ``embreex``. Without it the fallbacks only suit tiny meshes and test images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from .surfaces import Surface
+
+__all__ = ["Hit", "MeshIntersector", "embree_available"]
+
+_F64 = torch.float64
+
+
+def embree_available() -> bool:
+    try:
+        import embreex  # noqa: F401
+        from trimesh.ray import ray_pyembree  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass
+class Hit:
+    """First hits of ``N`` rays.
+
+    Attributes:
+        t: ``(N,)`` distance (``inf`` for a miss).
+        hit: ``(N,)`` whether the ray hit a surface.
+        face: ``(N,)`` index into the scene's concatenated faces (-1 on a miss).
+        normal: ``(N, 3)`` unit geometric normal of the hit face (0 on a miss), not flipped.
+        surface: ``(N,)`` index of the :class:`Surface` (-1 on a miss).
+    """
+
+    t: torch.Tensor
+    hit: torch.Tensor
+    face: torch.Tensor
+    normal: torch.Tensor
+    surface: torch.Tensor
+
+
+class MeshIntersector:
+    """All surfaces concatenated into one mesh, with one intersection backend."""
+
+    def __init__(self, surfaces: list[Surface], backend: str = "auto") -> None:
+        if backend not in ("auto", "embree", "triangle", "torch"):
+            raise ValueError(f"unknown backend {backend!r}")
+        if backend == "auto":
+            backend = "embree" if embree_available() else "torch"
+        if backend == "embree" and not embree_available():
+            raise ValueError("backend='embree' needs the embreex package (pip install embreex)")
+        self.backend = backend
+        meshes = [s.mesh for s in surfaces]
+        self.mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0].copy()
+        self.face_surface = torch.cat(
+            [torch.full((len(m.faces),), i, dtype=torch.long) for i, m in enumerate(meshes)]
+        )
+        self.triangles = torch.as_tensor(np.array(self.mesh.triangles), dtype=_F64)
+        normals = torch.linalg.cross(
+            self.triangles[:, 1] - self.triangles[:, 0], self.triangles[:, 2] - self.triangles[:, 0]
+        )
+        self.areas = 0.5 * normals.norm(dim=-1)
+        self.face_normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+        self.scale = float(self.mesh.scale)
+        if backend == "embree":
+            from trimesh.ray import ray_pyembree
+
+            self._impl = ray_pyembree.RayMeshIntersector(self.mesh)
+        elif backend == "triangle":
+            from trimesh.ray import ray_triangle
+
+            self._impl = ray_triangle.RayMeshIntersector(self.mesh)
+
+    def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> Hit:
+        """First hit along rays ``(N, 3)`` (unit directions)."""
+        n = origins.shape[0]
+        t = torch.full((n,), float("inf"), dtype=_F64)
+        face = torch.full((n,), -1, dtype=torch.long)
+        if n > 0:
+            if self.backend == "torch":
+                t, face = self._brute_force(origins, directions)
+            else:
+                o = origins.detach().cpu().numpy().astype(np.float64)
+                d = directions.detach().cpu().numpy().astype(np.float64)
+                tri, ray, loc = self._impl.intersects_id(
+                    o, d, multiple_hits=False, return_locations=True
+                )
+                if len(ray):
+                    ray_t = torch.as_tensor(ray, dtype=torch.long)
+                    dist = (
+                        (torch.as_tensor(loc, dtype=_F64) - origins[ray_t]) * directions[ray_t]
+                    ).sum(-1)
+                    t[ray_t] = dist
+                    face[ray_t] = torch.as_tensor(tri, dtype=torch.long)
+                bad = t <= 0
+                t[bad], face[bad] = float("inf"), -1
+        hit = face >= 0
+        safe = face.clamp_min(0)
+        normal = torch.where(hit[:, None], self.face_normals[safe], 0.0)
+        surface = torch.where(hit, self.face_surface[safe], -1)
+        return Hit(t, hit, face, normal, surface)
+
+    def _brute_force(self, origins, directions, chunk_elems: int = 1 << 22):
+        """Möller–Trumbore against every face, in chunks of rays; returns ``(t, face)``."""
+        v0 = self.triangles[:, 0]
+        e1 = self.triangles[:, 1] - v0
+        e2 = self.triangles[:, 2] - v0
+        n = origins.shape[0]
+        t_best = torch.full((n,), float("inf"), dtype=_F64)
+        face = torch.full((n,), -1, dtype=torch.long)
+        step = max(1, chunk_elems // max(1, v0.shape[0]))
+        for start in range(0, n, step):
+            o = origins[start : start + step, None]  # (n, 1, 3)
+            d = directions[start : start + step, None]
+            p = torch.linalg.cross(d.expand(-1, e2.shape[0], 3), e2[None].expand(d.shape[0], -1, 3))
+            det = (e1 * p).sum(-1)  # (n, F)
+            inv = 1.0 / torch.where(det.abs() < 1e-14, 1e-14, det)
+            s = o - v0
+            u = (s * p).sum(-1) * inv
+            q = torch.linalg.cross(s, e1[None].expand_as(s))
+            v = (d * q).sum(-1) * inv
+            t = (e2 * q).sum(-1) * inv
+            ok = (det.abs() >= 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+            t = torch.where(ok, t, float("inf"))
+            best, idx = t.min(-1)
+            t_best[start : start + step] = best
+            face[start : start + step] = torch.where(torch.isfinite(best), idx, -1)
+        return t_best, face
+
+    def occluded(
+        self, origins: torch.Tensor, directions: torch.Tensor, t_max: torch.Tensor
+    ) -> torch.Tensor:
+        """``(N,)`` whether a surface lies on the ray before ``t_max`` (may be ``inf``)."""
+        hit = self.intersect(origins, directions)
+        return hit.hit & (hit.t < t_max)
