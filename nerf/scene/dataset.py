@@ -1,0 +1,362 @@
+"""Writing a rendered dataset in the Blender synthetic layout, atomically.
+
+Layout of ``OUT_DIR`` (readable unchanged by NeRF tools that read the NeRF synthetic scenes)::
+
+    transforms_{train,val,test}.json   camera_angle_x, frames[].file_path ("./train/r_0"),
+                                       frames[].transform_matrix (camera-to-world, OpenGL);
+                                       plus fl_x, fl_y, cx, cy, w, h, near, far, aabb
+    train/r_0.png                      RGBA, 8-bit sRGB, straight alpha, transparent background
+    train/r_0.exr                      RGBA float32 linear radiance, premultiplied (EXR convention)
+    train/r_0_depth_z.exr              z-depth along the camera's -Z axis (channel Z; inf = miss)
+    train/r_0_distance.exr             distance along the unit ray (channel Z; inf = miss)
+    train/r_0_alpha.exr                alpha = 1 - transmittance (channel A)
+    train/r_0_normal.exr               world-space unit normals of the first surface hit (RGB = XYZ;
+                                       0 where no surface), only for scenes with surfaces
+    train/r_0_stderr.exr               Monte Carlo standard error of r_0.exr's RGB (path tracing)
+    dataset.json                       versions, wall time, settings
+    (+ ground truth files written by the caller: scene.yaml, gaussians.json, density_grid.npz...)
+
+The PNG colour is the radiance of the scene's content alone: the renderer callable returns colour
+*premultiplied* by alpha with the environment seen through the volume removed (Blender's
+``film_transparent``), and the writer divides by alpha before the sRGB encoding.
+
+Nothing is written in place: everything goes into a hidden sibling folder, which replaces the
+old dataset only once complete (old renamed to a backup, new renamed into place, backup
+deleted). On any error or Ctrl-C the temporary folder is removed and the old dataset is intact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .. import io as nerf_io
+from ..cameras import Intrinsics, Rays, pixel_rays
+from .procedural import derive_seed
+from .rig import SPLITS, Rig
+
+__all__ = [
+    "DatasetError",
+    "RayRender",
+    "RenderFn",
+    "ViewImages",
+    "render_view",
+    "write_dataset",
+    "write_view",
+]
+
+MANIFEST = "dataset.json"
+ALPHA_EPSILON = 1e-4
+"""Below this alpha a pixel counts as empty: colour 0, depth inf (it would be noise / alpha)."""
+
+
+class DatasetError(ValueError):
+    """The output folder cannot be (re)placed: it exists without ``--overwrite``, or is not a
+    dataset written by this module."""
+
+
+@dataclass
+class RayRender:
+    """What a renderer returns for a batch of rays.
+
+    Attributes:
+        rgb: ``(N, 3)`` linear radiance of the scene content only, premultiplied by alpha (the
+            environment seen directly through the volume is not included).
+        alpha: ``(N,)`` opacity ``1 - transmittance`` in ``[0, 1]``.
+        distance: ``(N,)`` depth along the unit ray (scene units); ``inf`` where nothing is hit.
+        normals: ``(N, 3)`` world-space normals of the first surface hit (0 if none), or None
+            for scenes without surfaces.
+        rgb_error: ``(N, 3)`` standard error of ``rgb`` (Monte Carlo renderers), or None.
+    """
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    distance: torch.Tensor
+    normals: torch.Tensor | None = None
+    rgb_error: torch.Tensor | None = None
+
+
+RenderFn = Callable[[Rays, int], RayRender]
+"""``render_fn(rays (N,), seed) -> RayRender``: renders a flat batch of rays with a seed."""
+
+
+@dataclass
+class ViewImages:
+    """The images of one view, all ``(H, W, ...)`` float32.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` premultiplied linear radiance.
+        alpha: ``(H, W)``.
+        distance: ``(H, W)`` ray distance (inf where empty).
+        depth_z: ``(H, W)`` z-depth (inf where empty).
+        normals: ``(H, W, 3)`` or None.
+        rgb_error: ``(H, W, 3)`` standard error of ``rgb``, or None.
+    """
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    distance: torch.Tensor
+    depth_z: torch.Tensor
+    normals: torch.Tensor | None
+    rgb_error: torch.Tensor | None = None
+
+    def straight_rgb(self) -> torch.Tensor:
+        """``(H, W, 3)`` colour divided by alpha (0 where alpha is below ``ALPHA_EPSILON``)."""
+        alpha = self.alpha[..., None]
+        return torch.where(alpha > ALPHA_EPSILON, self.rgb / alpha.clamp_min(ALPHA_EPSILON), 0.0)
+
+
+def render_view(
+    render_fn: RenderFn,
+    intrinsics: Intrinsics,
+    c2w: torch.Tensor,
+    seed: int,
+    chunk_rays: int = 8192,
+) -> ViewImages:
+    """Renders one camera through ``render_fn`` in chunks of rays.
+
+    Each chunk gets its own seed, ``derive_seed(seed, chunk_index)``, so the image does not
+    depend on anything but ``seed`` and ``chunk_rays``. z-depth is ``distance * <d, -z_cam>``.
+
+    Returns:
+        :class:`ViewImages` of the camera's size.
+    """
+    height, width = intrinsics.height, intrinsics.width
+    rays = pixel_rays(intrinsics, c2w).reshape(-1)
+    parts: list[RayRender] = []
+    for index, start in enumerate(range(0, len(rays), chunk_rays)):
+        chunk = rays[start : start + chunk_rays]
+        out = render_fn(chunk, derive_seed(seed, "chunk", index))
+        n = len(chunk)
+        if out.rgb.shape != (n, 3) or out.alpha.shape != (n,) or out.distance.shape != (n,):
+            raise ValueError(
+                f"render_fn returned rgb {tuple(out.rgb.shape)}, alpha {tuple(out.alpha.shape)}, "
+                f"distance {tuple(out.distance.shape)} for {n} rays"
+            )
+        parts.append(out)
+    rgb = torch.cat([p.rgb for p in parts]).to(torch.float32).reshape(height, width, 3)
+    alpha = torch.cat([p.alpha for p in parts]).to(torch.float32).clamp(0.0, 1.0)
+    alpha = alpha.reshape(height, width)
+    distance = torch.cat([p.distance for p in parts]).to(torch.float32).reshape(height, width)
+    normals = rgb_error = None
+    if parts[0].normals is not None:
+        normals = torch.cat([p.normals for p in parts]).to(torch.float32).reshape(height, width, 3)
+    if parts[0].rgb_error is not None:
+        rgb_error = torch.cat([p.rgb_error for p in parts]).to(torch.float32)
+        rgb_error = rgb_error.reshape(height, width, 3)
+    empty = alpha <= ALPHA_EPSILON
+    rgb = torch.where(empty[..., None], 0.0, rgb.clamp_min(0.0))
+    distance = torch.where(empty | ~torch.isfinite(distance), math.inf, distance)
+    if rgb_error is not None:
+        rgb_error = torch.where(empty[..., None], 0.0, rgb_error)
+    forward = -torch.as_tensor(c2w, dtype=torch.float32)[:3, 2]
+    cos_axis = (rays.directions.to(torch.float32) @ forward).reshape(height, width)
+    depth_z = torch.where(torch.isfinite(distance), distance * cos_axis, math.inf)
+    return ViewImages(rgb, alpha, distance, depth_z, normals, rgb_error)
+
+
+def write_view(folder: Path, stem: str, images: ViewImages) -> None:
+    """Writes the PNG and EXRs of one view into ``folder`` (see the module docstring)."""
+    straight = images.straight_rgb().clamp(0.0, 1.0)
+    png = torch.cat([nerf_io.linear_to_srgb(straight), images.alpha[..., None]], dim=-1)
+    nerf_io.write_image(folder / f"{stem}.png", png)
+    nerf_io.write_image(
+        folder / f"{stem}.exr", torch.cat([images.rgb, images.alpha[..., None]], dim=-1)
+    )
+    nerf_io.write_depth_exr(folder / f"{stem}_depth_z.exr", images.depth_z)
+    nerf_io.write_depth_exr(folder / f"{stem}_distance.exr", images.distance)
+    nerf_io.write_depth_exr(folder / f"{stem}_alpha.exr", images.alpha, channel="A")
+    if images.normals is not None:
+        nerf_io.write_image(folder / f"{stem}_normal.exr", images.normals)
+    if images.rgb_error is not None:
+        nerf_io.write_image(folder / f"{stem}_stderr.exr", images.rgb_error)
+
+
+def _transforms(rig: Rig, split: str, aabb: Any) -> dict[str, Any]:
+    views = rig.splits[split]
+    k = views.intrinsics
+    frames = [
+        {"file_path": f"./{split}/r_{i}", "transform_matrix": pose.tolist()}
+        for i, pose in enumerate(views.poses.to(torch.float64))
+    ]
+    return {
+        "camera_angle_x": k.camera_angle_x,
+        "fl_x": k.fx,
+        "fl_y": k.fy,
+        "cx": k.cx,
+        "cy": k.cy,
+        "w": k.width,
+        "h": k.height,
+        "near": rig.near,
+        "far": rig.far,
+        "aabb": [list(map(float, aabb[0])), list(map(float, aabb[1]))],
+        "frames": frames,
+    }
+
+
+def _check_destination(out_dir: Path, overwrite: bool) -> None:
+    if not out_dir.exists() and not out_dir.is_symlink():
+        if out_dir.parent.exists() and not out_dir.parent.is_dir():
+            raise DatasetError(f"{out_dir}: {str(out_dir.parent)!r} is not a folder")
+        return
+    if not out_dir.is_dir() or out_dir.is_symlink():
+        raise DatasetError(f"{out_dir}: exists and is not a folder; not replacing it")
+    if not any(out_dir.iterdir()):
+        return
+    if not (out_dir / MANIFEST).is_file():
+        raise DatasetError(
+            f"{out_dir}: exists, is not empty and has no {MANIFEST}: not a dataset, not replacing it"
+        )
+    if not overwrite:
+        raise DatasetError(
+            f"{out_dir}: a dataset already exists there; pass --overwrite to replace it"
+        )
+
+
+@contextlib.contextmanager
+def _atomic_folder(out_dir: Path) -> Iterator[Path]:
+    """Yields a hidden sibling folder; on success it replaces ``out_dir``, on failure it is removed."""
+    token = uuid.uuid4().hex[:10]
+    temp = out_dir.with_name(f".{out_dir.name}.tmp-{token}")
+    backup = out_dir.with_name(f".{out_dir.name}.old-{token}")
+    temp.mkdir()
+    try:
+        yield temp
+        if out_dir.exists():
+            os.rename(out_dir, backup)
+            try:
+                os.rename(temp, out_dir)
+            except BaseException:
+                os.rename(backup, out_dir)
+                raise
+            shutil.rmtree(backup, ignore_errors=True)
+        else:
+            os.rename(temp, out_dir)
+    finally:
+        if temp.exists():
+            shutil.rmtree(temp, ignore_errors=True)
+
+
+def write_dataset(
+    out_dir: str | os.PathLike,
+    rig: Rig,
+    render_fn: RenderFn,
+    *,
+    aabb: Any,
+    seed: int,
+    chunk_rays: int = 8192,
+    write_extras: Callable[[Path], None] | None = None,
+    metadata: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Renders every view of ``rig`` and writes the dataset to ``out_dir`` atomically.
+
+    Args:
+        out_dir: destination folder (missing parent folders are created).
+        rig: cameras and near/far.
+        render_fn: ``(rays, seed) -> RayRender`` (see :class:`RayRender`).
+        aabb: ``((3,), (3,))`` scene box, written as ``aabb``.
+        seed: the render seed; view ``i`` of split ``s`` uses ``derive_seed(seed, s, i)``.
+        chunk_rays: rays per ``render_fn`` call.
+        write_extras: called with the temporary folder to add ground-truth files.
+        metadata: extra entries for ``dataset.json`` (settings, versions).
+        overwrite: replace an existing dataset (a folder holding ``dataset.json``).
+        progress: show a tqdm bar over views on stderr.
+
+    Returns:
+        ``out_dir`` as a Path.
+
+    Raises:
+        DatasetError: ``out_dir`` exists and may not be replaced. Any error of ``render_fn`` or
+            of the writers propagates after the temporary folder is removed; the previous
+            dataset, if any, is untouched.
+    """
+    out_dir = Path(out_dir).absolute()
+    _check_destination(out_dir, overwrite)
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise DatasetError(f"{out_dir}: cannot create its parent folder: {error}") from None
+    start = time.perf_counter()
+    split_times: dict[str, float] = {}
+    total_views = sum(len(rig.splits[s]) for s in SPLITS)
+    with _atomic_folder(out_dir) as temp:
+        bar = tqdm(total=total_views, unit="view", disable=not progress, dynamic_ncols=True)
+        with bar:
+            n_rays = 0
+            for split in SPLITS:
+                split_start = time.perf_counter()
+                views = rig.splits[split]
+                (temp / split).mkdir()
+                bar.set_description(split)
+                for index, pose in enumerate(views.poses):
+                    view_seed = derive_seed(seed, split, index)
+                    images = render_view(render_fn, views.intrinsics, pose, view_seed, chunk_rays)
+                    write_view(temp / split, f"r_{index}", images)
+                    n_rays += views.intrinsics.width * views.intrinsics.height
+                    elapsed = max(time.perf_counter() - start, 1e-9)
+                    bar.set_postfix_str(f"{n_rays / elapsed:,.0f} rays/s")
+                    bar.update(1)
+                text = json.dumps(_transforms(rig, split, aabb), indent=2)
+                (temp / f"transforms_{split}.json").write_text(text + "\n")
+                split_times[split] = time.perf_counter() - split_start
+        if write_extras is not None:
+            write_extras(temp)
+        manifest = {
+            "format": "blender_synthetic",
+            "generator": "nerf.scene",
+            "render_seed": int(seed),
+            "views": {s: len(rig.splits[s]) for s in SPLITS},
+            "near": rig.near,
+            "far": rig.far,
+            "aabb": [list(map(float, aabb[0])), list(map(float, aabb[1]))],
+            "wall_time_s": round(time.perf_counter() - start, 3),
+            "render_time_s": {s: round(t, 3) for s, t in split_times.items()},
+            "rays_per_s": round(n_rays / max(sum(split_times.values()), 1e-9), 1),
+            "versions": _versions(),
+            **(metadata or {}),
+        }
+        (temp / MANIFEST).write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")
+    return out_dir
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray | torch.Tensor):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def _versions() -> dict[str, str]:
+    import platform
+
+    import OpenImageIO
+    import trimesh
+
+    from .. import __version__
+
+    return {
+        "nerf": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "trimesh": trimesh.__version__,
+        "OpenImageIO": OpenImageIO.__version__,
+    }

@@ -1,0 +1,190 @@
+"""The dataset writer: Blender layout, cameras that load back, transparency, atomic replacement.
+
+These tests drive the writer with an analytic renderer (an opaque emissive sphere), so the
+expected pixel values, depths and alphas are closed forms; the real presets are rendered in
+``test_scene_presets.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from nerf.cameras import Intrinsics, Rays, pixel_rays, project_points
+from nerf.io import linear_to_srgb, read_depth_exr, read_image
+from nerf.scene.dataset import DatasetError, RayRender, write_dataset
+from nerf.scene.rig import RigConfig, ViewCounts, make_rig
+
+CENTER = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+RADIUS = 0.5
+COLOR = torch.tensor([0.8, 0.4, 0.2])
+BBOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+
+
+def sphere_hit(rays: Rays) -> torch.Tensor:
+    """Distance to the sphere along each unit ray, inf on a miss: ``(N,)`` float64."""
+    o, d = rays.origins.to(torch.float64), rays.directions.to(torch.float64)
+    oc = o - CENTER
+    b = (oc * d).sum(-1)
+    disc = b * b - ((oc * oc).sum(-1) - RADIUS**2)
+    t = -b - disc.clamp_min(0).sqrt()
+    return torch.where((disc > 0) & (t > 0), t, torch.full_like(t, math.inf))
+
+
+def sphere_renderer(rays: Rays, seed: int) -> RayRender:
+    t = sphere_hit(rays)
+    hit = torch.isfinite(t)
+    alpha = hit.to(torch.float32)
+    points = rays.origins.double() + torch.where(hit, t, 0.0)[:, None] * rays.directions.double()
+    normals = torch.where(hit[:, None], (points - CENTER) / RADIUS, 0.0).float()
+    return RayRender(alpha[:, None] * COLOR, alpha, t.float(), normals)
+
+
+def _rig(n_train=3, n_val=1, n_test=2, resolution=24):
+    config = RigConfig(
+        resolution=resolution, views=ViewCounts(train=n_train, val=n_val, test=n_test)
+    )
+    return make_rig(config, BBOX, seed=0)
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_written_dataset_loads_back_with_cameras_intact(tmp_path):
+    out = write_dataset(tmp_path / "ds", _rig(), sphere_renderer, aabb=BBOX, seed=1, progress=False)
+    manifest = json.loads((out / "dataset.json").read_text())
+    assert manifest["views"] == {"train": 3, "val": 1, "test": 2}
+    for split in ("train", "val", "test"):
+        meta = json.loads((out / f"transforms_{split}.json").read_text())
+        assert {
+            "camera_angle_x",
+            "fl_x",
+            "fl_y",
+            "cx",
+            "cy",
+            "w",
+            "h",
+            "near",
+            "far",
+            "aabb",
+        } <= set(meta)
+        k = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], meta["w"], meta["h"])
+        assert math.isclose(k.fx, meta["fl_x"]) and math.isclose(k.cx, meta["cx"])
+        for i, frame in enumerate(meta["frames"]):
+            assert frame["file_path"] == f"./{split}/r_{i}"
+            c2w = torch.tensor(frame["transform_matrix"], dtype=torch.float64)
+            assert c2w.shape == (4, 4)
+            # The camera looks at the origin from radius 4 (OpenGL: -Z is forward).
+            assert torch.allclose(c2w[:3, 3].norm(), torch.tensor(4.0, dtype=torch.float64))
+            uv, _ = project_points(CENTER, k, c2w)
+            col, row = int(uv[0]), int(uv[1])
+            png = read_image(out / f"{frame['file_path']}.png")
+            assert png.shape == (meta["h"], meta["w"], 4)
+            assert png[row, col, 3] == 1.0
+            srgb = linear_to_srgb(COLOR)
+            assert torch.allclose(png[row, col, :3], srgb, atol=1 / 255)
+            # Depth at that pixel: the analytic distance along the pixel's ray.
+            ray = pixel_rays(k, c2w, dtype=torch.float64)[row, col]
+            expected = sphere_hit(Rays(ray.origins[None], ray.directions[None]))[0].item()
+            distance = read_depth_exr(out / f"{split}/r_{i}_distance.exr")
+            assert math.isclose(distance[row, col].item(), expected, rel_tol=1e-5)
+            z = read_depth_exr(out / f"{split}/r_{i}_depth_z.exr")
+            cos = (ray.directions * -c2w[:3, 2]).sum().item()
+            assert math.isclose(z[row, col].item(), expected * cos, rel_tol=1e-5)
+            # Where rays miss: alpha 0, colour 0, infinite depth.
+            miss = png[..., 3] == 0
+            assert miss[0, 0] and miss.any()
+            assert (png[miss][:, :3] == 0).all()
+            assert torch.isinf(distance[miss]).all()
+            exr = read_image(out / f"{split}/r_{i}.exr")
+            assert torch.allclose(exr[row, col], torch.cat([COLOR, torch.ones(1)]))
+            normal = read_image(out / f"{split}/r_{i}_normal.exr")
+            assert torch.allclose(normal[row, col].norm(), torch.tensor(1.0), atol=1e-4)
+
+
+def test_straight_alpha_divides_premultiplied_colour(tmp_path):
+    def half_transparent(rays: Rays, seed: int) -> RayRender:
+        n = len(rays)
+        alpha = torch.full((n,), 0.5)
+        return RayRender(alpha[:, None] * COLOR, alpha, torch.full((n,), 3.0))
+
+    out = write_dataset(
+        tmp_path / "ds", _rig(1, 0, 0, 8), half_transparent, aabb=BBOX, seed=0, progress=False
+    )
+    png = read_image(out / "train/r_0.png")
+    assert torch.allclose(png[..., 3], torch.tensor(128 / 255))
+    assert torch.allclose(png[0, 0, :3], linear_to_srgb(COLOR), atol=1 / 255)
+    alpha = read_depth_exr(out / "train/r_0_alpha.exr", channel="A")
+    assert torch.allclose(alpha, torch.tensor(0.5))
+    assert not (out / "train/r_0_normal.exr").exists()
+
+
+class Boom(RuntimeError):
+    pass
+
+
+@pytest.mark.parametrize("error", [Boom, KeyboardInterrupt])
+def test_failed_render_leaves_previous_dataset_byte_identical(tmp_path, error):
+    out = write_dataset(tmp_path / "ds", _rig(), sphere_renderer, aabb=BBOX, seed=0, progress=False)
+    before = _digest(out)
+    calls = []
+
+    def failing(rays: Rays, seed: int) -> RayRender:
+        calls.append(1)
+        if len(calls) == 3:  # midway: after two views were written to the temporary folder
+            raise error("renderer died")
+        return sphere_renderer(rays, seed)
+
+    with pytest.raises(error):
+        write_dataset(out, _rig(), failing, aabb=BBOX, seed=5, overwrite=True, progress=False)
+    assert _digest(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_overwrite_replaces_and_refuses_without_flag_or_foreign_folder(tmp_path):
+    out = write_dataset(tmp_path / "ds", _rig(), sphere_renderer, aabb=BBOX, seed=0, progress=False)
+    with pytest.raises(DatasetError, match="--overwrite"):
+        write_dataset(out, _rig(), sphere_renderer, aabb=BBOX, seed=0, progress=False)
+    (out / "stale.txt").write_text("old")
+    write_dataset(
+        out, _rig(2, 0, 0), sphere_renderer, aabb=BBOX, seed=0, overwrite=True, progress=False
+    )
+    assert not (out / "stale.txt").exists()
+    assert json.loads((out / "dataset.json").read_text())["views"]["train"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    foreign = tmp_path / "home"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(DatasetError, match="not a dataset"):
+        write_dataset(
+            foreign, _rig(), sphere_renderer, aabb=BBOX, seed=0, overwrite=True, progress=False
+        )
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_rig_is_seeded_and_near_far_hold_the_box():
+    a, b = _rig(), _rig()
+    assert torch.equal(a.splits["train"].poses, b.splits["train"].poses)
+    other = make_rig(RigConfig(views=ViewCounts(train=3, val=1, test=2)), BBOX, seed=1)
+    assert not torch.equal(a.splits["train"].poses, other.splits["train"].poses)
+    assert not torch.equal(a.splits["train"].poses[:1], a.splits["val"].poses)
+    # Train/val cameras on the upper hemisphere at the radius; near/far bracket the box corners.
+    for split in ("train", "val", "test"):
+        eyes = a.splits[split].poses[:, :3, 3]
+        assert torch.allclose(eyes.norm(dim=-1), torch.tensor(4.0, dtype=torch.float64))
+        assert (eyes[:, 2] > 0).all()
+        corners = torch.tensor(
+            [[x, y, z] for x in (-1.5, 1.5) for y in (-1.5, 1.5) for z in (-1.5, 1.5)]
+        )
+        dist = (corners[None].double() - eyes[:, None]).norm(dim=-1)
+        assert (dist >= a.near).all() and (dist <= a.far).all()
