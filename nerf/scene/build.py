@@ -340,8 +340,11 @@ def build_scene(description: SceneDescription) -> BuiltScene:
     return built
 
 
-def make_render_fn(built: BuiltScene) -> Callable[[Rays, int], RayRender]:
+def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays, int], RayRender]:
     """The renderer callable of the dataset writer for a built scene.
+
+    ``spp`` overrides the scene's samples per pixel (the writer uses ``render.eval_spp`` for the
+    val and test views).
 
     ``rgb`` is the integrator's radiance minus the environment seen directly through the scene,
     ``(1 - alpha) L_env(d)``; what remains is the scene's own radiance premultiplied by alpha.
@@ -355,7 +358,7 @@ def make_render_fn(built: BuiltScene) -> Callable[[Rays, int], RayRender]:
             result = ref.path_trace(
                 built.scene,
                 rays,
-                spp=settings.spp,
+                spp=settings.spp if spp is None else spp,
                 max_depth=settings.max_depth,
                 seed=seed,
                 tracking=settings.tracking,

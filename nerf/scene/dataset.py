@@ -34,7 +34,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,7 +253,7 @@ def _atomic_folder(out_dir: Path) -> Iterator[Path]:
 def write_dataset(
     out_dir: str | os.PathLike,
     rig: Rig,
-    render_fn: RenderFn,
+    render_fn: RenderFn | Mapping[str, RenderFn],
     *,
     aabb: Any,
     seed: int,
@@ -268,7 +268,8 @@ def write_dataset(
     Args:
         out_dir: destination folder (missing parent folders are created).
         rig: cameras and near/far.
-        render_fn: ``(rays, seed) -> RayRender`` (see :class:`RayRender`).
+        render_fn: ``(rays, seed) -> RayRender`` (see :class:`RayRender`), or one per split
+            (``{"train": ..., "val": ..., "test": ...}``).
         aabb: ``((3,), (3,))`` scene box, written as ``aabb``.
         seed: the render seed; view ``i`` of split ``s`` uses ``derive_seed(seed, s, i)``.
         chunk_rays: rays per ``render_fn`` call.
@@ -301,11 +302,14 @@ def write_dataset(
             for split in SPLITS:
                 split_start = time.perf_counter()
                 views = rig.splits[split]
+                split_render = render_fn[split] if isinstance(render_fn, Mapping) else render_fn
                 (temp / split).mkdir()
                 bar.set_description(split)
                 for index, pose in enumerate(views.poses):
                     view_seed = derive_seed(seed, split, index)
-                    images = render_view(render_fn, views.intrinsics, pose, view_seed, chunk_rays)
+                    images = render_view(
+                        split_render, views.intrinsics, pose, view_seed, chunk_rays
+                    )
                     write_view(temp / split, f"r_{index}", images)
                     n_rays += views.intrinsics.width * views.intrinsics.height
                     elapsed = max(time.perf_counter() - start, 1e-9)

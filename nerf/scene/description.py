@@ -680,7 +680,11 @@ class RenderConfig:
     integrator: Literal["emission_absorption", "path"] = "emission_absorption"
     """``emission_absorption`` (deterministic quadrature) or ``path`` (Monte Carlo)."""
     spp: int = 16
-    """Samples per pixel (path tracing)."""
+    """Samples per pixel of the training views (path tracing)."""
+    eval_spp: int | None = None
+    """Samples per pixel of the val and test views; ``null`` means ``4 * spp``. Evaluation
+    images are the yardstick: their Monte Carlo noise caps the PSNR any model can score against
+    them (the noise of training views is averaged out by the model), so they get more samples."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"
@@ -696,6 +700,8 @@ class RenderConfig:
     def __post_init__(self) -> None:
         if self.spp < 1 or self.max_depth < 1 or self.chunk_rays < 1:
             raise ValueError("spp, max_depth and chunk_rays must be >= 1")
+        if self.eval_spp is not None and self.eval_spp < 1:
+            raise ValueError(f"eval_spp must be >= 1 or null, got {self.eval_spp}")
         if self.tolerance <= 0:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
 

@@ -135,7 +135,16 @@ def make_dataset(
     description = resolve(description, seed=seed, resolution=resolution, spp=spp, views=views)
     built = build_scene(description)
     rig = make_rig(description.camera, description.bbox, description.seed)
-    renderer = (render_fn or make_render_fn)(built)
+    if render_fn is not None:
+        renderer = render_fn(built)
+    else:
+        settings_render = description.render
+        eval_spp = settings_render.eval_spp or 4 * settings_render.spp
+        renderer = {
+            "train": make_render_fn(built),
+            "val": make_render_fn(built, spp=eval_spp),
+            "test": make_render_fn(built, spp=eval_spp),
+        }
     settings = scene_to_dict(description)
     metadata = {
         "scene": description.name,
