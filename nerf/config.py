@@ -1,0 +1,580 @@
+"""Typed training configs, loaded strictly from YAML, with ``key.sub=value`` overrides.
+
+A config is a tree of dataclasses, one per component; every field has a docstring (the string
+literal under it), which is the reference documentation of the YAML key of the same name::
+
+    seed        the seed of every random draw of a run
+    data        DataConfig        where the Blender-layout dataset is and how to load it
+    sampling    SamplingConfig    how training rays are drawn from the images
+    field       FieldConfig       which radiance field (``kind``) and its options
+    render      RenderOptions     samples per ray, near/far, background (nerf.render)
+    optimiser   OptimiserConfig   Adam and gradient clipping
+    schedule    ScheduleConfig    the learning-rate curve over the run
+    train       TrainLoopConfig   when to stop (steps and/or seconds), losses, bf16, threads
+    logging     LoggingConfig     progress bar, metrics, validation images, checkpoints
+    eval        EvalConfig        test rendering, background, the orbit video
+
+Loading is strict: an unknown key, a wrong type or an invalid value raises :class:`ConfigError`,
+whose one-line message names the file (or the command-line override), the dotted key and, for an
+unknown key, the nearest valid one. Keys left out take the defaults below.
+
+Types follow the annotations: ``int`` accepts integers only (not ``true``), ``float`` accepts
+integers, floats and numeric strings (PyYAML reads ``5e-4`` without a dot as a string, a YAML 1.1
+quirk), ``bool`` accepts ``true``/``false`` only, ``X | None`` also accepts ``null``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import os
+import types
+import typing
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .fields import NeRFFieldOptions
+from .render import RenderOptions
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "DataConfig",
+    "EvalConfig",
+    "FieldConfig",
+    "LoggingConfig",
+    "OptimiserConfig",
+    "SamplingConfig",
+    "ScheduleConfig",
+    "TrainLoopConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "config_to_dict",
+    "load_config",
+    "save_config",
+]
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed: the message names the source and the key."""
+
+
+# --------------------------------------------------------------------------------------------
+# The schema
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataConfig:
+    """The dataset: a folder in the Blender ``transforms_{split}.json`` layout."""
+
+    path: str = "data/blob"
+    """Dataset folder holding ``transforms_train.json`` etc.; relative paths are taken from the
+    current directory."""
+    downscale: float = 1.0
+    """Divide the image size by this factor (2 = the paper's ``half_res``); area-averaged, focal
+    lengths and principal point scale with the image."""
+    train_split: str = "train"
+    """Split used for training (``transforms_<name>.json``)."""
+    val_split: str = "val"
+    """Split rendered during training for validation; if its json is missing the test split is
+    used, and if that is missing too, validation is skipped."""
+    test_split: str = "test"
+    """Default split of ``nerf-eval``."""
+    bounds_from_dataset: bool = True
+    """Take ``near``/``far`` (and ``aabb``) from the transforms json when it has them, in place of
+    ``render.near``/``render.far``/``render.scene_aabb``; the values used go into the run's
+    resolved config."""
+    max_memory_gb: float = 8.0
+    """Refuse to load a dataset whose in-memory tensors (16 bytes per pixel) need more than this
+    many GiB, or more than the memory available."""
+
+    def __post_init__(self) -> None:
+        if not self.downscale > 0:
+            raise ValueError(f"downscale must be > 0, got {self.downscale}")
+        if not self.max_memory_gb > 0:
+            raise ValueError(f"max_memory_gb must be > 0, got {self.max_memory_gb}")
+
+
+@dataclass
+class SamplingConfig:
+    """How training rays are drawn: pixels uniformly across all training images."""
+
+    rays_per_batch: int = 1024
+    """Rays (pixels) per optimisation step."""
+    precrop_steps: int = 0
+    """Centre-crop warm-up: for this many first steps, pixels come from the central crop only
+    (keeps the network from collapsing to the background on mostly empty images)."""
+    precrop_fraction: float = 0.5
+    """Side of the warm-up crop as a fraction of the image side."""
+
+    def __post_init__(self) -> None:
+        if self.rays_per_batch < 1:
+            raise ValueError(f"rays_per_batch must be >= 1, got {self.rays_per_batch}")
+        if self.precrop_steps < 0:
+            raise ValueError(f"precrop_steps must be >= 0, got {self.precrop_steps}")
+        if not 0 < self.precrop_fraction <= 1:
+            raise ValueError(f"precrop_fraction must be in (0, 1], got {self.precrop_fraction}")
+
+
+@dataclass
+class FieldConfig:
+    """The radiance field(s). ``kind`` picks a builder from ``nerf.models``; each kind reads its
+    own options section (``mlp`` for ``kind: mlp``)."""
+
+    kind: str = "mlp"
+    """Registered field kind (see ``nerf.models.field_kinds()``); ``mlp`` is the NeRF MLP."""
+    separate_fine: bool = True
+    """Train a second network for the fine pass (the paper); ``false`` shares one network."""
+    mlp: NeRFFieldOptions = field(default_factory=NeRFFieldOptions)
+    """Options of the NeRF MLP (``nerf.fields.NeRFFieldOptions``)."""
+
+
+@dataclass
+class OptimiserConfig:
+    """Adam on all field parameters."""
+
+    lr: float = 5e-4
+    """Initial learning rate."""
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    """Adam's moment decay rates."""
+    eps: float = 1e-7
+    """Adam's epsilon (1e-7 in the NeRF reference code)."""
+    weight_decay: float = 0.0
+    """L2 penalty added by Adam."""
+    grad_clip: float | None = None
+    """Clip the global gradient norm to this value; ``null`` disables clipping."""
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be > 0 or null, got {self.grad_clip}")
+
+
+@dataclass
+class ScheduleConfig:
+    """The learning rate as a function of the run's progress ``p`` in ``[0, 1]``.
+
+    ``p`` is the larger of ``step / train.max_steps`` and ``seconds / train.max_seconds``, so with
+    a wall-clock budget the decay follows the clock and ends when the budget does.
+    """
+
+    kind: str = "exponential"
+    """``exponential``: ``lr (lr_final / lr)^p`` (the paper); ``constant``: ``lr``."""
+    lr_final: float = 5e-5
+    """Learning rate at the end of the run (``exponential`` only)."""
+    warmup_steps: int = 0
+    """Multiply the rate by ``step / warmup_steps`` over the first steps (0: no warm-up)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("exponential", "constant"):
+            raise ValueError(f"kind must be exponential or constant, got {self.kind!r}")
+        if not self.lr_final > 0:
+            raise ValueError(f"lr_final must be > 0, got {self.lr_final}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+
+
+@dataclass
+class TrainLoopConfig:
+    """When training stops and what it optimises."""
+
+    max_steps: int | None = 250_000
+    """Stop after this many optimisation steps (``null``: no step limit)."""
+    max_seconds: float | None = None
+    """Stop after this many seconds of training wall-clock time (``null``: no time limit); the
+    learning-rate schedule follows whichever limit comes first."""
+    loss: str = "mse"
+    """Photometric loss: ``mse`` (the paper), ``huber`` or ``charbonnier``."""
+    coarse_loss_weight: float = 1.0
+    """Weight of the coarse pass's loss (the paper sums both; 0 trains the coarse net not at all)."""
+    bf16: bool = False
+    """Evaluate the fields under bfloat16 autocast (AMX/AVX-512 CPUs); compositing stays float32."""
+    threads: int | None = None
+    """``torch.set_num_threads`` for the run; ``null`` keeps PyTorch's default (physical cores)."""
+    deterministic: bool = True
+    """``torch.use_deterministic_algorithms`` (warn-only): same seed and threads, same result."""
+
+    def __post_init__(self) -> None:
+        if self.max_steps is None and self.max_seconds is None:
+            raise ValueError("set max_steps or max_seconds (or both)")
+        if self.max_steps is not None and self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {self.max_steps}")
+        if self.max_seconds is not None and not self.max_seconds > 0:
+            raise ValueError(f"max_seconds must be > 0, got {self.max_seconds}")
+        if self.loss not in ("mse", "huber", "charbonnier"):
+            raise ValueError(f"loss must be mse, huber or charbonnier, got {self.loss!r}")
+        if self.coarse_loss_weight < 0:
+            raise ValueError(f"coarse_loss_weight must be >= 0, got {self.coarse_loss_weight}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1 or null, got {self.threads}")
+
+
+@dataclass
+class LoggingConfig:
+    """What a run writes while it trains."""
+
+    every_steps: int = 50
+    """Interval of the scalar log (``metrics.jsonl``, progress bar, TensorBoard)."""
+    val_every_steps: int = 5000
+    """Render ``val_views`` validation images every this many steps and at the end (0: only at
+    the end)."""
+    val_views: int = 1
+    """Validation views rendered each time (the first ones of the split; 0: no validation)."""
+    checkpoint_every_steps: int = 5000
+    """Write ``checkpoint.pt`` every this many steps (it is always written at the end and on
+    Ctrl-C)."""
+    checkpoint_every_seconds: float = 600.0
+    """Also write it when this much wall-clock time passed since the last one."""
+    progress_bar: bool = True
+    """Show a tqdm bar with loss, PSNR, rays/s and ETA on stderr."""
+    tensorboard: bool = False
+    """Also write TensorBoard event files to ``RUN/tensorboard`` (needs the ``tensorboard``
+    package); ``metrics.jsonl`` and the PNGs are always written."""
+
+    def __post_init__(self) -> None:
+        for name in ("every_steps", "val_every_steps", "val_views", "checkpoint_every_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.every_steps < 1:
+            raise ValueError(f"every_steps must be >= 1, got {self.every_steps}")
+
+
+@dataclass
+class EvalConfig:
+    """Rendering test views (and validation views during training)."""
+
+    background: str | list[float] = "white"
+    """Background for evaluation renders and for compositing RGBA ground truth (white is the
+    Blender synthetic convention)."""
+    chunk: int = 8192
+    """Rays rendered at once (memory versus speed)."""
+    max_views: int | None = None
+    """Evaluate only the first views of the split (``null``: all)."""
+    save_images: bool = True
+    """Write per-view grids (ground truth | prediction | error), depth and opacity maps."""
+    video_frames: int = 40
+    """Frames of the orbit video around the scene (0: no video)."""
+    video_fps: float = 10.0
+    """Frames per second of the orbit video."""
+    video_format: str = "gif"
+    """``gif`` or ``mp4`` (falls back to GIF when no MP4 encoder is installed)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.background, str):
+            if self.background not in ("white", "black"):
+                raise ValueError(
+                    f"background must be white, black or an RGB triple, got {self.background!r}"
+                )
+        elif len(self.background) != 3:
+            raise ValueError(f"background must be an RGB triple, got {self.background}")
+        if self.chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {self.chunk}")
+        if self.video_frames < 0 or not self.video_fps > 0:
+            raise ValueError("need video_frames >= 0 and video_fps > 0")
+        if self.video_format not in ("gif", "mp4"):
+            raise ValueError(f"video_format must be gif or mp4, got {self.video_format!r}")
+
+
+@dataclass
+class Config:
+    """A complete training run."""
+
+    seed: int = 0
+    """Seed of the network initialisation and of every training draw (rays, jitter, background)."""
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    """The dataset."""
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
+    """Ray batches."""
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    """The radiance field."""
+    render: RenderOptions = dataclasses.field(
+        default_factory=lambda: RenderOptions(background="random")
+    )
+    """Sampling along rays and compositing during training (``nerf.render.RenderOptions``);
+    ``background: random`` composites each ray and its ground truth over one random colour."""
+    optimiser: OptimiserConfig = dataclasses.field(default_factory=OptimiserConfig)
+    """The optimiser."""
+    schedule: ScheduleConfig = dataclasses.field(default_factory=ScheduleConfig)
+    """The learning-rate schedule."""
+    train: TrainLoopConfig = dataclasses.field(default_factory=TrainLoopConfig)
+    """The training loop."""
+    logging: LoggingConfig = dataclasses.field(default_factory=LoggingConfig)
+    """Logs, validation renders and checkpoints."""
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    """Evaluation."""
+
+
+# --------------------------------------------------------------------------------------------
+# Strict conversion from plain data
+# --------------------------------------------------------------------------------------------
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _all_keys(cls: type, prefix: str = "") -> list[str]:
+    """Every dotted key of the schema below ``cls``, sections included."""
+    keys = []
+    for name, hint in _field_types(cls).items():
+        dotted = f"{prefix}{name}"
+        keys.append(dotted)
+        if dataclasses.is_dataclass(hint):
+            keys.extend(_all_keys(hint, dotted + "."))
+    return keys
+
+
+def _suggest(key: str, cls: type, prefix: str) -> str:
+    """``; did you mean 'x.y'?`` naming the nearest valid key: a sibling, unless a key of the
+    same leaf name elsewhere in the schema is a clearly better match (``train.lr`` ->
+    ``optimiser.lr``)."""
+    leaf = key.rsplit(".", 1)[-1]
+
+    def score(candidate: str) -> float:
+        return difflib.SequenceMatcher(None, leaf, candidate.rsplit(".", 1)[-1]).ratio()
+
+    siblings = [prefix + s for s in _field_types(cls)]
+    best = max(siblings, key=score)
+    elsewhere = max(_all_keys(Config), key=score)
+    if score(elsewhere) >= 0.8 and score(elsewhere) > score(best):
+        best = elsewhere
+    return f"; did you mean '{best}'?"
+
+
+def _type_name(hint: Any) -> str:
+    if hint is type(None):
+        return "null"
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(hint))
+    if origin is list:
+        return f"a list of {_type_name(typing.get_args(hint)[0])}"
+    if dataclasses.is_dataclass(hint):
+        return "a mapping"
+    return getattr(hint, "__name__", str(hint))
+
+
+class _Mismatch(Exception):
+    pass
+
+
+def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
+    """``value`` converted to the annotated type, or :class:`_Mismatch`."""
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, Mapping):
+            raise _Mismatch
+        return _build(hint, value, key + ".", source)
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        for arm in typing.get_args(hint):
+            try:
+                return _coerce(value, arm, key, source)
+            except _Mismatch:
+                continue
+        raise _Mismatch
+    if origin is list:
+        if not isinstance(value, list | tuple):
+            raise _Mismatch
+        (item,) = typing.get_args(hint)
+        return [_coerce(v, item, f"{key}[{i}]", source) for i, v in enumerate(value)]
+    if hint is type(None):
+        if value is not None:
+            raise _Mismatch
+        return None
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise _Mismatch
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _Mismatch
+        return value
+    if hint is float:
+        if isinstance(value, bool):
+            raise _Mismatch
+        if isinstance(value, int | float):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                raise _Mismatch from None
+        raise _Mismatch
+    if hint is str:
+        if not isinstance(value, str):
+            raise _Mismatch
+        return value
+    raise TypeError(f"config schema: unsupported annotation {hint!r} at {key}")
+
+
+def _build(cls: type, data: Mapping[str, Any], prefix: str, source: str) -> Any:
+    types_ = _field_types(cls)
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if not isinstance(key, str) or key not in types_:
+            raise ConfigError(f"{source}: unknown key '{dotted}'{_suggest(str(key), cls, prefix)}")
+        hint = types_[key]
+        try:
+            kwargs[key] = _coerce(value, hint, dotted, source)
+        except _Mismatch:
+            raise ConfigError(
+                f"{source}: key '{dotted}' expects {_type_name(hint)}, "
+                f"got {type(value).__name__} {value!r}"
+            ) from None
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as error:
+        section = prefix.rstrip(".") or "top level"
+        raise ConfigError(f"{source}: invalid value in '{section}': {error}") from None
+
+
+def config_from_dict(data: Mapping[str, Any] | None, source: str = "<config>") -> Config:
+    """Builds a :class:`Config` from nested mappings, strictly.
+
+    Args:
+        data: the parsed YAML (``None`` or ``{}`` gives the defaults).
+        source: names the origin in error messages (a file path).
+
+    Raises:
+        ConfigError: unknown key, wrong type or invalid value.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: the top level must be a mapping of sections, got {data!r}")
+    return _build(Config, data, "", source)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The config as plain nested dicts and lists (what :func:`save_config` writes)."""
+    return dataclasses.asdict(config)
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any, source: str) -> None:
+    """Sets ``tree[a][b][c] = value`` for ``a.b.c``, checking each part against the schema."""
+    parts = dotted.split(".")
+    cls: Any = Config
+    node = tree
+    prefix = ""
+    for i, part in enumerate(parts):
+        types_ = _field_types(cls)
+        if part not in types_:
+            raise ConfigError(
+                f"{source}: unknown key '{prefix}{part}'{_suggest(part, cls, prefix)}"
+            )
+        if i == len(parts) - 1:
+            node[part] = value
+            return
+        hint = types_[part]
+        if not dataclasses.is_dataclass(hint):
+            raise ConfigError(
+                f"{source}: '{prefix}{part}' is not a section, it has no '{parts[i + 1]}'"
+            )
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = {}
+            node[part] = child
+        node, cls, prefix = child, hint, f"{prefix}{part}."
+
+
+def _parse_override_value(text: str) -> Any:
+    """YAML scalar/flow syntax: ``1e-3`` -> float, ``[1, 1, 1]`` -> list, ``null`` -> None."""
+    try:
+        value = yaml.safe_load(text) if text.strip() else ""
+    except yaml.YAMLError:
+        return text
+    return value
+
+
+def apply_overrides(tree: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Applies ``key.sub=value`` strings to plain config data (in place, also returned).
+
+    Raises:
+        ConfigError: an override without ``=`` or naming an unknown key.
+    """
+    for override in overrides:
+        source = f"command-line override {override!r}"
+        key, sep, text = override.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"{source}: expected key.sub=value")
+        _set_dotted(tree, key, _parse_override_value(text), source)
+    return tree
+
+
+def _read_yaml(path: Path) -> Any:
+    if not path.exists():
+        raise ConfigError(f"{path}: no such config file")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder, expected a YAML config file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read ({error})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ConfigError(f"{path}: malformed YAML{where}: {problem}") from None
+
+
+def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
+    """Loads a YAML config strictly and applies command-line overrides.
+
+    Args:
+        path: the YAML file.
+        overrides: ``key.sub=value`` strings, applied in order after the file.
+
+    Raises:
+        ConfigError: missing or malformed file, unknown key, wrong type or invalid value; the
+            message names the file (or the override) and the key.
+    """
+    path = Path(path)
+    data = _read_yaml(path)
+    config = config_from_dict(data, str(path))  # errors of the file itself name the file
+    source = str(path)
+    if overrides:
+        source = f"{path} with overrides {' '.join(overrides)}"
+        config = config_from_dict(apply_overrides(dict(data or {}), overrides), source)
+    _check_field_kind(config, source)
+    return config
+
+
+def _check_field_kind(config: Config, source: str) -> None:
+    from .models import field_kinds  # models imports this module; the registry fills on import
+
+    kinds = field_kinds()
+    if config.field.kind not in kinds:
+        nearest = max(
+            kinds, key=lambda k: difflib.SequenceMatcher(None, config.field.kind, k).ratio()
+        )
+        raise ConfigError(
+            f"{source}: key 'field.kind' has unknown value {config.field.kind!r}; "
+            f"did you mean {nearest!r}? (registered kinds: {', '.join(kinds)})"
+        )
+
+
+def save_config(config: Config, path: str | os.PathLike) -> None:
+    """Writes the resolved config as YAML, atomically (temporary file + rename)."""
+    path = Path(path)
+    text = "# Resolved config of this run: nerf-train this file to re-run it.\n"
+    text += yaml.safe_dump(config_to_dict(config), sort_keys=False, default_flow_style=None)
+    temp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        temp.write_text(text, encoding="utf-8")
+        os.replace(temp, path)
+    finally:
+        temp.unlink(missing_ok=True)

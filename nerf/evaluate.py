@@ -1,0 +1,229 @@
+"""Evaluation of a trained run: render every test view, score it, write a report.
+
+``evaluate_run(RUN)`` (the ``nerf-eval RUN`` command) reads ``RUN/config.yaml`` and
+``RUN/checkpoint.pt``, renders every view of the test split deterministically with the fine pass
+over ``eval.background`` (white: the Blender synthetic convention), and writes::
+
+    RUN/metrics.json                  per-view and mean PSNR / SSIM, baseline, config, versions
+                                      (``metrics_<split>.json`` for a split other than test)
+    RUN/eval/<split>/grid.png         ground truth | prediction | error heat map, one row a view
+    RUN/eval/<split>/view_NNN.png     the same row for one view
+    RUN/eval/<split>/rgb_NNN.png      the prediction alone
+    RUN/eval/<split>/depth_NNN.png    expected ray distance, colour-mapped (raw in depth_NNN.exr)
+    RUN/eval/<split>/opacity_NNN.png  accumulated opacity
+    RUN/eval/<split>/orbit.gif        a turn around the scene at the test cameras' mean height
+
+PSNR is on ``[0, 1]`` colours (predictions clamped), averaged over views; SSIM is
+:func:`nerf.metrics.ssim`, the Gaussian-window SSIM of the NeRF papers and scikit-image. The
+report also gives the PSNR of the best constant colour per view (each view's mean colour), the
+floor a model has to beat to have learned anything.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .cameras import orbit_poses, pixel_rays
+from .config import Config, config_to_dict, load_config
+from .data import ImageSet, load_split
+from .io import apply_colormap, image_grid, save_video_or_gif, write_depth_exr, write_image
+from .metrics import psnr, ssim
+from .render import background_color
+from .train import RunFolderError, environment_info, load_fields, render_image
+
+__all__ = ["constant_colour_psnr", "evaluate_run", "metrics_path", "orbit_cameras"]
+
+_ERROR_VMAX = 0.25
+"""Mean absolute error (per pixel, over channels) drawn at the top of the heat map's scale."""
+
+
+def metrics_path(run_dir: str | os.PathLike, split: str = "test") -> Path:
+    """``RUN/metrics.json`` for the test split, ``RUN/metrics_<split>.json`` otherwise."""
+    name = "metrics.json" if split == "test" else f"metrics_{split}.json"
+    return Path(run_dir) / name
+
+
+def constant_colour_psnr(images: torch.Tensor) -> float:
+    """Mean over images ``(N, H, W, 3)`` of the PSNR of each image's mean colour: the best a
+    prediction that is one colour per view can do."""
+    values = [float(psnr(img.mean(dim=(0, 1)).expand_as(img).contiguous(), img)) for img in images]
+    return sum(values) / len(values)
+
+
+def orbit_cameras(images: ImageSet, n_frames: int, target=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    """``(n_frames, 4, 4)`` poses on a circle at the split's mean camera distance and elevation
+    (world +Z up, as in Blender), looking at ``target``."""
+    offsets = images.c2w[:, :3, 3].to(torch.float64) - torch.tensor(target, dtype=torch.float64)
+    radius = offsets.norm(dim=-1)
+    elevation = torch.asin((offsets[:, 2] / radius).clamp(-1, 1)).mean()
+    return orbit_poses(
+        n_frames, radius=float(radius.mean()), elevation_deg=math.degrees(elevation), target=target
+    )
+
+
+def _atomic_json(path: Path, data: dict[str, Any]) -> None:
+    temp = path.with_name(f".{path.name}.tmp")
+    try:
+        temp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        os.replace(temp, path)
+    finally:
+        temp.unlink(missing_ok=True)
+
+
+def _load_run_config(run_dir: Path) -> Config:
+    if not run_dir.is_dir():
+        raise RunFolderError(f"{run_dir}: run folder does not exist")
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise RunFolderError(f"{run_dir}: no config.yaml (not a run folder of nerf-train)")
+    return load_config(path)
+
+
+def evaluate_run(
+    run_dir: str | os.PathLike,
+    split: str | None = None,
+    *,
+    max_views: int | None = None,
+    video_frames: int | None = None,
+    progress: bool = True,
+    echo: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Renders and scores every view of ``split`` and writes the report into ``run_dir``.
+
+    Args:
+        run_dir: a run folder written by :func:`nerf.train.train`.
+        split: the split (default: ``data.test_split`` of the run's config).
+        max_views: override ``eval.max_views``.
+        video_frames: override ``eval.video_frames`` (0: no orbit video).
+        progress: show a progress bar.
+        echo: one-line messages (default: stderr).
+
+    Returns:
+        The content of the metrics file (see the module docstring).
+
+    Raises:
+        RunFolderError, ConfigError, nerf.data.DatasetError, nerf.io.ImageReadError: bad input;
+            nothing is written then.
+    """
+    run_dir = Path(run_dir)
+    echo = echo or (lambda message: print(message, file=sys.stderr))
+    config = _load_run_config(run_dir)
+    split = split or config.data.test_split
+    images = load_split(
+        config.data.path,
+        split,
+        downscale=config.data.downscale,
+        max_memory_gb=config.data.max_memory_gb,
+    )
+    coarse, fine, step = load_fields(run_dir, config)
+    eval_cfg = config.eval
+    max_views = eval_cfg.max_views if max_views is None else max_views
+    n_views = len(images) if max_views is None else min(max_views, len(images))
+    n_frames = eval_cfg.video_frames if video_frames is None else video_frames
+    out_dir = run_dir / "eval" / split
+    out_dir.mkdir(parents=True, exist_ok=True)
+    background = background_color(eval_cfg.background, 1)[0]
+    render_opts = {
+        "background": eval_cfg.background,
+        "chunk": eval_cfg.chunk,
+        "bf16": config.train.bf16,
+    }
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=n_views + n_frames,
+            desc=f"eval {split}",
+            unit="view",
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+    start = time.perf_counter()
+    views, rows, truths = [], [], []
+    for index in range(n_views):
+        out = render_image(coarse, fine, images.rays(index), config.render, **render_opts)
+        truth = images.image(index, background)
+        pred = out["rgb"]
+        value_psnr = float(psnr(pred, truth))
+        value_ssim = float(ssim(pred.double(), truth.double()))
+        views.append(
+            {"index": index, "file": images.files[index], "psnr": value_psnr, "ssim": value_ssim}
+        )
+        truths.append(truth)
+        if eval_cfg.save_images:
+            error = apply_colormap(
+                (pred - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=_ERROR_VMAX
+            )
+            row = image_grid([truth, pred, error], ncols=3)
+            rows.append([truth, pred, error])
+            write_image(out_dir / f"view_{index:03d}.png", row)
+            write_image(out_dir / f"rgb_{index:03d}.png", pred)
+            write_image(
+                out_dir / f"depth_{index:03d}.png",
+                apply_colormap(
+                    out["depth"], "turbo", vmin=config.render.near, vmax=config.render.far
+                ),
+            )
+            write_depth_exr(out_dir / f"depth_{index:03d}.exr", out["depth"])
+            write_image(out_dir / f"opacity_{index:03d}.png", out["opacity"])
+        if bar is not None:
+            bar.set_postfix_str(f"psnr {value_psnr:.2f} ssim {value_ssim:.3f}")
+            bar.update(1)
+    render_seconds = time.perf_counter() - start
+    files: dict[str, str] = {}
+    if rows:
+        grid = image_grid([tile for row in rows for tile in row], ncols=3)
+        write_image(out_dir / "grid.png", grid)
+        files["grid"] = str((out_dir / "grid.png").relative_to(run_dir))
+
+    if n_frames:
+        target = (0.0, 0.0, 0.0)
+        if config.render.scene_aabb is not None:
+            box = torch.tensor(config.render.scene_aabb, dtype=torch.float64)
+            target = tuple(float(v) for v in 0.5 * (box[:3] + box[3:]))
+        frames = []
+        for c2w in orbit_cameras(images, n_frames, target):
+            rays = pixel_rays(images.intrinsics[0], c2w)
+            frames.append(render_image(coarse, fine, rays, config.render, **render_opts)["rgb"])
+            if bar is not None:
+                bar.update(1)
+        suffix = ".gif" if eval_cfg.video_format == "gif" else ".mp4"
+        written = save_video_or_gif(out_dir / f"orbit{suffix}", frames, fps=eval_cfg.video_fps)
+        files["video"] = str(written.relative_to(run_dir))
+    if bar is not None:
+        bar.close()
+
+    psnrs = [v["psnr"] for v in views]
+    ssims = [v["ssim"] for v in views]
+    pixels = n_views * images.width * images.height
+    report = {
+        "split": split,
+        "checkpoint_step": step,
+        "n_views": n_views,
+        "mean": {"psnr": sum(psnrs) / n_views, "ssim": sum(ssims) / n_views},
+        "baseline_constant_colour_psnr": constant_colour_psnr(torch.stack(truths)),
+        "views": views,
+        "background": eval_cfg.background,
+        "image_size": [images.width, images.height],
+        "render_seconds": round(render_seconds, 3),
+        "rays_per_second": round(pixels / max(render_seconds, 1e-9), 1),
+        "files": files,
+        "seed": config.seed,
+        "config": config_to_dict(config),
+        "environment": environment_info(),
+    }
+    path = metrics_path(run_dir, split)
+    _atomic_json(path, report)
+    report["path"] = str(path)
+    return report
