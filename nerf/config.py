@@ -8,6 +8,7 @@ literal under it), which is the reference documentation of the YAML key of the s
     sampling    SamplingConfig    how training rays are drawn from the images
     field       FieldConfig       which radiance field (``kind``) and its options
     render      RenderOptions     samples per ray, near/far, background (nerf.render)
+    occupancy   OccupancyConfig   empty-space skipping with an occupancy grid (nerf.occupancy)
     optimiser   OptimiserConfig   Adam and gradient clipping
     schedule    ScheduleConfig    the learning-rate curve over the run
     train       TrainLoopConfig   when to stop (steps and/or seconds), losses, bf16, threads
@@ -39,6 +40,8 @@ from typing import Any
 import yaml
 
 from .fields import NeRFFieldOptions
+from .grid_fields import GridFieldOptions
+from .occupancy import OccupancyOptions
 from .render import RenderOptions
 
 __all__ = [
@@ -48,6 +51,7 @@ __all__ = [
     "EvalConfig",
     "FieldConfig",
     "LoggingConfig",
+    "OccupancyConfig",
     "OptimiserConfig",
     "SamplingConfig",
     "ScheduleConfig",
@@ -133,6 +137,32 @@ class FieldConfig:
     """Train a second network for the fine pass (the paper); ``false`` shares one network."""
     mlp: NeRFFieldOptions = field(default_factory=NeRFFieldOptions)
     """Options of the NeRF MLP (``nerf.fields.NeRFFieldOptions``)."""
+    grid: GridFieldOptions = field(default_factory=GridFieldOptions)
+    """Options of the voxel-grid field for ``kind: grid`` (``nerf.grid_fields.GridFieldOptions``);
+    its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+
+
+@dataclass
+class OccupancyConfig:
+    """Empty-space skipping: rays are marched only through the occupied cells of a grid that is
+    kept up to date from the field's density during training (``nerf.occupancy``). When enabled it
+    replaces the coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
+    ``background`` are used) and one field is trained."""
+
+    enabled: bool = False
+    """March rays through the occupancy grid with the packed renderer."""
+    deferred_color: bool = True
+    """Evaluate colour only at samples whose rendering weight is above ``weight_threshold``
+    (density first, then colour where it matters); needs a field with ``color``."""
+    weight_threshold: float = 1e-4
+    """Weight below which a sample's colour is not evaluated (``deferred_color``)."""
+    grid: OccupancyOptions = field(default_factory=OccupancyOptions)
+    """The grid: resolution, marching steps, threshold, update schedule
+    (``nerf.occupancy.OccupancyOptions``)."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.weight_threshold < 1:
+            raise ValueError(f"weight_threshold must be in [0, 1), got {self.weight_threshold}")
 
 
 @dataclass
@@ -149,6 +179,9 @@ class OptimiserConfig:
     """L2 penalty added by Adam."""
     grad_clip: float | None = None
     """Clip the global gradient norm to this value; ``null`` disables clipping."""
+    fused: bool = True
+    """Use PyTorch's fused Adam kernel (same update, one kernel for all parameters: about 5x
+    faster on large grids)."""
 
     def __post_init__(self) -> None:
         if not self.lr > 0:
@@ -301,6 +334,8 @@ class Config:
     )
     """Sampling along rays and compositing during training (``nerf.render.RenderOptions``);
     ``background: random`` composites each ray and its ground truth over one random colour."""
+    occupancy: OccupancyConfig = dataclasses.field(default_factory=OccupancyConfig)
+    """Empty-space skipping (off by default: the paper's sampling)."""
     optimiser: OptimiserConfig = dataclasses.field(default_factory=OptimiserConfig)
     """The optimiser."""
     schedule: ScheduleConfig = dataclasses.field(default_factory=ScheduleConfig)

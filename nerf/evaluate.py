@@ -38,7 +38,7 @@ from .data import ImageSet, load_split
 from .io import apply_colormap, image_grid, save_video_or_gif, write_depth_exr, write_image
 from .metrics import psnr, ssim
 from .render import background_color
-from .train import RunFolderError, environment_info, load_fields, render_image
+from .train import RunFolderError, environment_info, load_trained, render_image
 
 __all__ = ["constant_colour_psnr", "evaluate_run", "metrics_path", "orbit_cameras"]
 
@@ -124,7 +124,7 @@ def evaluate_run(
         downscale=config.data.downscale,
         max_memory_gb=config.data.max_memory_gb,
     )
-    coarse, fine, step = load_fields(run_dir, config)
+    coarse, fine, occupancy, step = load_trained(run_dir, config)
     eval_cfg = config.eval
     max_views = eval_cfg.max_views if max_views is None else max_views
     n_views = len(images) if max_views is None else min(max_views, len(images))
@@ -136,6 +136,8 @@ def evaluate_run(
         "background": eval_cfg.background,
         "chunk": eval_cfg.chunk,
         "bf16": config.train.bf16,
+        "occupancy": occupancy,
+        "config": config,
     }
 
     bar = None

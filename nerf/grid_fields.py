@@ -56,6 +56,15 @@ class GridFieldOptions:
     upsample_steps: list[int] = field(default_factory=lambda: [300, 600])
     """Training steps at which the grids grow; resolutions are spaced geometrically from
     ``initial_resolution`` to ``resolution`` over these steps."""
+    upsample_progress: list[float] | None = None
+    """Alternative schedule in fractions of the training budget (e.g. ``[0.15, 0.4]``), used by
+    trainers that pass ``progress`` to :meth:`GridField.maybe_upsample`; replaces
+    ``upsample_steps`` then. A time budget gives an unknown step count, so a step schedule would
+    fire too late (or never) on a slow machine."""
+    density_activation: str = "softplus"
+    """``softplus`` (DVGO) or ``exp`` (instant-ngp's, clamped): ``exp`` grows a density by the
+    same factor per optimiser step at every scale, so surfaces become opaque in tens of steps
+    rather than hundreds (the budget of a one-minute run)."""
     n_features: int = 12
     """Channels of the feature grid decoded into colour."""
     view_dependent: bool = True
@@ -99,6 +108,14 @@ class GridFieldOptions:
                 f"need 0 < initial_alpha < 1 and initial_step > 0, got {self.initial_alpha}, "
                 f"{self.initial_step}"
             )
+        if self.density_activation not in ("softplus", "exp"):
+            raise ValueError(
+                f"density_activation must be softplus or exp, got {self.density_activation!r}"
+            )
+        if self.upsample_progress is not None and sorted(self.upsample_progress) != list(
+            self.upsample_progress
+        ):
+            raise ValueError(f"upsample_progress must be increasing, got {self.upsample_progress}")
         if sorted(self.upsample_steps) != list(self.upsample_steps):
             raise ValueError(f"upsample_steps must be increasing, got {self.upsample_steps}")
 
@@ -226,7 +243,10 @@ class GridField(nn.Module):
             # Small random features break the symmetry of the colour MLP's inputs.
             self.feature_grid.normal_(0.0, 0.1)
         sigma0 = -math.log1p(-options.initial_alpha) / options.initial_step
-        self.shift = math.log(math.expm1(sigma0))
+        if options.density_activation == "exp":
+            self.shift = math.log(sigma0)
+        else:
+            self.shift = math.log(math.expm1(sigma0))
         in_dim = options.n_features
         if options.view_dependent:
             self.direction_encoding = PositionalEncoding(3, options.direction_frequencies)
@@ -245,6 +265,9 @@ class GridField(nn.Module):
 
     def _sigma(self, indices, weights, inside) -> torch.Tensor:
         raw = trilinear_interpolate(self.density_grid, indices, weights)[:, 0]
+        if self.options.density_activation == "exp":
+            # Clamped at e^15 ~ 3e6 per unit length: opaque within any interval, finite gradient.
+            return torch.exp((raw + self.shift).clamp_max(15.0)) * inside
         return F.softplus(raw + self.shift) * inside
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
@@ -262,12 +285,22 @@ class GridField(nn.Module):
         shape = positions.shape[:-1]
         indices, weights, inside = self._corners(positions)
         sigma = self._sigma(indices, weights, inside)
+        rgb = self._rgb(indices, weights, directions)
+        return rgb.reshape(*shape, 3), sigma.reshape(shape)
+
+    def color(self, positions: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Colour alone, ``rgb (..., 3)`` in ``(0, 1)``, at ``positions`` seen along unit
+        ``directions`` (both ``(..., 3)``): for renderers that decode colour only where the
+        weight is non-negligible (:func:`nerf.packed.render_packed_deferred`)."""
+        indices, weights, _ = self._corners(positions)
+        return self._rgb(indices, weights, directions).reshape(*positions.shape[:-1], 3)
+
+    def _rgb(self, indices, weights, directions: torch.Tensor) -> torch.Tensor:
         features = trilinear_interpolate(self.feature_grid, indices, weights)  # (N, C)
         if self.options.view_dependent:
             encoded = self.direction_encoding(directions.reshape(-1, 3).to(features.dtype))
             features = torch.cat([features, encoded], dim=-1)
-        rgb = torch.sigmoid(self.color_mlp(features).float())
-        return rgb.reshape(*shape, 3), sigma.reshape(shape)
+        return torch.sigmoid(self.color_mlp(features).float())  # (N, 3)
 
     # ------------------------------------------------------------------ training helpers
     def param_groups(self, scale: float = 1.0) -> list[dict]:
@@ -277,20 +310,25 @@ class GridField(nn.Module):
             {"params": list(self.color_mlp.parameters()), "lr": self.options.mlp_lr * scale},
         ]
 
-    def resolution_at(self, step: int) -> int:
-        """The scheduled grid resolution after ``step`` training steps."""
+    def resolution_at(self, step: int, progress: float | None = None) -> int:
+        """The scheduled grid resolution after ``step`` training steps (or at ``progress`` of the
+        budget, with ``upsample_progress`` set)."""
         opts = self.options
-        n = len(opts.upsample_steps)
-        done = sum(step >= s for s in opts.upsample_steps)
+        if opts.upsample_progress is not None and progress is not None:
+            n = len(opts.upsample_progress)
+            done = sum(progress >= p for p in opts.upsample_progress)
+        else:
+            n = len(opts.upsample_steps)
+            done = sum(step >= s for s in opts.upsample_steps)
         if n == 0 or done == 0:
             return opts.initial_resolution if n else opts.resolution
         ratio = opts.resolution / opts.initial_resolution
         return round(opts.initial_resolution * ratio ** (done / n))
 
-    def maybe_upsample(self, step: int) -> bool:
+    def maybe_upsample(self, step: int, progress: float | None = None) -> bool:
         """Upsample to the scheduled resolution; True when the grids changed (rebuild the
         optimiser then: the grid parameters are new tensors)."""
-        target = self.resolution_at(step)
+        target = self.resolution_at(step, progress)
         if target == self.resolution:
             return False
         self.upsample(target)

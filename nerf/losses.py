@@ -98,10 +98,11 @@ def nerf_loss(
         :class:`LossTerms`.
     """
     fine = photometric_loss(output.rgb, target, kind)
-    if output.coarse is None:
+    coarse_pass = getattr(output, "coarse", None)  # packed (occupancy) renders have one pass
+    if coarse_pass is None:
         coarse, total = fine, fine
     else:
-        coarse = photometric_loss(output.coarse.rgb, target, kind)
+        coarse = photometric_loss(coarse_pass.rgb, target, kind)
         total = fine + coarse_weight * coarse if coarse_weight else fine
     mse_fine = fine.detach() if kind == "mse" else mse(output.rgb.detach(), target)
     return LossTerms(total, fine, coarse, mse_fine)

@@ -5,7 +5,7 @@ A builder takes the :class:`~nerf.config.FieldConfig` and returns an ``nn.Module
 
     @register_field("grid")
     def _build_grid(config: FieldConfig) -> nn.Module:
-        return GridField(config.grid)  # after adding a ``grid`` section to FieldConfig
+        return GridField(config.grid)
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from torch import nn
 
 from .config import Config, FieldConfig
 from .fields import NeRFField
+from .grid_fields import GridField
 
 __all__ = ["build_field", "build_fields", "field_kinds", "register_field"]
 
@@ -63,3 +64,8 @@ def build_fields(config: Config) -> tuple[nn.Module, nn.Module | None]:
 @register_field("mlp")
 def _build_mlp(config: FieldConfig) -> nn.Module:
     return NeRFField(config.mlp)
+
+
+@register_field("grid")
+def _build_grid(config: FieldConfig) -> nn.Module:
+    return GridField(config.grid)

@@ -30,7 +30,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from .cameras import Rays, ray_aabb_intersect
-from .packed import PackedRenderOutput, PackedSamples, prune_mask, render_packed
+from .packed import (
+    PackedRenderOutput,
+    PackedSamples,
+    prune_mask,
+    render_packed,
+    render_packed_deferred,
+)
 from .render import FieldFn, background_color
 
 __all__ = [
@@ -55,6 +61,10 @@ class OccupancyOptions:
     """Opacity of one marching step below which a cell counts as empty."""
     update_every: int = 16
     """Training steps between grid updates."""
+    first_update: int = 0
+    """Training step of the first update (then every ``update_every``). Before it every cell is
+    occupied; waiting a few dozen steps lets the field first carve out empty space, so the first
+    update already culls most of the box."""
     warmup_steps: int = 256
     """Until this step every update visits every cell; afterwards a random subset."""
     update_fraction: float = 0.25
@@ -84,10 +94,10 @@ class OccupancyOptions:
                 f"need decay in [0, 1] and update_fraction in (0, 1], got {self.decay}, "
                 f"{self.update_fraction}"
             )
-        if self.update_every < 1 or self.coarse_factor < 1:
+        if self.update_every < 1 or self.coarse_factor < 1 or self.first_update < 0:
             raise ValueError(
-                f"need update_every >= 1 and coarse_factor >= 1, got {self.update_every}, "
-                f"{self.coarse_factor}"
+                f"need update_every >= 1, coarse_factor >= 1 and first_update >= 0, got "
+                f"{self.update_every}, {self.coarse_factor}, {self.first_update}"
             )
 
 
@@ -161,7 +171,8 @@ class OccupancyGrid(nn.Module):
     # ------------------------------------------------------------------ updates
     def should_update(self, step: int) -> bool:
         """True on the training steps at which :meth:`update` is due."""
-        return step % self.options.update_every == 0
+        opts = self.options
+        return step >= opts.first_update and (step - opts.first_update) % opts.update_every == 0
 
     @torch.no_grad()
     def update(
@@ -377,6 +388,8 @@ def render_rays_occupancy(
     far: torch.Tensor | float,
     *,
     density_fn: DensityFn | None = None,
+    color_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    weight_threshold: float = 1e-4,
     background: str | list[float] | torch.Tensor = "white",
     generator: torch.Generator | None = None,
     autocast: Callable[[], object] | None = None,
@@ -390,6 +403,10 @@ def render_rays_occupancy(
         near, far: scalars or ``(n_rays,)``.
         density_fn: ``positions -> sigma`` for early termination (e.g. ``field.density``);
             ``None`` keeps every marched sample.
+        color_fn: ``(positions (M, 3), directions (M, 3)) -> rgb (M, 3)`` (e.g. ``field.color``);
+            with ``density_fn`` it selects :func:`nerf.packed.render_packed_deferred`: colour only
+            at intervals of weight above ``weight_threshold``.
+        weight_threshold: see ``color_fn``.
         background: as in :func:`nerf.render.background_color`.
         generator: randomness of the marching offsets and of a random background; ``None`` is
             deterministic (evaluation).
@@ -402,6 +419,17 @@ def render_rays_occupancy(
     samples = grid.sample(
         rays, near, far, density_fn=density_fn, generator=generator, autocast=autocast
     )
+    if color_fn is not None and density_fn is not None:
+        return render_packed_deferred(
+            density_fn,
+            color_fn,
+            rays,
+            samples,
+            bg,
+            weight_threshold=weight_threshold,
+            far=far,
+            autocast=autocast,
+        )
     return render_packed(field_fn, rays, samples, bg, far=far, autocast=autocast)
 
 

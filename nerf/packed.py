@@ -20,6 +20,7 @@ Everything is pure torch (``cumsum``, ``index_add``, ``repeat_interleave``); gra
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -38,6 +39,7 @@ __all__ = [
     "prune_samples",
     "ray_offsets",
     "render_packed",
+    "render_packed_deferred",
     "transmittance_from_density_packed",
     "unpack",
     "weights_from_density_packed",
@@ -388,10 +390,79 @@ def render_packed(
     rgb, sigma = rgb.float(), sigma.float().reshape(-1)
     weights, _, _ = weights_from_density_packed(sigma, samples)
     n_rays, idx = samples.n_rays, samples.ray_indices
+    premultiplied = accumulate_along_rays_packed(weights, idx, n_rays, rgb)
+    return _composite(samples, weights, premultiplied, background, far)
+
+
+def render_packed_deferred(
+    density_fn: Callable[[torch.Tensor], torch.Tensor],
+    color_fn: FieldFn | Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    rays: Rays,
+    samples: PackedSamples,
+    background: torch.Tensor,
+    *,
+    weight_threshold: float = 1e-4,
+    far: torch.Tensor | float | None = None,
+    autocast: Callable[[], object] | None = None,
+) -> PackedRenderOutput:
+    """:func:`render_packed` with the colour evaluated only where it can matter (DVGO's
+    ``fast_color_thres``).
+
+    The density is evaluated (with gradients) at every interval and gives the weights; the colour
+    only at the intervals whose weight exceeds ``weight_threshold``. Opacity and depth use all
+    weights; the colour of a ray misses ``sum`` of its dropped weights times their colours, at most
+    ``weight_threshold`` per dropped interval (and in practice far less: the dropped intervals are
+    those in front of or behind the surface, where ``T`` or ``alpha`` is tiny). Where the colour
+    costs more than the density (an MLP decoder over a voxel grid), this is the big saving: rays
+    through ~100 marched intervals keep a handful.
+
+    Args:
+        density_fn: ``positions (N, 3) -> sigma (N,)``.
+        color_fn: ``(positions (M, 3), directions (M, 3)) -> rgb (M, 3)``.
+        rays, samples, background, far, autocast: as in :func:`render_packed`.
+        weight_threshold: intervals of weight at or below this get no colour (0 keeps every
+            interval of non-zero weight; ``< 0`` keeps all, equal to :func:`render_packed`).
+
+    Returns:
+        A :class:`PackedRenderOutput` (``weights`` over all intervals).
+    """
+    if len(rays) != samples.n_rays:
+        raise ValueError(f"{len(rays)} rays but samples are for {samples.n_rays} rays")
+    if background.shape != (samples.n_rays, 3):
+        raise ValueError(f"background must be ({samples.n_rays}, 3), got {tuple(background.shape)}")
+    positions = samples.positions(rays)  # (n_samples, 3)
+    context = autocast if autocast is not None else contextlib.nullcontext
+    with context():
+        sigma = density_fn(positions)
+    weights, _, _ = weights_from_density_packed(sigma.float().reshape(-1), samples)
+    n_rays, idx = samples.n_rays, samples.ray_indices
+    if weight_threshold < 0.0:
+        keep = None
+    else:
+        keep = (weights.detach() > weight_threshold).nonzero()[:, 0]  # (n_kept,)
+    if keep is None:
+        kept_weights, kept_idx, kept_pos = weights, idx, positions
+    else:
+        kept_weights, kept_idx, kept_pos = weights[keep], idx[keep], positions[keep]
+    with context():
+        rgb = color_fn(kept_pos, rays.directions[kept_idx])
+    if isinstance(rgb, tuple):  # a full field (rgb, sigma): take the colour
+        rgb = rgb[0]
+    premultiplied = accumulate_along_rays_packed(kept_weights, kept_idx, n_rays, rgb.float())
+    return _composite(samples, weights, premultiplied, background, far)
+
+
+def _composite(
+    samples: PackedSamples,
+    weights: torch.Tensor,
+    premultiplied: torch.Tensor,
+    background: torch.Tensor,
+    far: torch.Tensor | float | None,
+) -> PackedRenderOutput:
+    """Opacity, background and depth from all weights and the accumulated colour."""
+    n_rays, idx = samples.n_rays, samples.ray_indices
     opacity = accumulate_along_rays_packed(weights, idx, n_rays)
-    color = composite_background(
-        accumulate_along_rays_packed(weights, idx, n_rays, rgb), opacity, background
-    )
+    color = composite_background(premultiplied, opacity, background)
     depth_sum = accumulate_along_rays_packed(weights, idx, n_rays, samples.midpoints)
     if far is None:
         far_t = torch.zeros(n_rays, dtype=depth_sum.dtype, device=depth_sum.device)

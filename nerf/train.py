@@ -49,6 +49,7 @@ from .data import Dataset, ImageSet, RayBatch, load_dataset, sample_ray_batch
 from .losses import LossTerms, nerf_loss
 from .metrics import mse_to_psnr, psnr
 from .models import build_fields
+from .occupancy import OccupancyGrid, render_rays_occupancy
 from .render import RenderOptions, background_color, render_rays, render_rays_chunked
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "environment_info",
     "learning_rate",
     "load_checkpoint",
+    "load_trained",
     "render_image",
     "resolve_config",
     "restore_state",
@@ -92,6 +94,7 @@ class TrainState:
         fine: the fine field, or ``None`` when both passes use ``coarse``.
         optimizer: Adam over the parameters of both.
         generator: the source of every training draw.
+        occupancy: the occupancy grid when ``occupancy.enabled`` (empty-space skipping).
         step: optimisation steps done.
         elapsed: seconds of training so far (across resumes).
     """
@@ -101,6 +104,7 @@ class TrainState:
     fine: nn.Module | None
     optimizer: torch.optim.Optimizer
     generator: torch.Generator
+    occupancy: OccupancyGrid | None = None
     step: int = 0
     elapsed: float = 0.0
 
@@ -114,19 +118,49 @@ class TrainState:
         return params
 
 
+def _make_optimizer(
+    config: Config, coarse: nn.Module, fine: nn.Module | None
+) -> torch.optim.Optimizer:
+    """Adam over both fields. A field with ``param_groups()`` (the grid field) brings its own
+    learning rates; each group keeps ``lr_scale``, its rate relative to ``optimiser.lr``, so
+    the schedule scales every group alike."""
+    opt = config.optimiser
+    groups = []
+    for module in (coarse, fine):
+        if module is None:
+            continue
+        if hasattr(module, "param_groups"):
+            for group in module.param_groups():
+                groups.append({**group, "lr_scale": group["lr"] / opt.lr})
+        else:
+            groups.append({"params": list(module.parameters()), "lr": opt.lr, "lr_scale": 1.0})
+    return torch.optim.Adam(
+        groups,
+        lr=opt.lr,
+        betas=tuple(opt.betas),
+        eps=opt.eps,
+        weight_decay=opt.weight_decay,
+        fused=opt.fused,
+    )
+
+
+def _scene_aabb(config: Config) -> list[float]:
+    box = config.render.scene_aabb
+    return list(box) if box is not None else list(config.field.grid.aabb)
+
+
 def create_state(config: Config) -> TrainState:
-    """Fresh fields, optimiser and generator from ``config.seed``."""
+    """Fresh fields, optimiser, generator (from ``config.seed``) and occupancy grid."""
     torch.manual_seed(config.seed)
     coarse, fine = build_fields(config)
-    params = list(coarse.parameters()) + (list(fine.parameters()) if fine is not None else [])
-    opt = config.optimiser
-    optimizer = torch.optim.Adam(
-        params, lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps, weight_decay=opt.weight_decay
-    )
+    optimizer = _make_optimizer(config, coarse, fine)
     # A separate stream for training draws, so that changing the architecture (which consumes the
     # global RNG at initialisation) does not change which pixels are drawn.
     generator = torch.Generator().manual_seed(config.seed + 0x5EED)
-    return TrainState(config, coarse, fine, optimizer, generator)
+    occupancy = None
+    if config.occupancy.enabled:
+        occupancy = OccupancyGrid(_scene_aabb(config), config.occupancy.grid)
+    return TrainState(config, coarse, fine, optimizer, generator, occupancy)
 
 
 def run_progress(config: Config, step: int, elapsed: float) -> float:
@@ -158,6 +192,42 @@ def _autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16)
 
 
+def _density_fn(field: nn.Module, bf16: bool) -> Callable[[torch.Tensor], torch.Tensor]:
+    def density(positions: torch.Tensor) -> torch.Tensor:
+        with _autocast(bf16):
+            return field.density(positions).float()
+
+    return density
+
+
+def _render_occupancy(
+    field: nn.Module,
+    rays: Rays,
+    grid: OccupancyGrid,
+    config: Config,
+    *,
+    background,
+    generator: torch.Generator | None,
+):
+    """Packed rendering through the occupied cells (``occupancy.enabled``)."""
+    options = config.occupancy
+    deferred = options.deferred_color and hasattr(field, "color")
+    bf16 = config.train.bf16
+    return render_rays_occupancy(
+        field,
+        rays,
+        grid,
+        config.render.near,
+        config.render.far,
+        density_fn=_density_fn(field, bf16),
+        color_fn=field.color if deferred else None,
+        weight_threshold=options.weight_threshold,
+        background=background,
+        generator=generator,
+        autocast=(lambda: _autocast(True)) if bf16 else None,
+    )
+
+
 def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
     """One optimisation step on a batch; advances ``state.step``.
 
@@ -174,21 +244,44 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
         The detached :class:`~nerf.losses.LossTerms` (no host synchronisation happens here).
     """
     config = state.config
+    if state.occupancy is not None and state.occupancy.should_update(state.step):
+        state.occupancy.update(
+            _density_fn(state.coarse, config.train.bf16), state.step, generator=state.generator
+        )
+    progress = run_progress(config, state.step, state.elapsed)
+    if hasattr(state.coarse, "maybe_upsample") and state.coarse.maybe_upsample(
+        state.step, progress=progress
+    ):
+        # The grids changed shape: a new optimiser (moments restart, as in DVGO).
+        state.optimizer = _make_optimizer(config, state.coarse, state.fine)
     for group in state.optimizer.param_groups:
-        group["lr"] = lr
-    with _autocast(config.train.bf16):
-        output = render_rays(
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+    if state.occupancy is not None:
+        output = _render_occupancy(
             state.coarse,
             batch.rays,
-            config.render,
-            fine_field_fn=state.fine,
+            state.occupancy,
+            config,
+            background=config.render.background,
             generator=state.generator,
         )
+    else:
+        with _autocast(config.train.bf16):
+            output = render_rays(
+                state.coarse,
+                batch.rays,
+                config.render,
+                fine_field_fn=state.fine,
+                generator=state.generator,
+            )
     target = batch.target(output.background)
     terms = nerf_loss(
         output, target, kind=config.train.loss, coarse_weight=config.train.coarse_loss_weight
     )
-    terms.total.backward()
+    total = terms.total
+    if hasattr(state.coarse, "regularization"):
+        total = total + state.coarse.regularization()
+    total.backward()
     if config.optimiser.grad_clip is not None:
         nn.utils.clip_grad_norm_(state.parameters(), config.optimiser.grad_clip)
     state.optimizer.step()
@@ -214,8 +307,13 @@ def render_image(
     background: str | list[float] = "white",
     chunk: int = 8192,
     bf16: bool = False,
+    occupancy: OccupancyGrid | None = None,
+    config: Config | None = None,
 ) -> dict[str, torch.Tensor]:
     """Deterministic render (interval midpoints, no jitter) of rays of any shape ``(...)``.
+
+    With an ``occupancy`` grid (and the run's ``config``) rays are marched through it with the
+    packed renderer, as in training.
 
     Returns:
         ``{"rgb": (..., 3) in [0, 1], "depth": (...), "opacity": (...)}``.
@@ -224,6 +322,12 @@ def render_image(
     bg = background_color(background, 1)[0]
 
     def render(batch: Rays):
+        if occupancy is not None:
+            if config is None:
+                raise ValueError("render_image with an occupancy grid needs the run's config")
+            return _render_occupancy(
+                coarse, batch, occupancy, config, background=bg, generator=None
+            )
         with _autocast(bf16):
             return render_rays(coarse, batch, options, fine_field_fn=fine, background=bg)
 
@@ -291,6 +395,7 @@ def save_checkpoint(state: TrainState, path: str | os.PathLike) -> None:
             "coarse": state.coarse.state_dict(),
             "fine": None if state.fine is None else state.fine.state_dict(),
             "optimizer": state.optimizer.state_dict(),
+            "occupancy": None if state.occupancy is None else state.occupancy.state_dict(),
             "generator": state.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "config": config_to_dict(state.config),
@@ -325,6 +430,10 @@ def restore_state(state: TrainState, checkpoint: dict[str, Any], path: str = "")
         state.coarse.load_state_dict(checkpoint["coarse"])
         if state.fine is not None:
             state.fine.load_state_dict(checkpoint["fine"])
+        if state.occupancy is not None:
+            state.occupancy.load_state_dict(checkpoint["occupancy"])
+        # A grid field may have been upsampled: the optimiser must see the loaded shapes.
+        state.optimizer = _make_optimizer(state.config, state.coarse, state.fine)
         state.optimizer.load_state_dict(checkpoint["optimizer"])
         state.generator.set_state(checkpoint["generator"])
         torch.set_rng_state(checkpoint["torch_rng"])
@@ -341,20 +450,32 @@ def load_fields(
     run_dir: str | os.PathLike, config: Config
 ) -> tuple[nn.Module, nn.Module | None, int]:
     """The trained fields of a run folder and the step they were saved at."""
+    coarse, fine, _, step = load_trained(run_dir, config)
+    return coarse, fine, step
+
+
+def load_trained(
+    run_dir: str | os.PathLike, config: Config
+) -> tuple[nn.Module, nn.Module | None, OccupancyGrid | None, int]:
+    """The trained fields, the occupancy grid (``None`` without one) and the step of a run."""
     path = Path(run_dir) / CHECKPOINT_NAME
     checkpoint = load_checkpoint(path)
     coarse, fine = build_fields(config)
+    occupancy = None
     try:
         coarse.load_state_dict(checkpoint["coarse"])
         if fine is not None:
             fine.load_state_dict(checkpoint["fine"])
+        if config.occupancy.enabled:
+            occupancy = OccupancyGrid(_scene_aabb(config), config.occupancy.grid)
+            occupancy.load_state_dict(checkpoint["occupancy"])
     except (KeyError, RuntimeError, TypeError) as error:
         message = str(error).splitlines()[0]
         raise RunFolderError(f"{path}: checkpoint does not match config.yaml ({message})") from None
     coarse.eval()
     if fine is not None:
         fine.eval()
-    return coarse, fine, int(checkpoint["step"])
+    return coarse, fine, occupancy, int(checkpoint["step"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -380,7 +501,11 @@ def resolve_config(config: Config, dataset: Dataset) -> Config:
         render = dataclasses.replace(config.render, **changes)
     except ValueError as error:
         raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
-    return dataclasses.replace(config, render=render)
+    field_config = config.field
+    if "scene_aabb" in changes:  # the grid field covers the scene box
+        grid = dataclasses.replace(field_config.grid, aabb=list(changes["scene_aabb"]))
+        field_config = dataclasses.replace(field_config, grid=grid)
+    return dataclasses.replace(config, render=render, field=field_config)
 
 
 @dataclass
@@ -519,6 +644,8 @@ def _validate(state: TrainState, images: ImageSet, run_dir: Path, logger: _Logge
             background=config.eval.background,
             chunk=config.eval.chunk,
             bf16=config.train.bf16,
+            occupancy=state.occupancy,
+            config=config,
         )
         truth = images.image(index, background)
         values.append(float(psnr(out["rgb"], truth)))

@@ -144,3 +144,27 @@ def test_regularisers():
     )
     with pytest.raises(ValueError, match="aabb"):
         GridFieldOptions(aabb=[0, 0, 0, 1, 1])
+
+
+def test_exp_activation_initial_opacity_and_progress_schedule():
+    opts = GridFieldOptions(
+        aabb=[-1, -1, -1, 1, 1, 1],
+        initial_resolution=8,
+        resolution=32,
+        upsample_steps=[1000, 2000],
+        upsample_progress=[0.25, 0.5],
+        density_activation="exp",
+    )
+    field = GridField(opts)
+    sigma = field.density(torch.zeros(1, 3))
+    alpha = 1 - torch.exp(-sigma[0] * opts.initial_step)
+    assert float(alpha.detach()) == pytest.approx(opts.initial_alpha, rel=1e-3)
+    assert [field.resolution_at(0, p) for p in (0.0, 0.3, 0.6)] == [8, 16, 32]
+    assert field.resolution_at(1500) == 16  # without progress: the step schedule
+    assert field.maybe_upsample(3, progress=0.3) and field.resolution == 16
+    rgb = field.color(torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3))
+    torch.testing.assert_close(
+        rgb, field(torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3))[0]
+    )
+    with pytest.raises(ValueError):
+        GridFieldOptions(density_activation="relu")

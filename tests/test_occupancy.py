@@ -159,3 +159,10 @@ def test_step_size_and_threshold():
     assert 1 - math.exp(-sigma * grid.step_size) == pytest.approx(0.01)
     with pytest.raises(ValueError, match="aabb"):
         OccupancyGrid([0, 0, 0, 1, 1])
+
+
+def test_first_update_delays_the_schedule():
+    grid = OccupancyGrid(AABB, OccupancyOptions(resolution=8, first_update=5, update_every=3))
+    assert [s for s in range(15) if grid.should_update(s)] == [5, 8, 11, 14]
+    with pytest.raises(ValueError):
+        OccupancyOptions(first_update=-1)

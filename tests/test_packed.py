@@ -17,6 +17,7 @@ from nerf.packed import (
     prune_samples,
     ray_offsets,
     render_packed,
+    render_packed_deferred,
     transmittance_from_density_packed,
     unpack,
     weights_from_density_packed,
@@ -168,3 +169,45 @@ def test_rejects_bad_shapes():
     samples = pack_edges(_random_edges(2, 4, seed=0))
     with pytest.raises(ValueError, match="sigma"):
         weights_from_density_packed(torch.zeros(7), samples)
+
+
+def test_deferred_colour_matches_full_render_and_bounds_the_dropped_weight():
+    torch.manual_seed(1)
+    n_rays, n_samples = 16, 32
+    rays = Rays(
+        torch.tensor([0.0, 0.0, 4.0]).expand(n_rays, 3),
+        torch.nn.functional.normalize(
+            torch.randn(n_rays, 3) * 0.2 + torch.tensor([0, 0, -1.0]), dim=-1
+        ),
+    )
+    samples = pack_edges(_random_edges(n_rays, n_samples, seed=3))
+    background = torch.rand(n_rays, 3)
+    layer = torch.nn.Linear(3, 4)
+
+    def density(positions):
+        return torch.nn.functional.softplus(4.0 * layer(positions)[:, 3])
+
+    def color(positions, dirs):
+        return torch.sigmoid(layer(positions)[:, :3] + dirs)
+
+    def field(positions, dirs):
+        return color(positions, dirs), density(positions)
+
+    full = render_packed(field, rays, samples, background)
+    every = render_packed_deferred(density, color, rays, samples, background, weight_threshold=-1)
+    torch.testing.assert_close(every.rgb, full.rgb)
+    torch.testing.assert_close(every.depth, full.depth)
+    grads = torch.autograd.grad(every.rgb.sum(), list(layer.parameters()))
+    grads_full = torch.autograd.grad(full.rgb.sum(), list(layer.parameters()))
+    for g, g_ref in zip(grads, grads_full, strict=True):
+        torch.testing.assert_close(g, g_ref)
+    threshold = 1e-2
+    culled = render_packed_deferred(
+        density, color, rays, samples, background, weight_threshold=threshold
+    )
+    torch.testing.assert_close(culled.opacity, full.opacity)
+    dropped = full.weights.detach() <= threshold
+    bound = accumulate_along_rays_packed(
+        full.weights.detach() * dropped, samples.ray_indices, n_rays
+    )
+    assert bool(((culled.rgb - full.rgb).abs().amax(-1) <= bound + 1e-6).all())

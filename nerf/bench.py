@@ -1,0 +1,580 @@
+"""The CPU benchmark: roofline, training throughput, time to quality and render speed.
+
+One command (``nerf-bench``, ``scripts/bench.py``) measures on the current machine, in one run:
+
+* **roofline**: fp32 and bf16 matmul GFLOP/s at the shapes of the MLP's own layers;
+* **throughput** per configuration: rays/s and samples/s of a training step and, for MLP fields,
+  the achieved FLOP/s of the field's forward + backward as a fraction of the bf16 roofline;
+* **time to quality**: training wall time (evaluation excluded) to reach 25, 28 and 30 dB test
+  PSNR on each dataset given, with the PSNR-vs-time curve (JSON and a PNG plot);
+* **rendering**: milliseconds per test frame.
+
+It writes ``bench.json``, ``bench.md`` (tables) and ``psnr_vs_time.png`` into ``--out``. Timings
+are medians over repeats where cheap (micro-benchmarks: the minimum, the figure least disturbed
+by other processes on a shared machine; both are recorded). The test suite only runs
+``--quick`` on a tiny dataset; benchmarks are never timed tests.
+
+Every configuration runs through the training pipeline itself (``nerf.train.create_state`` and
+``train_step``), so the figures are those of ``nerf-train``: ``--configs`` takes names of
+:data:`CONFIGS` (``fast``: the voxel grid with occupancy marching; ``vanilla``: the CPU-sized MLP
+with its levers; ``vanilla-no-levers``: the same network in fp32 with unfused Adam;
+``vanilla-occupancy``: the same network marched through the occupancy grid) or config paths.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .grid_fields import GridField, GridFieldOptions
+
+__all__ = [
+    "CONFIGS",
+    "field_throughput",
+    "linear_flops",
+    "machine_info",
+    "main",
+    "matmul_roofline",
+    "time_to_quality",
+]
+
+THRESHOLDS_DB = (25.0, 28.0, 30.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Machine and micro-benchmarks
+# --------------------------------------------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, core count, ISA flags relevant to bf16, torch version and threads."""
+    model, flags = platform.processor() or "unknown", set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and model in ("unknown", "x86_64", ""):
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "isa": sorted(flags & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}),
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "mkldnn": torch.backends.mkldnn.is_available(),
+        "threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+
+
+def _time(fn: Callable[[], object], reps: int, warmup: int = 2) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return {"min": min(times), "median": statistics.median(times)}
+
+
+def matmul_roofline(shapes: Sequence[tuple[int, int, int]], reps: int = 10) -> list[dict[str, Any]]:
+    """GFLOP/s of ``(M, K) @ (K, N)`` in fp32 and bf16 (oneDNN; AMX tiles where available).
+
+    Args:
+        shapes: ``(M, K, N)`` triples.
+        reps: timed repetitions per shape and dtype.
+
+    Returns:
+        One record per shape: ``fp32_gflops`` and ``bf16_gflops`` (best of ``reps``) and their
+        medians.
+    """
+    records = []
+    for m, k, n in shapes:
+        flops = 2.0 * m * k * n
+        record: dict[str, Any] = {"shape": [m, k, n]}
+        for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+            a = torch.randn(m, k).to(dtype)
+            b = torch.randn(k, n).to(dtype)
+            out = torch.empty(m, n, dtype=dtype)
+            t = _time(lambda a=a, b=b, out=out: torch.mm(a, b, out=out), reps)
+            record[f"{name}_gflops"] = flops / t["min"] / 1e9
+            record[f"{name}_gflops_median"] = flops / t["median"] / 1e9
+        records.append(record)
+    return records
+
+
+def linear_flops(module: nn.Module, n_points: int) -> tuple[float, list[tuple[int, int, int]]]:
+    """Forward FLOPs of the ``nn.Linear`` layers of ``module`` on ``n_points`` rows, and their
+    ``(M, K, N)`` shapes (each layer counted once: fields call each layer once per point)."""
+    shapes = [
+        (n_points, m.in_features, m.out_features)
+        for m in module.modules()
+        if isinstance(m, nn.Linear)
+    ]
+    return float(sum(2 * m * k * n for m, k, n in shapes)), shapes
+
+
+def _autocast_factory(bf16: bool):
+    if not bf16:
+        return None
+    return lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+
+
+def field_throughput(
+    field_module: nn.Module,
+    n_points: int = 65536,
+    *,
+    bf16: bool = False,
+    reps: int = 5,
+    aabb: Sequence[float] = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5),
+) -> dict[str, Any]:
+    """Forward + backward time of a field on ``n_points`` random points and its linear FLOP/s.
+
+    The FLOPs counted are those of the linear layers: ``2 M K N`` forward and twice that
+    backward (input and weight gradients), i.e. ``3x`` the forward.
+    """
+    g = torch.Generator().manual_seed(0)
+    lo, hi = torch.tensor(aabb[:3]), torch.tensor(aabb[3:])
+    positions = lo + (hi - lo) * torch.rand(n_points, 3, generator=g)
+    directions = F.normalize(torch.randn(n_points, 3, generator=g), dim=-1)
+    autocast = _autocast_factory(bf16)
+
+    def step():
+        with autocast() if autocast else contextlib.nullcontext():
+            rgb, sigma = field_module(positions, directions)
+        loss = rgb.float().square().mean() + sigma.float().mean()
+        loss.backward()
+        field_module.zero_grad(set_to_none=True)
+
+    t = _time(step, reps, warmup=1)
+    flops, _ = linear_flops(field_module, n_points)
+    return {
+        "n_points": n_points,
+        "bf16": bf16,
+        "seconds": t["median"],
+        "seconds_min": t["min"],
+        "points_per_second": n_points / t["median"],
+        "linear_gflops": 3 * flops / t["median"] / 1e9 if flops else None,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The lever trainer: occupancy marching + packed rendering (+ bf16, fused Adam)
+# --------------------------------------------------------------------------------------------
+
+
+# --------------------------------------------------------------------------------------------
+# Time to quality
+# --------------------------------------------------------------------------------------------
+
+
+def _test_psnr(render_fn, test_images, max_views: int | None) -> float:
+    from .metrics import psnr
+
+    white = torch.ones(3)
+    n = len(test_images) if max_views is None else min(max_views, len(test_images))
+    values = []
+    for i in range(n):
+        pred = render_fn(test_images.rays(i))
+        values.append(float(psnr(pred, test_images.image(i, white).clamp(0, 1))))
+    return sum(values) / len(values)
+
+
+def time_to_quality(
+    step_fn: Callable[[float], object],
+    render_fn: Callable[[Any], torch.Tensor],
+    test_images,
+    *,
+    budget_seconds: float,
+    eval_every_seconds: float,
+    max_steps: int | None = None,
+    max_test_views: int | None = None,
+    thresholds: Sequence[float] = THRESHOLDS_DB,
+) -> dict[str, Any]:
+    """Train until the budget and record test PSNR against training wall time.
+
+    Only the time inside ``step_fn`` counts; evaluations pause the clock.
+
+    Args:
+        step_fn: one training step, given the progress ``elapsed / budget`` (or steps).
+        render_fn: rays ``(H, W)`` -> colour ``(H, W, 3)`` on white.
+        test_images: the test :class:`~nerf.data.ImageSet`.
+        budget_seconds: training seconds.
+        eval_every_seconds: training seconds between evaluations.
+        max_steps: optional step limit.
+        max_test_views: evaluate on the first views only (``None``: all).
+
+    Returns:
+        ``{"curve": [[seconds, step, psnr], ...], "time_to": {"25": s or None, ...},
+        "final_psnr", "steps", "train_seconds", "render_ms_per_frame"}``.
+    """
+    elapsed, steps, next_eval = 0.0, 0, eval_every_seconds
+    curve = []
+    while elapsed < budget_seconds and (max_steps is None or steps < max_steps):
+        progress = elapsed / budget_seconds
+        if max_steps is not None:
+            progress = max(progress, steps / max_steps)
+        start = time.perf_counter()
+        step_fn(min(progress, 1.0))
+        elapsed += time.perf_counter() - start
+        steps += 1
+        if elapsed >= next_eval:
+            curve.append([elapsed, steps, _test_psnr(render_fn, test_images, max_test_views)])
+            next_eval = elapsed + eval_every_seconds
+    start = time.perf_counter()
+    final = _test_psnr(render_fn, test_images, max_test_views)
+    n_views = len(test_images) if max_test_views is None else min(max_test_views, len(test_images))
+    render_ms = 1e3 * (time.perf_counter() - start) / max(n_views, 1)
+    if not curve or curve[-1][1] != steps:
+        curve.append([elapsed, steps, final])
+    time_to = {}
+    for db in thresholds:
+        hit = next((t for t, _, p in curve if p >= db), None)
+        time_to[f"{db:g}"] = hit
+    return {
+        "curve": curve,
+        "time_to": time_to,
+        "final_psnr": final,
+        "steps": steps,
+        "train_seconds": elapsed,
+        "render_ms_per_frame": render_ms,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Configurations
+# --------------------------------------------------------------------------------------------
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "fast": ("configs/train/fast.yaml", ()),
+    "vanilla": ("configs/train/cpu.yaml", ()),
+    # The same network with the levers off: fp32, unfused Adam, no empty-space skipping.
+    "vanilla-no-levers": ("configs/train/cpu.yaml", ("train.bf16=false", "optimiser.fused=false")),
+    # The same network marched through the occupancy grid (one network, packed samples).
+    "vanilla-occupancy": (
+        "configs/train/cpu.yaml",
+        ("occupancy.enabled=true", "field.separate_fine=false", "render.n_fine=0"),
+    ),
+}
+"""Named benchmark configurations: a training config of ``configs/train`` and overrides. Any
+other ``--configs`` entry is taken as the path of a training config."""
+
+_QUICK = {
+    "grid": (
+        "field.grid.resolution=24",
+        "field.grid.initial_resolution=16",
+        "field.grid.upsample_progress=null",
+        "field.grid.upsample_steps=[10]",
+        "field.grid.n_features=4",
+        "field.grid.mlp_width=16",
+        "occupancy.grid.resolution=16",
+        "occupancy.grid.n_steps=128",
+        "occupancy.grid.first_update=0",
+        "occupancy.grid.warmup_steps=8",
+        "occupancy.grid.update_every=4",
+        "sampling.rays_per_batch=512",
+    ),
+    "mlp": ("sampling.rays_per_batch=256", "render.n_coarse=16", "render.n_fine=16"),
+}
+
+
+def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int):
+    """The training pipeline's own state, step and renderer for a named or given config."""
+    from .config import load_config
+    from .data import load_dataset, sample_ray_batch
+    from .train import create_state, learning_rate, render_image, resolve_config, train_step
+
+    path, overrides = CONFIGS.get(name, (name, ()))
+    config_path = Path(path) if Path(path).is_absolute() or Path(path).exists() else REPO / path
+    overrides = [
+        *overrides,
+        f"data.path={data_path}",
+        f"seed={seed}",
+        "train.max_steps=null",
+        f"train.max_seconds={budget}",
+    ]
+    config = load_config(config_path, overrides)
+    if quick:
+        config = load_config(config_path, [*overrides, *_QUICK.get(config.field.kind, ())])
+    dataset = load_dataset(data_path, val_split=None, fallback_val_split=None)
+    config = resolve_config(config, dataset)
+    state = create_state(config)
+    cameras = dataset.train.camera_tensor()
+    counter = {"samples": 0}
+
+    def step(progress: float) -> None:
+        batch = sample_ray_batch(
+            dataset.train, config.sampling.rays_per_batch, state.generator, cameras=cameras
+        )
+        train_step(state, batch, learning_rate(config, state.step, progress))
+        if state.occupancy is None:
+            counter["samples"] += len(batch.rays) * (config.render.n_coarse + config.render.n_fine)
+        else:  # samples marched through the grid for these rays (before early termination)
+            generator = torch.Generator().manual_seed(state.step)
+            near, far = config.render.near, config.render.far
+            with torch.no_grad():
+                marched = state.occupancy.march(batch.rays, near, far, generator=generator)
+            counter["samples"] += len(marched.t_starts)
+
+    def render(rays):
+        out = render_image(
+            state.coarse,
+            state.fine,
+            rays,
+            config.render,
+            background="white",
+            bf16=config.train.bf16,
+            occupancy=state.occupancy,
+            config=config,
+        )
+        return out["rgb"]
+
+    return state, step, render, config, counter
+
+
+# --------------------------------------------------------------------------------------------
+# Reports
+# --------------------------------------------------------------------------------------------
+
+
+def _markdown(report: dict[str, Any]) -> str:
+    m = report["machine"]
+    lines = [
+        "# nerf-bench",
+        "",
+        f"{m['cpu']}, {m['cores']} cores, {', '.join(m['isa'])}; torch {m['torch']}, "
+        f"{m['threads']} threads; load average at start {m['load_average']}",
+        "",
+        "## Roofline (matmul GFLOP/s, best of repeats)",
+        "",
+        "| M x K x N | fp32 | bf16 | bf16 / fp32 |",
+        "|---|---|---|---|",
+    ]
+    for r in report["roofline"]:
+        m_, k, n = r["shape"]
+        ratio = r["bf16_gflops"] / r["fp32_gflops"]
+        lines.append(
+            f"| {m_} x {k} x {n} | {r['fp32_gflops']:.0f} | {r['bf16_gflops']:.0f} | {ratio:.1f} |"
+        )
+    if report.get("fields"):
+        lines += [
+            "",
+            "## Field forward + backward",
+            "",
+            "| field | bf16 | points | ms | Mpoints/s | linear GFLOP/s | % of bf16 roofline |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in report["fields"]:
+            gf = r["linear_gflops"]
+            frac = f"{100 * r['roofline_fraction']:.0f}" if r.get("roofline_fraction") else "-"
+            lines.append(
+                f"| {r['name']} | {r['bf16']} | {r['n_points']} | {1e3 * r['seconds']:.0f} | "
+                f"{r['points_per_second'] / 1e6:.2f} | {gf:.0f} | {frac} |"
+                if gf
+                else f"| {r['name']} | {r['bf16']} | {r['n_points']} | {1e3 * r['seconds']:.0f} | "
+                f"{r['points_per_second'] / 1e6:.2f} | - | - |"
+            )
+    lines += [
+        "",
+        "## Training: time to quality (training seconds; evaluation excluded)",
+        "",
+        "| dataset | config | steps | rays/s | samples/s | "
+        + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB)
+        + " | final PSNR | render ms/frame |",
+        "|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|",
+    ]
+    for run in report["runs"]:
+        times = " | ".join(
+            "-" if run["time_to"][f"{db:g}"] is None else f"{run['time_to'][f'{db:g}']:.1f}"
+            for db in THRESHOLDS_DB
+        )
+        lines.append(
+            f"| {run['dataset']} | {run['config']} | {run['steps']} | {run['rays_per_second']:.0f} "
+            f"| {run['samples_per_second']:.0f} | {times} | {run['final_psnr']:.2f} | "
+            f"{run['render_ms_per_frame']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _plot(report: dict[str, Any], path: Path) -> Path | None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for run in report["runs"]:
+        curve = run["curve"]
+        ax.plot(
+            [c[0] for c in curve],
+            [c[2] for c in curve],
+            marker=".",
+            label=f"{run['dataset']} / {run['config']}",
+        )
+    for db in THRESHOLDS_DB:
+        ax.axhline(db, color="grey", lw=0.5, ls="--")
+    ax.set_xscale("log")
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point
+# --------------------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nerf-bench",
+        description="Measure roofline, training throughput, time to quality and render speed.",
+    )
+    p.add_argument("datasets", nargs="*", type=Path, help="dataset folders (Blender layout)")
+    p.add_argument("--out", type=Path, default=Path("bench"), help="output folder")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (for the test suite)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    p.add_argument("--fast-seconds", type=float, default=60.0, help="budget of 'fast'")
+    p.add_argument(
+        "--vanilla-seconds", type=float, default=600.0, help="budget of every other config"
+    )
+    p.add_argument("--eval-every", type=float, default=None, help="training seconds per eval")
+    p.add_argument(
+        "--configs",
+        default="fast,vanilla,vanilla-no-levers",
+        help=f"comma list of names ({', '.join(CONFIGS)}) or training config paths",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--skip-micro", action="store_true", help="no roofline / field timings")
+    return p
+
+
+def _micro(quick: bool) -> tuple[list, list]:
+    from .fields import NeRFField, NeRFFieldOptions
+
+    n = 4096 if quick else 65536
+    cpu_mlp = NeRFFieldOptions(
+        depth=4,
+        width=128,
+        skips=[2],
+        position_frequencies=8,
+        direction_frequencies=3,
+        head_width=64,
+    )
+    candidates = {
+        "mlp 8x256 (paper)": NeRFFieldOptions(),
+        "mlp 4x128 (cpu)": cpu_mlp,
+    }
+    if quick:
+        candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
+    shapes = set()
+    fields = []
+    for name, opts in candidates.items():
+        torch.manual_seed(0)
+        module = NeRFField(opts)
+        _, layer_shapes = linear_flops(module, n)
+        shapes.update(layer_shapes)
+        for bf16 in (False, True):
+            record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 5)
+            fields.append({"name": name, **record})
+    res = 24 if quick else 128
+    grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
+    for bf16 in (False, True):
+        fields.append({"name": f"grid {res}^3", **field_throughput(grid, n, bf16=bf16, reps=3)})
+    roofline = matmul_roofline(sorted(shapes), reps=3 if quick else 10)
+    best = {tuple(r["shape"]): r["bf16_gflops"] for r in roofline}
+    for record in fields:
+        if record.get("linear_gflops") and record["name"] in candidates:
+            torch.manual_seed(0)
+            _, layer_shapes = linear_flops(NeRFField(candidates[record["name"]]), n)
+            flops = [2 * m * k * nn_ for m, k, nn_ in layer_shapes]
+            # The roofline of the whole network: its FLOPs at each layer's own best rate.
+            seconds = sum(f / (best[s] * 1e9) for f, s in zip(flops, layer_shapes, strict=True))
+            record["roofline_fraction"] = record["linear_gflops"] / (sum(flops) / seconds / 1e9)
+    return roofline, fields
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nerf-bench`` entry point; returns the exit status."""
+    args = _parser().parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    from .data import load_split
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}
+    report["arguments"] = {k: str(v) for k, v in vars(args).items()}
+    if not args.skip_micro:
+        report["roofline"], report["fields"] = _micro(args.quick)
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    for data_path in args.datasets:
+        test = load_split(data_path, "test")
+        max_views = 1 if args.quick else None
+        for name in configs:
+            budget = (
+                (1.5 if args.quick else args.fast_seconds)
+                if name == "fast"
+                else (1.5 if args.quick else args.vanilla_seconds)
+            )
+            _, step, render, config, counter = _pipeline(
+                name, data_path, args.quick, budget, args.seed
+            )
+            every = args.eval_every or (1.0 if args.quick else max(budget / 12, 5.0))
+            result = time_to_quality(
+                step,
+                render,
+                test,
+                budget_seconds=budget,
+                eval_every_seconds=every,
+                max_test_views=max_views,
+            )
+            rays = result["steps"] * config.sampling.rays_per_batch
+            samples = counter["samples"]
+            seconds = max(result["train_seconds"], 1e-9)
+            run = {
+                "dataset": Path(data_path).name,
+                "config": name,
+                "rays_per_second": rays / seconds,
+                "samples_per_second": samples / seconds,
+                **result,
+            }
+            report["runs"].append(run)
+            print(
+                f"{run['dataset']} {name}: {result['final_psnr']:.2f} dB after "
+                f"{result['steps']} steps / {seconds:.1f} s; time to {result['time_to']}",
+                file=sys.stderr,
+            )
+    (args.out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
+    (args.out / "bench.md").write_text(_markdown(report))
+    if report["runs"]:
+        _plot(report, args.out / "psnr_vs_time.png")
+    print(_markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
