@@ -31,7 +31,6 @@ import difflib
 import os
 import types
 import typing
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +40,7 @@ import yaml
 
 from .fields import NeRFFieldOptions
 from .grid_fields import GridFieldOptions
+from .io import atomic_write_text
 from .occupancy import OccupancyOptions
 from .render import RenderOptions
 
@@ -607,9 +607,4 @@ def save_config(config: Config, path: str | os.PathLike) -> None:
     path = Path(path)
     text = "# Resolved config of this run: nerf-train this file to re-run it.\n"
     text += yaml.safe_dump(config_to_dict(config), sort_keys=False, default_flow_style=None)
-    temp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        temp.write_text(text, encoding="utf-8")
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
+    atomic_write_text(path, text)

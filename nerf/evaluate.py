@@ -35,7 +35,14 @@ import torch
 from .cameras import orbit_poses, pixel_rays
 from .config import Config, config_to_dict, load_config
 from .data import ImageSet, load_split
-from .io import apply_colormap, image_grid, save_video_or_gif, write_depth_exr, write_image
+from .io import (
+    apply_colormap,
+    atomic_write_text,
+    image_grid,
+    save_video_or_gif,
+    write_depth_exr,
+    write_image,
+)
 from .metrics import psnr, ssim
 from .render import background_color
 from .train import RunFolderError, environment_info, load_trained, render_image
@@ -71,12 +78,7 @@ def orbit_cameras(images: ImageSet, n_frames: int, target=(0.0, 0.0, 0.0)) -> to
 
 
 def _atomic_json(path: Path, data: dict[str, Any]) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    try:
-        temp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def _load_run_config(run_dir: Path) -> Config:

@@ -236,6 +236,19 @@ def _atomic_write(path: Path, encode: Callable[[Path], None]) -> None:
         raise ImageWriteError(f"cannot write {str(path)!r}: {error}") from error
 
 
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Writes ``text`` to ``path`` through a hidden sibling temporary file and a rename, so that
+    readers see the old file or the new one, never half of one; the temporary is removed on
+    failure."""
+    path = Path(path)
+    temp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        temp.write_text(text, encoding="utf-8")
+        os.replace(temp, path)
+    finally:
+        temp.unlink(missing_ok=True)
+
+
 def _to_numpy_hwc(image: Any, name: str) -> np.ndarray:
     """Converts a tensor/array ``(H, W)`` or ``(H, W, C)`` to float numpy ``(H, W, C)``."""
     if isinstance(image, torch.Tensor):

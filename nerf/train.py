@@ -46,6 +46,7 @@ from torch import nn
 from .cameras import Rays
 from .config import Config, ConfigError, config_to_dict, save_config
 from .data import Dataset, ImageSet, RayBatch, load_dataset, sample_ray_batch
+from .io import atomic_write_text
 from .losses import LossTerms, nerf_loss
 from .metrics import mse_to_psnr, psnr
 from .models import build_fields
@@ -376,15 +377,6 @@ def _atomic_save(obj: Any, path: Path) -> None:
         temp.unlink(missing_ok=True)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    temp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        temp.write_text(text, encoding="utf-8")
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
-
-
 def save_checkpoint(state: TrainState, path: str | os.PathLike) -> None:
     """Writes fields, optimiser, step, elapsed time and RNG states atomically (temp + rename)."""
     _atomic_save(
@@ -591,7 +583,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
                 kept.append(line)
         except json.JSONDecodeError:
             continue  # a line cut short by a crash
-    _atomic_write_text(path, "".join(line + "\n" for line in kept))
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
 class _Logger:
@@ -805,7 +797,7 @@ def train(
 
 
 def _write_run_info(run_dir: Path, info: dict[str, Any]) -> None:
-    _atomic_write_text(run_dir / "run.json", json.dumps(info, indent=2) + "\n")
+    atomic_write_text(run_dir / "run.json", json.dumps(info, indent=2) + "\n")
 
 
 def _loop(
