@@ -29,14 +29,8 @@ from nerf.sampling import uniform_edges
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Small per-iteration tensors gain nothing from intra-op threads and suffer badly when the
-    # machine is oversubscribed; restore the setting for other modules.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# The tracking loops run many small ops: intra-op threads only add barrier waits.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _gen(seed):

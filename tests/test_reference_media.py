@@ -25,14 +25,8 @@ from nerf.reference.tracking import PASSED
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The tracking loops run many small ops: intra-op threads only add barrier waits (badly so
-    # on an oversubscribed machine). Restored for other modules.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# The tracking loops run many small ops: intra-op threads only add barrier waits.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _gen(seed: int) -> torch.Generator:
