@@ -205,10 +205,12 @@ def time_to_quality(
     max_steps: int | None = None,
     max_test_views: int | None = None,
     thresholds: Sequence[float] = THRESHOLDS_DB,
+    setup_seconds: float = 0.0,
 ) -> dict[str, Any]:
     """Train until the budget and record test PSNR against training wall time.
 
-    Only the time inside ``step_fn`` counts; evaluations pause the clock.
+    Only the time inside ``step_fn`` counts (plus ``setup_seconds`` spent before the first step
+    for training, e.g. carving the occupancy grid); evaluations pause the clock.
 
     Args:
         step_fn: one training step, given the progress ``elapsed / budget`` (or steps).
@@ -218,12 +220,13 @@ def time_to_quality(
         eval_every_seconds: training seconds between evaluations.
         max_steps: optional step limit.
         max_test_views: evaluate on the first views only (``None``: all).
+        setup_seconds: training time already spent when the first step starts.
 
     Returns:
         ``{"curve": [[seconds, step, psnr], ...], "time_to": {"25": s or None, ...},
         "final_psnr", "steps", "train_seconds", "render_ms_per_frame"}``.
     """
-    elapsed, steps, next_eval = 0.0, 0, eval_every_seconds
+    elapsed, steps, next_eval = setup_seconds, 0, setup_seconds + eval_every_seconds
     curve = []
     while elapsed < budget_seconds and (max_steps is None or steps < max_steps):
         progress = elapsed / budget_seconds
@@ -316,23 +319,20 @@ def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int)
         config = load_config(config_path, [*overrides, *_QUICK.get(config.field.kind, ())])
     dataset = load_dataset(data_path, val_split=None, fallback_val_split=None)
     config = resolve_config(config, dataset)
-    state = create_state(config)
+    state = create_state(config, dataset.train)
     cameras = dataset.train.camera_tensor()
-    counter = {"samples": 0}
 
     def step(progress: float) -> None:
         batch = sample_ray_batch(
-            dataset.train, config.sampling.rays_per_batch, state.generator, cameras=cameras
+            dataset.train,
+            config.sampling.rays_per_batch,
+            state.generator,
+            cameras=cameras,
+            pixels=state.ray_pixels,
         )
+        # The trainer's clock: budget fractions drive the schedule and grid upsampling.
+        state.elapsed = progress * budget
         train_step(state, batch, learning_rate(config, state.step, progress))
-        if state.occupancy is None:
-            counter["samples"] += len(batch.rays) * (config.render.n_coarse + config.render.n_fine)
-        else:  # samples marched through the grid for these rays (before early termination)
-            generator = torch.Generator().manual_seed(state.step)
-            near, far = config.render.near, config.render.far
-            with torch.no_grad():
-                marched = state.occupancy.march(batch.rays, near, far, generator=generator)
-            counter["samples"] += len(marched.t_starts)
 
     def render(rays):
         out = render_image(
@@ -347,7 +347,7 @@ def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int)
         )
         return out["rgb"]
 
-    return state, step, render, config, counter
+    return state, step, render, config
 
 
 # --------------------------------------------------------------------------------------------
@@ -540,9 +540,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if name == "fast"
                 else (1.5 if args.quick else args.vanilla_seconds)
             )
-            _, step, render, config, counter = _pipeline(
-                name, data_path, args.quick, budget, args.seed
-            )
+            state, step, render, config = _pipeline(name, data_path, args.quick, budget, args.seed)
             every = args.eval_every or (1.0 if args.quick else max(budget / 12, 5.0))
             result = time_to_quality(
                 step,
@@ -551,9 +549,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 budget_seconds=budget,
                 eval_every_seconds=every,
                 max_test_views=max_views,
+                setup_seconds=state.elapsed,
             )
             rays = result["steps"] * config.sampling.rays_per_batch
-            samples = counter["samples"]
+            samples = state.samples
             seconds = max(result["train_seconds"], 1e-9)
             run = {
                 "dataset": Path(data_path).name,

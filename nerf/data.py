@@ -464,6 +464,7 @@ def sample_ray_batch(
     *,
     crop_fraction: float | None = None,
     cameras: torch.Tensor | None = None,
+    pixels: torch.Tensor | None = None,
 ) -> RayBatch:
     """Pixels drawn uniformly (with replacement) across all images, and their rays.
 
@@ -473,13 +474,19 @@ def sample_ray_batch(
         generator: the source of the draw (the run's training generator).
         crop_fraction: draw only from the central ``crop_fraction`` of each side (warm-up).
         cameras: ``images.camera_tensor()``, precomputed by a caller that draws many batches.
+        pixels: draw uniformly from these flat pixel indices ``image * H * W + row * W + col``
+            only (e.g. the pixels an occupancy grid can affect); the crop takes precedence.
 
     Returns:
         A :class:`RayBatch` of ``n_rays`` rays.
     """
     n, height, width = len(images), images.height, images.width
     cameras = images.camera_tensor() if cameras is None else cameras
-    if crop_fraction is None or crop_fraction >= 1.0:
+    if (crop_fraction is None or crop_fraction >= 1.0) and pixels is not None:
+        flat = pixels[torch.randint(pixels.numel(), (n_rays,), generator=generator)]
+        index, pixel = flat // (height * width), flat % (height * width)
+        rows, cols = pixel // width, pixel % width
+    elif crop_fraction is None or crop_fraction >= 1.0:
         flat = torch.randint(n * height * width, (n_rays,), generator=generator)
         index, pixel = flat // (height * width), flat % (height * width)
         rows, cols = pixel // width, pixel % width

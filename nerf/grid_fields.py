@@ -24,6 +24,7 @@ must then be rebuilt (:meth:`GridField.maybe_upsample` says when). Regularisers:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -31,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .encoding import PositionalEncoding
+from .optim import accumulate_rows_, is_row_sparse, mark_row_sparse
 
 __all__ = [
     "GridField",
@@ -87,6 +89,10 @@ class GridFieldOptions:
     """Weight of the total variation of the density grid in :meth:`GridField.regularization`."""
     tv_features: float = 1e-6
     """Weight of the total variation of the feature grid."""
+    sparse_updates: bool = True
+    """Row-sparse grids (:mod:`nerf.optim`): backward passes accumulate into a persistent
+    gradient and mark the vertices they touch, and :class:`nerf.optim.RowSparseAdam` updates
+    only those (lazy Adam). Off: dense gradients and dense Adam."""
 
     def __post_init__(self) -> None:
         if len(self.aabb) != 6 or not all(
@@ -165,6 +171,7 @@ class _Trilinear(torch.autograd.Function):
     def forward(ctx, table, indices, weights):
         ctx.save_for_backward(indices, weights)
         ctx.table_shape = table.shape
+        ctx.table = table if is_row_sparse(table) else None
         return F.embedding_bag(indices, table, per_sample_weights=weights, mode="sum")
 
     @staticmethod
@@ -174,6 +181,9 @@ class _Trilinear(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             channels = ctx.table_shape[1]
             src = (weights[..., None] * grad_out[:, None, :]).reshape(-1, channels)
+            if ctx.table is not None:  # straight into the persistent .grad (nerf.optim)
+                accumulate_rows_(ctx.table, indices.reshape(-1), src)
+                return None, None, None
             grad_table = grad_out.new_zeros(ctx.table_shape)
             grad_table.index_add_(0, indices.reshape(-1), src)
         return grad_table, None, None
@@ -198,24 +208,95 @@ def trilinear_interpolate(
     return _Trilinear.apply(table, indices, weights.to(table.dtype))
 
 
-def total_variation(table: torch.Tensor, resolution: int) -> torch.Tensor:
+class _TotalVariation(torch.autograd.Function):
+    """Full-grid TV with an in-place backward: one zero gradient and two slice updates per axis
+    instead of autograd's full-size zero tensor per slice (~3x faster on a 96^3 x 12 grid)."""
+
+    @staticmethod
+    def forward(ctx, table, resolution):
+        grid = table.reshape(resolution, resolution, resolution, -1)
+        diffs = [
+            grid.narrow(a, 1, resolution - 1) - grid.narrow(a, 0, resolution - 1) for a in range(3)
+        ]
+        ctx.save_for_backward(*diffs)
+        ctx.resolution, ctx.table_shape = resolution, table.shape
+        ctx.table = table if is_row_sparse(table) else None
+        return sum(d.square().sum() / d.numel() for d in diffs)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        res = ctx.resolution
+        table = ctx.table
+        if table is not None and table.grad is None:
+            table.grad = torch.zeros_like(table)
+        grad = grad_out.new_zeros(ctx.table_shape) if table is None else table.grad
+        view = grad.view(res, res, res, -1)
+        for axis, d in enumerate(ctx.saved_tensors):
+            scaled = d * (2.0 * grad_out / d.numel())
+            view.narrow(axis, 1, res - 1).add_(scaled)
+            view.narrow(axis, 0, res - 1).sub_(scaled)
+        if table is not None:  # accumulated in place: every row is touched
+            table.touched_rows.fill_(True)
+            return None, None
+        return grad, None
+
+
+class _EdgeVariation(torch.autograd.Function):
+    """``3 mean((table[hi] - table[lo])^2)`` over given edges, with an ``index_add_`` backward."""
+
+    @staticmethod
+    def forward(ctx, table, lo, hi):
+        d = table[hi] - table[lo]
+        ctx.save_for_backward(d, lo, hi)
+        ctx.table_shape = table.shape
+        ctx.table = table if is_row_sparse(table) else None
+        return 3.0 * d.square().mean()
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        d, lo, hi = ctx.saved_tensors
+        scaled = d * (6.0 * grad_out / max(d.numel(), 1))
+        if ctx.table is not None:
+            accumulate_rows_(ctx.table, torch.cat([hi, lo]), torch.cat([scaled, -scaled]))
+            return None, None, None
+        grad = grad_out.new_zeros(ctx.table_shape)
+        grad.index_add_(0, hi, scaled)
+        grad.index_add_(0, lo, -scaled)
+        return grad, None, None
+
+
+def total_variation(
+    table: torch.Tensor, resolution: int, vertices: torch.Tensor | None = None
+) -> torch.Tensor:
     """Mean squared difference between neighbouring vertices of a grid, summed over the 3 axes.
 
-    ``TV = sum_axes mean((v[i+1] - v[i])^2)`` over all channels.
+    ``TV = sum_axes mean((v[i+1] - v[i])^2)`` over all channels; with ``vertices``, over the
+    edges from those vertices to their ``+x``, ``+y`` and ``+z`` neighbours only (three times
+    the mean over those edges -- equal to the full TV when every vertex is given), so the cost
+    follows the region that matters (e.g. the occupied cells) rather than the grid.
 
     Args:
         table: ``(R^3, C)`` vertex values.
         resolution: ``R``.
+        vertices: optional flat vertex indices ``(M,)``.
 
     Returns:
         Scalar loss.
     """
-    grid = table.reshape(resolution, resolution, resolution, -1)
-    return (
-        (grid[1:] - grid[:-1]).square().mean()
-        + (grid[:, 1:] - grid[:, :-1]).square().mean()
-        + (grid[:, :, 1:] - grid[:, :, :-1]).square().mean()
+    if vertices is None:
+        return _TotalVariation.apply(table, resolution)
+    res = resolution
+    coords = (vertices // (res * res), (vertices // res) % res, vertices % res)
+    lo = torch.cat([vertices[c < res - 1] for c in coords])
+    hi = torch.cat(
+        [
+            vertices[c < res - 1] + stride
+            for c, stride in zip(coords, (res * res, res, 1), strict=True)
+        ]
     )
+    if lo.numel() == 0:
+        return table.new_zeros(())
+    return _EdgeVariation.apply(table, lo, hi)
 
 
 def cauchy_sparsity(sigma: torch.Tensor, scale: float = 2.0) -> torch.Tensor:
@@ -237,8 +318,8 @@ class GridField(nn.Module):
         self.register_buffer("aabb", torch.tensor(options.aabb, dtype=torch.float32))
         res = options.initial_resolution
         self.resolution = res
-        self.density_grid = nn.Parameter(torch.zeros(res**3, 1))
-        self.feature_grid = nn.Parameter(torch.zeros(res**3, options.n_features))
+        self.density_grid = self._table(torch.zeros(res**3, 1))
+        self.feature_grid = self._table(torch.zeros(res**3, options.n_features))
         with torch.no_grad():
             # Small random features break the symmetry of the colour MLP's inputs.
             self.feature_grid.normal_(0.0, 0.1)
@@ -257,6 +338,10 @@ class GridField(nn.Module):
             in_dim = options.mlp_width
         layers.append(nn.Linear(in_dim, 3))
         self.color_mlp = nn.Sequential(*layers)
+
+    def _table(self, values: torch.Tensor) -> nn.Parameter:
+        table = nn.Parameter(values)
+        return mark_row_sparse(table) if self.options.sparse_updates else table
 
     # ------------------------------------------------------------------ evaluation
     def _corners(self, positions: torch.Tensor):
@@ -344,19 +429,39 @@ class GridField(nn.Module):
             grid = F.interpolate(grid, size=(resolution,) * 3, mode="trilinear", align_corners=True)
             return grid[0].permute(1, 2, 3, 0).reshape(resolution**3, -1).contiguous()
 
-        self.density_grid = nn.Parameter(resize(self.density_grid))
-        self.feature_grid = nn.Parameter(resize(self.feature_grid))
+        self.density_grid = self._table(resize(self.density_grid))
+        self.feature_grid = self._table(resize(self.feature_grid))
         self.resolution = resolution
 
-    def regularization(self) -> torch.Tensor:
-        """Weighted total variation of both grids (scalar), with the weights of the options."""
+    def regularization(self, vertices: torch.Tensor | None = None) -> torch.Tensor:
+        """Weighted total variation of both grids (scalar), with the weights of the options;
+        over the edges of ``vertices`` only when given (see :func:`total_variation`)."""
         opts = self.options
         loss = self.density_grid.new_zeros(())
         if opts.tv_density > 0:
-            loss = loss + opts.tv_density * total_variation(self.density_grid, self.resolution)
+            tv = total_variation(self.density_grid, self.resolution, vertices)
+            loss = loss + opts.tv_density * tv
         if opts.tv_features > 0:
-            loss = loss + opts.tv_features * total_variation(self.feature_grid, self.resolution)
+            tv = total_variation(self.feature_grid, self.resolution, vertices)
+            loss = loss + opts.tv_features * tv
         return loss
+
+    @property
+    def regularized(self) -> bool:
+        """Whether :meth:`regularization` has a non-zero weight."""
+        return self.options.tv_density > 0 or self.options.tv_features > 0
+
+    @torch.no_grad()
+    def vertices_where(self, inside: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        """Flat indices of the grid vertices at which ``inside(points (N, 3)) -> (N,) bool`` is
+        true, e.g. :meth:`nerf.occupancy.OccupancyGrid.is_occupied` (the region to regularise)."""
+        res = self.resolution
+        axes = [torch.linspace(float(self.aabb[i]), float(self.aabb[i + 3]), res) for i in range(3)]
+        points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        # Vertices on the box faces sit on the grid boundary: nudge them inside for the lookup.
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        points = torch.minimum(torch.maximum(points, lo + 1e-6), hi - 1e-6)
+        return inside(points).nonzero()[:, 0]
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # A checkpoint may hold grids of another (upsampled) resolution: adopt its size.

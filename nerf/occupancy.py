@@ -22,14 +22,14 @@ fine intervals a one-level march would keep, at a fraction of the lookups.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .cameras import Rays, ray_aabb_intersect
+from .cameras import Intrinsics, Rays, project_points, ray_aabb_intersect
 from .packed import (
     PackedRenderOutput,
     PackedSamples,
@@ -44,6 +44,9 @@ __all__ = [
     "OccupancyOptions",
     "render_rays_occupancy",
 ]
+
+_CELL_CORNERS = torch.tensor([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+"""Offsets of the eight corners of a cell, ``(8, 3)``."""
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 """Density of a field: ``positions (N, 3) -> sigma (N,)``."""
@@ -81,6 +84,17 @@ class OccupancyOptions:
     """Cells per side of one cell of the coarse grid used by the first marching level."""
     chunk: int = 1 << 18
     """Points per density evaluation during updates."""
+    mask_carving: bool = True
+    """Before training, mark empty every cell whose whole projection into some training image is
+    transparent (:meth:`OccupancyGrid.carve`): exact empty space from the alpha masks of a
+    Blender-layout dataset (a transparent pixel's ray holds no density). Images without alpha
+    carve nothing."""
+    mask_alpha: float = 0.5 / 255.0
+    """Pixels with opacity at or below this count as transparent for ``mask_carving`` (half an
+    8-bit level: exactly transparent pixels only)."""
+    mask_margin: int = 1
+    """Pixels added on every side of a cell's projected footprint before it may be carved
+    (reconstruction filters wider than a pixel, rounding of camera poses)."""
 
     def __post_init__(self) -> None:
         if self.resolution < 2 or self.n_steps < 1:
@@ -94,6 +108,11 @@ class OccupancyOptions:
                 f"need decay in [0, 1] and update_fraction in (0, 1], got {self.decay}, "
                 f"{self.update_fraction}"
             )
+        if not 0.0 <= self.mask_alpha < 1.0 or self.mask_margin < 0:
+            raise ValueError(
+                f"need mask_alpha in [0, 1) and mask_margin >= 0, got {self.mask_alpha}, "
+                f"{self.mask_margin}"
+            )
         if self.update_every < 1 or self.coarse_factor < 1 or self.first_update < 0:
             raise ValueError(
                 f"need update_every >= 1, coarse_factor >= 1 and first_update >= 0, got "
@@ -106,8 +125,10 @@ class OccupancyGrid(nn.Module):
 
     Buffers (saved with the model): ``cell_density (R, R, R)`` and ``corner_density
     (R + 1, R + 1, R + 1)``, decayed maxima of the density seen at jittered cell points and at
-    cell corners, and ``occupied (R, R, R)`` bool. Before the first update every cell is
-    occupied, so marching then equals dense stratified sampling at ``step_size``.
+    cell corners, ``carved (R, R, R)`` bool, the cells known empty from the training images'
+    alpha masks (:meth:`carve`), and ``occupied (R, R, R)`` bool. Before the first update every
+    cell that is not carved is occupied, so marching then equals dense stratified sampling at
+    ``step_size`` through the visual hull.
 
     Args:
         aabb: ``[xmin, ymin, zmin, xmax, ymax, zmax]`` scene box.
@@ -124,6 +145,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("aabb", box)
         self.register_buffer("cell_density", torch.zeros(res, res, res))
         self.register_buffer("corner_density", torch.zeros(res + 1, res + 1, res + 1))
+        self.register_buffer("carved", torch.zeros(res, res, res, dtype=torch.bool))
         self.register_buffer("occupied", torch.ones(res, res, res, dtype=torch.bool))
         self.register_buffer("_coarse", torch.ones(1, 1, 1, dtype=torch.bool), persistent=False)
         self._refresh_coarse()
@@ -239,11 +261,59 @@ class OccupancyGrid(nn.Module):
     def _refresh_occupancy(self) -> None:
         corner_max = F.max_pool3d(self.corner_density[None, None], kernel_size=2, stride=1)[0, 0]
         value = torch.maximum(self.cell_density, corner_max)  # (R, R, R)
-        # As in nerfacc, never cull above the mean: early in training densities are all small.
-        threshold = min(self.density_threshold, float(value.mean()))
+        # As in nerfacc, never cull above the mean (of the cells not carved): early in training
+        # densities are all small.
+        candidates = value[~self.carved]
+        mean = float(candidates.mean()) if candidates.numel() else 0.0
+        threshold = min(self.density_threshold, mean)
         seen = (value > threshold).float()[None, None]
-        self.occupied = F.max_pool3d(seen, kernel_size=3, stride=1, padding=1)[0, 0] > 0
+        dilated = F.max_pool3d(seen, kernel_size=3, stride=1, padding=1)[0, 0] > 0
+        self.occupied = dilated & ~self.carved
         self._refresh_coarse()
+
+    # ------------------------------------------------------------------ carving
+    @torch.no_grad()
+    def carve(
+        self,
+        alpha: torch.Tensor,
+        c2w: torch.Tensor,
+        intrinsics: Sequence[Intrinsics],
+    ) -> float:
+        """Mark empty the cells that some training image sees as wholly transparent.
+
+        A pixel's opacity is the opacity of the rays through its area, so a pixel with
+        ``alpha <= mask_alpha`` has (next to) no density anywhere along its rays. A cell whose
+        projection -- bounded by the rectangle around its eight projected corners, widened by
+        ``mask_margin`` pixels -- lies inside an image and covers only such pixels therefore
+        holds no density: it is carved. Cells with a corner behind (or at) a camera, or projecting
+        partly outside an image, are left to the other views. Carved cells stay empty through
+        every update (the buffer is saved with the grid). Rectangle queries use a summed-area
+        table of the opaque pixels, one view at a time.
+
+        Args:
+            alpha: ``(n_images, H, W)`` opacities in ``[0, 1]``.
+            c2w: ``(n_images, 4, 4)`` camera-to-world poses (OpenGL convention).
+            intrinsics: one pinhole camera per image.
+
+        Returns:
+            The fraction of cells carved.
+        """
+        opts, res = self.options, self.resolution
+        if alpha.ndim != 3 or alpha.shape[0] != c2w.shape[0] or len(intrinsics) != c2w.shape[0]:
+            raise ValueError(
+                f"carve needs alpha (n, H, W), c2w (n, 4, 4) and n intrinsics, got "
+                f"{tuple(alpha.shape)}, {tuple(c2w.shape)}, {len(intrinsics)}"
+            )
+        remaining = _visual_hull(
+            self.aabb, res, alpha, c2w, intrinsics, opts.mask_alpha, opts.mask_margin
+        )
+        carved = torch.ones(res**3, dtype=torch.bool, device=self.aabb.device)
+        carved[remaining] = False
+        carved = carved.reshape(res, res, res) | self.carved
+        self.carved = carved
+        self.occupied = self.occupied & ~carved
+        self._refresh_coarse()
+        return float(carved.float().mean())
 
     def _refresh_coarse(self) -> None:
         f = self.options.coarse_factor
@@ -256,6 +326,45 @@ class OccupancyGrid(nn.Module):
         """Fine steps per coarse interval: half its length fits in one coarse cell."""
         coarse_cell = float(self.cell_size.min()) * self.options.coarse_factor
         return max(1, math.floor(coarse_cell / self.step_size))
+
+    @torch.no_grad()
+    def informative_pixels(
+        self, height: int, width: int, c2w: torch.Tensor, intrinsics: Sequence[Intrinsics]
+    ) -> torch.Tensor:
+        """Pixels whose centre ray may pass through a cell that is not carved, ``(n, H, W)`` bool.
+
+        Every other pixel's ray crosses carved cells only: it gets no samples, renders the
+        background, and -- its ground truth being transparent -- contributes exactly nothing to
+        the loss, so a trainer may draw its rays from these pixels alone. Conservative: a cell's
+        footprint is the rectangle around its projected corners widened by one pixel, and a cell
+        with a corner behind a camera marks the whole image.
+        """
+        res = self.resolution
+        remaining = (~self.carved).reshape(-1).nonzero()[:, 0]
+        device = self.aabb.device
+        marked = torch.zeros(c2w.shape[0], height, width, dtype=torch.bool, device=device)
+        if remaining.numel() == 0:
+            return marked
+        ijk = torch.stack([remaining // (res * res), (remaining // res) % res, remaining % res], -1)
+        points = self.aabb[:3] + (ijk[:, None, :] + _CELL_CORNERS.to(device)).float() * (
+            self.cell_size
+        )
+        for view in range(c2w.shape[0]):
+            uv, z = project_points(points, intrinsics[view], c2w[view])  # (n, 8, 2), (n, 8)
+            if bool((z.amin(dim=1) <= 1e-6).any()):
+                marked[view] = True
+                continue
+            c0 = (torch.floor(uv[..., 0].amin(dim=1)) - 1).clamp(0, width).long()
+            c1 = (torch.floor(uv[..., 0].amax(dim=1)) + 2).clamp(0, width).long()
+            r0 = (torch.floor(uv[..., 1].amin(dim=1)) - 1).clamp(0, height).long()
+            r1 = (torch.floor(uv[..., 1].amax(dim=1)) + 2).clamp(0, height).long()
+            # Rectangles [r0, r1) x [c0, c1) through a 2-D difference array and two cumsums.
+            diff = torch.zeros(height + 1, width + 1, dtype=torch.int32, device=device)
+            ones = torch.ones_like(r0, dtype=torch.int32)
+            for rows, cols, sign in ((r0, c0, 1), (r0, c1, -1), (r1, c0, -1), (r1, c1, 1)):
+                diff.index_put_((rows, cols), sign * ones, accumulate=True)
+            marked[view] = diff.cumsum(0).cumsum(1)[:height, :width] > 0
+        return marked
 
     # ------------------------------------------------------------------ marching
     @torch.no_grad()
@@ -431,6 +540,59 @@ def render_rays_occupancy(
             autocast=autocast,
         )
     return render_packed(field_fn, rays, samples, bg, far=far, autocast=autocast)
+
+
+def _visual_hull(
+    aabb: torch.Tensor,
+    res: int,
+    alpha: torch.Tensor,
+    c2w: torch.Tensor,
+    intrinsics: Sequence[Intrinsics],
+    mask_alpha: float,
+    margin: int,
+) -> torch.Tensor:
+    """Flat indices of the cells of a ``res^3`` grid that no view sees as wholly transparent.
+
+    Coarse to fine: a cell inside a carved cell of the half-resolution grid is carved too (its
+    projection lies inside its parent's), so only the children of the parent grid's survivors
+    are projected.
+    """
+    device = aabb.device
+    offsets = _CELL_CORNERS.to(device)
+    if res % 2 == 0 and res >= 32:
+        parents = _visual_hull(aabb, res // 2, alpha, c2w, intrinsics, mask_alpha, margin)
+        half = res // 2
+        pijk = torch.stack([parents // (half * half), (parents // half) % half, parents % half], -1)
+        ijk = (2 * pijk[:, None, :] + offsets).reshape(-1, 3)
+        remaining = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
+    else:
+        remaining = torch.arange(res**3, device=device)
+    cell_size = (aabb[3:] - aabb[:3]) / res
+    height, width = alpha.shape[1:]
+    for view in range(alpha.shape[0]):
+        if remaining.numel() == 0:
+            break
+        opaque = (alpha[view] > mask_alpha).to(torch.int32)
+        # Summed-area table with a zero row and column in front: sat[i, j] = sum over rows < i
+        # and columns < j.
+        sat = F.pad(opaque.cumsum(0).cumsum(1), (1, 0, 1, 0))
+        ijk = torch.stack([remaining // (res * res), (remaining // res) % res, remaining % res], -1)
+        points = aabb[:3] + (ijk[:, None, :] + offsets).float() * cell_size
+        uv, z = project_points(points, intrinsics[view], c2w[view])  # (n, 8, 2), (n, 8)
+        u_lo = torch.floor(uv[..., 0].amin(dim=1)) - margin
+        u_hi = torch.floor(uv[..., 0].amax(dim=1)) + margin
+        v_lo = torch.floor(uv[..., 1].amin(dim=1)) - margin
+        v_hi = torch.floor(uv[..., 1].amax(dim=1)) + margin
+        valid = (z.amin(dim=1) > 1e-6) & (u_lo >= 0) & (v_lo >= 0)
+        valid &= (u_hi <= width - 1) & (v_hi <= height - 1)
+        # Inclusive pixel rectangle [u_lo, u_hi] x [v_lo, v_hi] (columns u, rows v).
+        c0 = u_lo.clamp(0, width - 1).long()
+        c1 = u_hi.clamp(0, width - 1).long() + 1
+        r0 = v_lo.clamp(0, height - 1).long()
+        r1 = v_hi.clamp(0, height - 1).long() + 1
+        count = sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
+        remaining = remaining[~(valid & (count == 0))]
+    return remaining
 
 
 def _fine_edge(

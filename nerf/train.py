@@ -51,6 +51,7 @@ from .losses import LossTerms, nerf_loss
 from .metrics import mse_to_psnr, psnr
 from .models import build_fields
 from .occupancy import OccupancyGrid, render_rays_occupancy
+from .optim import RowSparseAdam, is_row_sparse
 from .render import RenderOptions, background_color, render_rays, render_rays_chunked
 
 __all__ = [
@@ -98,6 +99,14 @@ class TrainState:
         occupancy: the occupancy grid when ``occupancy.enabled`` (empty-space skipping).
         step: optimisation steps done.
         elapsed: seconds of training so far (across resumes).
+        samples: field samples evaluated with gradients so far in this process (a throughput
+            statistic; not saved in checkpoints).
+        regularized_vertices: with an occupancy grid and a grid field, the field's vertices in
+            occupied cells, where its total variation is computed (derived; recomputed after
+            every occupancy update and upsampling, not saved).
+        ray_pixels: flat indices of the training pixels whose rays can meet a cell the alpha
+            masks did not carve; batches are drawn from these (the others render the background
+            exactly and carry no gradient). ``None``: all pixels. Derived from the dataset.
     """
 
     config: Config
@@ -108,6 +117,9 @@ class TrainState:
     occupancy: OccupancyGrid | None = None
     step: int = 0
     elapsed: float = 0.0
+    samples: int = 0
+    regularized_vertices: torch.Tensor | None = None
+    ray_pixels: torch.Tensor | None = None
 
     def fields(self) -> tuple[nn.Module, nn.Module | None]:
         return self.coarse, self.fine
@@ -135,6 +147,11 @@ def _make_optimizer(
                 groups.append({**group, "lr_scale": group["lr"] / opt.lr})
         else:
             groups.append({"params": list(module.parameters()), "lr": opt.lr, "lr_scale": 1.0})
+    if any(is_row_sparse(p) for group in groups for p in group["params"]):
+        # Voxel-grid tables: update only the rows a step touched (nerf.optim).
+        return RowSparseAdam(
+            groups, lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps, weight_decay=opt.weight_decay
+        )
     return torch.optim.Adam(
         groups,
         lr=opt.lr,
@@ -150,8 +167,13 @@ def _scene_aabb(config: Config) -> list[float]:
     return list(box) if box is not None else list(config.field.grid.aabb)
 
 
-def create_state(config: Config) -> TrainState:
-    """Fresh fields, optimiser, generator (from ``config.seed``) and occupancy grid."""
+def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
+    """Fresh fields, optimiser, generator (from ``config.seed``) and occupancy grid.
+
+    With ``images`` (the training split) and ``occupancy.grid.mask_carving``, the occupancy grid
+    is carved from the images' alpha masks (:meth:`nerf.occupancy.OccupancyGrid.carve`); the
+    seconds it takes are counted as training time (``state.elapsed``), as they are spent for it.
+    """
     torch.manual_seed(config.seed)
     coarse, fine = build_fields(config)
     optimizer = _make_optimizer(config, coarse, fine)
@@ -161,7 +183,18 @@ def create_state(config: Config) -> TrainState:
     occupancy = None
     if config.occupancy.enabled:
         occupancy = OccupancyGrid(_scene_aabb(config), config.occupancy.grid)
-    return TrainState(config, coarse, fine, optimizer, generator, occupancy)
+    state = TrainState(config, coarse, fine, optimizer, generator, occupancy)
+    if occupancy is not None and config.occupancy.grid.mask_carving and images is not None:
+        if images.has_alpha:
+            started = time.perf_counter()
+            occupancy.carve(images.alpha, images.c2w, images.intrinsics)
+            informative = occupancy.informative_pixels(
+                images.height, images.width, images.c2w, images.intrinsics
+            ).reshape(-1)
+            if 0 < int(informative.sum()) < informative.numel():
+                state.ray_pixels = informative.nonzero()[:, 0]
+            state.elapsed += time.perf_counter() - started
+    return state
 
 
 def run_progress(config: Config, step: int, elapsed: float) -> float:
@@ -249,12 +282,20 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
         state.occupancy.update(
             _density_fn(state.coarse, config.train.bf16), state.step, generator=state.generator
         )
+        state.regularized_vertices = None
     progress = run_progress(config, state.step, state.elapsed)
     if hasattr(state.coarse, "maybe_upsample") and state.coarse.maybe_upsample(
         state.step, progress=progress
     ):
         # The grids changed shape: a new optimiser (moments restart, as in DVGO).
         state.optimizer = _make_optimizer(config, state.coarse, state.fine)
+        state.regularized_vertices = None
+    if (
+        state.occupancy is not None
+        and getattr(state.coarse, "regularized", False)
+        and state.regularized_vertices is None
+    ):
+        state.regularized_vertices = state.coarse.vertices_where(state.occupancy.is_occupied)
     for group in state.optimizer.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
     if state.occupancy is not None:
@@ -266,7 +307,9 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
             background=config.render.background,
             generator=state.generator,
         )
+        state.samples += len(output.samples)
     else:
+        state.samples += len(batch.rays) * (config.render.n_coarse + config.render.n_fine)
         with _autocast(config.train.bf16):
             output = render_rays(
                 state.coarse,
@@ -280,8 +323,8 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
         output, target, kind=config.train.loss, coarse_weight=config.train.coarse_loss_weight
     )
     total = terms.total
-    if hasattr(state.coarse, "regularization"):
-        total = total + state.coarse.regularization()
+    if getattr(state.coarse, "regularized", False):
+        total = total + state.coarse.regularization(state.regularized_vertices)
     total.backward()
     if config.optimiser.grad_clip is not None:
         nn.utils.clip_grad_norm_(state.parameters(), config.optimiser.grad_clip)
@@ -780,7 +823,7 @@ def train(
         if config.train.threads is not None:
             torch.set_num_threads(config.train.threads)
         torch.use_deterministic_algorithms(config.train.deterministic, warn_only=True)
-        state = create_state(config)
+        state = create_state(config, dataset.train)
         if checkpoint is not None:
             differences = _config_differences(checkpoint["config"], config_to_dict(config))
             if differences:
@@ -861,7 +904,12 @@ def _loop(
                     else None
                 )
                 batch = sample_ray_batch(
-                    images, n_rays, state.generator, crop_fraction=crop, cameras=cameras
+                    images,
+                    n_rays,
+                    state.generator,
+                    crop_fraction=crop,
+                    cameras=cameras,
+                    pixels=state.ray_pixels,
                 )
                 lr = learning_rate(config, state.step, progress)
                 terms = train_step(state, batch, lr)

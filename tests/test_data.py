@@ -260,3 +260,24 @@ def test_a_dataset_too_large_for_memory_is_refused(blob_dataset):
         load_dataset(blob_dataset, max_memory_gb=1e-4)
     # the same data fits once downscaled
     assert load_dataset(blob_dataset, max_memory_gb=1e-4, downscale=4).train.width == 6
+
+
+def test_draws_from_a_pixel_subset_are_uniform_over_it(blob_dataset):
+    """``pixels=`` restricts the draw to a set (here: the opaque pixels), uniformly (chi-square)."""
+    images = load_split(blob_dataset, "train")
+    height, width = images.height, images.width
+    subset = (images.alpha.reshape(-1) > 0.5).nonzero()[:, 0][:40]
+    n_draws = 8000
+    batch = sample_ray_batch(images, n_draws, torch.Generator().manual_seed(5), pixels=subset)
+    flat = torch.tensor(
+        [
+            i * height * width + r * width + c
+            for i, r, c in _pixel_of_ray(images, batch.rays.origins, batch.rays.directions)
+        ]
+    )
+    assert torch.isin(flat, subset).all()
+    assert torch.equal(batch.alpha, images.alpha.reshape(-1)[flat])
+    counts = torch.bincount(torch.searchsorted(subset, flat), minlength=40).double()
+    expected = n_draws / 40
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 80.0  # 39 degrees of freedom: P(chi2 > 80) ~ 1e-4

@@ -166,3 +166,134 @@ def test_first_update_delays_the_schedule():
     assert [s for s in range(15) if grid.should_update(s)] == [5, 8, 11, 14]
     with pytest.raises(ValueError):
         OccupancyOptions(first_update=-1)
+
+
+# -------------------------------------------------------------------------- carving from masks
+SPHERE_CENTER = torch.tensor([0.15, -0.1, 0.05])
+SPHERE_RADIUS = 0.4
+
+
+def _sphere_views(n_views: int, size: int, supersample: int = 4):
+    """Cameras on a Fibonacci sphere of radius 3 looking at the origin, and the exact coverage
+    alpha of an opaque sphere (``supersample^2`` rays per pixel, box filter)."""
+    from nerf.cameras import Intrinsics, look_at
+
+    intrinsics = Intrinsics(
+        fx=1.2 * size, fy=1.2 * size, cx=size / 2, cy=size / 2, width=size, height=size
+    )
+    k = torch.arange(n_views, dtype=torch.float64) + 0.5
+    z = 1.0 - 2.0 * k / n_views
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    eyes = 3.0 * torch.stack([(1 - z**2).sqrt() * phi.cos(), (1 - z**2).sqrt() * phi.sin(), z], -1)
+    up = [(0.0, 0.0, 1.0) if abs(float(e[2])) < 2.9 else (0.0, 1.0, 0.0) for e in eyes]
+    c2w = torch.stack([look_at(e, (0.0, 0.0, 0.0), u) for e, u in zip(eyes, up, strict=True)])
+    c2w = c2w.float()
+    offsets = (torch.arange(supersample) + 0.5) / supersample
+    alpha = torch.zeros(n_views, size, size)
+    for view in range(n_views):
+        rows, cols = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+        hits = torch.zeros(size, size)
+        for dv in offsets:
+            for du in offsets:
+                u, v = cols + du, rows + dv
+                d_cam = torch.stack(
+                    [
+                        (u - intrinsics.cx) / intrinsics.fx,
+                        -(v - intrinsics.cy) / intrinsics.fy,
+                        -torch.ones_like(u),
+                    ],
+                    -1,
+                )
+                d = torch.nn.functional.normalize(d_cam @ c2w[view, :3, :3].T, dim=-1)
+                oc = c2w[view, :3, 3] - SPHERE_CENTER
+                b = (d * oc).sum(-1)
+                disc = b**2 - (oc @ oc - SPHERE_RADIUS**2)
+                hits += (disc > 0).float()
+        alpha[view] = hits / supersample**2
+    return alpha, c2w, [intrinsics] * n_views
+
+
+def _cell_sphere_distance(grid: OccupancyGrid) -> torch.Tensor:
+    """Distance from the sphere's centre to each cell (0 inside the cell), ``(R, R, R)``."""
+    res = grid.resolution
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(res)] * 3, indexing="ij"), -1).float()
+    lo = grid.aabb[:3] + ijk * grid.cell_size
+    hi = lo + grid.cell_size
+    nearest = torch.minimum(torch.maximum(SPHERE_CENTER, lo), hi)
+    return (nearest - SPHERE_CENTER).norm(dim=-1)
+
+
+def test_carving_keeps_every_cell_of_the_object_and_removes_the_empty_space():
+    alpha, c2w, intrinsics = _sphere_views(24, 32)
+    grid = OccupancyGrid(AABB, OccupancyOptions(resolution=32, n_steps=256))
+    fraction = grid.carve(alpha, c2w, intrinsics)
+    distance = _cell_sphere_distance(grid)
+    # Exact property: a cell that meets the sphere is seen as opaque by every view.
+    touching = distance <= SPHERE_RADIUS
+    assert touching.any() and not grid.carved[touching].any()
+    assert grid.occupied[touching].all()
+    # Power: nearly all of the empty space away from the sphere is carved (24 views).
+    far_away = distance > SPHERE_RADIUS + 3 * float(grid.cell_size.norm())
+    assert grid.carved[far_away].float().mean() > 0.95
+    assert fraction == pytest.approx(float(grid.carved.float().mean()))
+    # Density updates never re-occupy a carved cell.
+    grid.update(lambda p: torch.full(p.shape[:1], 1e3), step=0)
+    assert not (grid.occupied & grid.carved).any()
+
+
+def test_carving_is_a_no_op_without_transparent_pixels_and_coarse_to_fine_is_exact():
+    alpha, c2w, intrinsics = _sphere_views(8, 24)
+    opaque = OccupancyGrid(AABB, OccupancyOptions(resolution=32))
+    assert opaque.carve(torch.ones_like(alpha), c2w, intrinsics) == 0.0
+    assert opaque.occupied.all()
+    # The coarse-to-fine carving (32 -> 16 -> 8 ...) equals carving every cell directly.
+    from nerf.occupancy import _visual_hull
+
+    grid = OccupancyGrid(AABB, OccupancyOptions(resolution=32))
+    grid.carve(alpha, c2w, intrinsics)
+    coarse_to_fine = _visual_hull(grid.aabb, 32, alpha, c2w, intrinsics, 0.5 / 255, 1)
+    carved = torch.ones(32**3, dtype=torch.bool)
+    carved[coarse_to_fine] = False
+    assert torch.equal(carved.reshape(32, 32, 32), grid.carved)
+    flat = _visual_hull_flat(grid.aabb, 32, alpha, c2w, intrinsics)
+    assert 0 < flat.numel() < 32**3 // 2
+    assert torch.equal(torch.sort(coarse_to_fine).values, flat)
+
+
+def _visual_hull_flat(aabb, res, alpha, c2w, intrinsics):
+    """Reference: every cell against every view, one cell at a time through its corners."""
+    from nerf.cameras import project_points
+
+    cell = (aabb[3:] - aabb[:3]) / res
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(res)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    corners = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    points = aabb[:3] + (ijk[:, None, :] + corners).float() * cell
+    keep = torch.ones(res**3, dtype=torch.bool)
+    size = alpha.shape[1]
+    for view in range(alpha.shape[0]):
+        uv, z = project_points(points, intrinsics[view], c2w[view])
+        lo = torch.floor(uv.amin(dim=1)) - 1
+        hi = torch.floor(uv.amax(dim=1)) + 1
+        inside = (z.amin(1) > 1e-6) & (lo >= 0).all(-1) & (hi <= size - 1).all(-1)
+        for cell_index in inside.nonzero()[:, 0].tolist():
+            (c0, r0), (c1, r1) = lo[cell_index].long().tolist(), hi[cell_index].long().tolist()
+            if not (alpha[view, r0 : r1 + 1, c0 : c1 + 1] > 0.5 / 255).any():
+                keep[cell_index] = False
+    return keep.nonzero()[:, 0]
+
+
+def test_informative_pixels_cover_every_ray_that_can_get_a_sample():
+    alpha, c2w, intrinsics = _sphere_views(6, 24)
+    grid = OccupancyGrid(AABB, OccupancyOptions(resolution=24, n_steps=256))
+    grid.carve(alpha, c2w, intrinsics)
+    marked = grid.informative_pixels(24, 24, c2w, intrinsics)
+    assert (marked | (alpha == 0)).all()  # every (partly) opaque pixel is informative
+    assert marked.float().mean() < 0.8  # and the background mostly is not
+    from nerf.cameras import pixel_rays
+
+    for view in range(len(intrinsics)):
+        rays = pixel_rays(intrinsics[view], c2w[view])
+        flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3))
+        samples = grid.march(flat, 0.0, 10.0)
+        sampled = torch.bincount(samples.ray_indices, minlength=len(flat)) > 0
+        assert not (sampled & ~marked[view].reshape(-1)).any()

@@ -8,7 +8,9 @@ data:
   path: data/blob
   bounds_from_dataset: true
 sampling:
-  rays_per_batch: 4096
+  # Rays are drawn only from pixels whose ray meets the carved visual hull (the rest render the
+  # background exactly), so every ray of the batch carries gradient.
+  rays_per_batch: 1536
 field:
   kind: grid
   separate_fine: false
@@ -20,34 +22,37 @@ field:
     n_features: 12
     density_activation: exp
     initial_alpha: 1.0e-6
-    grid_lr: 0.3
+    grid_lr: 0.5
     mlp_lr: 1.0e-3
     mlp_width: 32
     mlp_depth: 2
-    tv_density: 1.0e-5
-    tv_features: 1.0e-6
+    # No total variation: carving from the alpha masks leaves no free space for floaters, and
+    # TV costs as much as the samples. On datasets without alpha, try tv_density: 1.0e-5.
+    tv_density: 0.0
+    tv_features: 0.0
 render:
   n_coarse: 64
   n_fine: 0
   background: white
 occupancy:
   enabled: true
-  deferred_color: false
+  deferred_color: true
   grid:
     resolution: 64
     n_steps: 256
+    mask_carving: true
     first_update: 8
-    update_every: 8
+    update_every: 16
     warmup_steps: 256
     alpha_threshold: 0.01
-    early_stop_eps: 1.0e-4
+    early_stop_eps: 1.0e-3
 optimiser:
-  lr: 0.3
+  lr: 0.5
   betas: [0.9, 0.99]
   eps: 1.0e-15
 schedule:
   kind: exponential
-  lr_final: 0.03
+  lr_final: 0.166
 train:
   max_steps: null
   max_seconds: 60
