@@ -329,6 +329,7 @@ def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int)
             state.generator,
             cameras=cameras,
             pixels=state.ray_pixels,
+            jitter=config.sampling.pixel_jitter,
         )
         # The trainer's clock: budget fractions drive the schedule and grid upsampling.
         state.elapsed = progress * budget

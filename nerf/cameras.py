@@ -148,6 +148,7 @@ def pixel_rays(
     c2w: torch.Tensor,
     *,
     pixel_center: bool = True,
+    offsets: torch.Tensor | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Rays:
     """Rays through every pixel of one camera.
@@ -161,6 +162,8 @@ def pixel_rays(
         c2w: ``(4, 4)`` or ``(3, 4)`` camera-to-world pose.
         pixel_center: ``True`` puts rays through pixel centres ``(i + 0.5, j + 0.5)``; ``False``
             uses the corner ``(i, j)`` like the original NeRF code.
+        offsets: optional ``(H, W, 2)`` points inside each pixel, ``(du, dv)`` in ``[0, 1)``
+            (e.g. uniform jitter for area sampling); replaces ``pixel_center``.
         dtype: floating type of the result.
 
     Returns:
@@ -173,6 +176,14 @@ def pixel_rays(
     u = torch.arange(intrinsics.width, dtype=torch.float64) + offset
     v = torch.arange(intrinsics.height, dtype=torch.float64) + offset
     vv, uu = torch.meshgrid(v, u, indexing="ij")  # (H, W)
+    if offsets is not None:
+        if offsets.shape != (intrinsics.height, intrinsics.width, 2):
+            raise ValueError(
+                f"offsets must be (H, W, 2) = ({intrinsics.height}, {intrinsics.width}, 2), "
+                f"got {tuple(offsets.shape)}"
+            )
+        uu = uu - offset + offsets[..., 0].to(torch.float64)
+        vv = vv - offset + offsets[..., 1].to(torch.float64)
     dirs_cam = torch.stack(
         [
             (uu - intrinsics.cx) / intrinsics.fx,

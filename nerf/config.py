@@ -116,6 +116,9 @@ class SamplingConfig:
     (keeps the network from collapsing to the background on mostly empty images)."""
     precrop_fraction: float = 0.5
     """Side of the warm-up crop as a fraction of the image side."""
+    pixel_jitter: bool = False
+    """Training rays through a random point of their pixel rather than its centre (the ground
+    truth is the pixel's area average); evaluation always uses centres."""
 
     def __post_init__(self) -> None:
         if self.rays_per_batch < 1:

@@ -433,9 +433,14 @@ class RayBatch:
 
 
 def rays_for_pixels(
-    c2w: torch.Tensor, cameras: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
+    c2w: torch.Tensor,
+    cameras: torch.Tensor,
+    rows: torch.Tensor,
+    cols: torch.Tensor,
+    offsets: torch.Tensor | None = None,
 ) -> Rays:
-    """Rays through pixel centres ``(cols + 0.5, rows + 0.5)`` of per-ray cameras.
+    """Rays through pixel centres ``(cols + 0.5, rows + 0.5)`` of per-ray cameras (or through
+    ``(cols, rows) + offsets``).
 
     The same mapping as :func:`nerf.cameras.pixel_rays`, vectorised over individual pixels of
     different images: direction ``R ((u - cx) / fx, -(v - cy) / fy, -1)``, normalised.
@@ -444,12 +449,18 @@ def rays_for_pixels(
         c2w: ``(n_rays, 4, 4)`` (or ``(n_rays, 3, 4)``) camera-to-world poses.
         cameras: ``(n_rays, 4)`` ``fx, fy, cx, cy``.
         rows, cols: ``(n_rays,)`` integer pixel indices.
+        offsets: optional ``(n_rays, 2)`` positions inside the pixels, ``(du, dv)`` in
+            ``[0, 1)`` (default: the centre, 0.5).
 
     Returns:
         ``(n_rays,)`` rays in the dtype of ``c2w``.
     """
-    u = cols.to(c2w.dtype) + 0.5
-    v = rows.to(c2w.dtype) + 0.5
+    if offsets is None:
+        u = cols.to(c2w.dtype) + 0.5
+        v = rows.to(c2w.dtype) + 0.5
+    else:
+        u = cols.to(c2w.dtype) + offsets[:, 0].to(c2w.dtype)
+        v = rows.to(c2w.dtype) + offsets[:, 1].to(c2w.dtype)
     fx, fy, cx, cy = cameras.to(c2w.dtype).unbind(-1)
     dirs_cam = torch.stack([(u - cx) / fx, -(v - cy) / fy, -torch.ones_like(u)], dim=-1)
     dirs = torch.einsum("nij,nj->ni", c2w[:, :3, :3], dirs_cam)  # (n_rays, 3)
@@ -465,6 +476,7 @@ def sample_ray_batch(
     crop_fraction: float | None = None,
     cameras: torch.Tensor | None = None,
     pixels: torch.Tensor | None = None,
+    jitter: bool = False,
 ) -> RayBatch:
     """Pixels drawn uniformly (with replacement) across all images, and their rays.
 
@@ -476,6 +488,10 @@ def sample_ray_batch(
         cameras: ``images.camera_tensor()``, precomputed by a caller that draws many batches.
         pixels: draw uniformly from these flat pixel indices ``image * H * W + row * W + col``
             only (e.g. the pixels an occupancy grid can affect); the crop takes precedence.
+        jitter: each ray passes through a uniformly random point of its pixel instead of the
+            centre (drawn after the pixels from the same generator). A ground-truth pixel is the
+            average over its area, so jittered rays train the field on that average; centred
+            rays see one point of it.
 
     Returns:
         A :class:`RayBatch` of ``n_rays`` rays.
@@ -497,5 +513,6 @@ def sample_ray_batch(
         flat = torch.randint(n * crop_h * crop_w, (n_rays,), generator=generator)
         index, pixel = flat // (crop_h * crop_w), flat % (crop_h * crop_w)
         rows, cols = top + pixel // crop_w, left + pixel % crop_w
-    rays = rays_for_pixels(images.c2w[index], cameras[index], rows, cols)
+    offsets = torch.rand(n_rays, 2, generator=generator) if jitter else None
+    rays = rays_for_pixels(images.c2w[index], cameras[index], rows, cols, offsets)
     return RayBatch(rays, images.rgb[index, rows, cols], images.alpha[index, rows, cols])

@@ -206,8 +206,9 @@ class OccupancyGrid(nn.Module):
     ) -> None:
         """Refresh the stored density from the field and recompute the occupancy.
 
-        Before ``warmup_steps`` every cell and every corner is visited; afterwards a random
-        ``update_fraction`` of them plus as many currently occupied cells. A visited cell (or
+        Before ``warmup_steps`` every cell that is not carved, and every corner of one, is
+        visited; afterwards a random ``update_fraction`` of them plus as many currently
+        occupied cells. A visited cell (or
         corner) stores ``max(decay * old, sigma)`` with ``sigma`` the density at a uniformly
         jittered point of the cell (at the corner itself).
 
@@ -217,22 +218,30 @@ class OccupancyGrid(nn.Module):
             generator: randomness of the jitter and of the subsets.
         """
         opts, res = self.options, self.resolution
-        n_cells, n_corners = res**3, (res + 1) ** 3
-        device = self.aabb.device
+        # Only cells the masks did not carve (and their corners) are probed: a carved cell is
+        # empty whatever the field says.
+        live_cells = (~self.carved).reshape(-1).nonzero()[:, 0]
+        live = F.pad((~self.carved).float()[None, None], (1, 1, 1, 1, 1, 1))
+        live_corners = F.max_pool3d(live, kernel_size=2, stride=1)[0, 0].reshape(-1)
+        live_corners = live_corners.nonzero()[:, 0]
+        if live_cells.numel() == 0:  # everything carved: nothing to learn about
+            self._refresh_occupancy()
+            return
         if step < opts.warmup_steps:
-            cells = torch.arange(n_cells, device=device)
-            corners = torch.arange(n_corners, device=device)
+            cells, corners = live_cells, live_corners
         else:
-            n_pick = max(1, int(opts.update_fraction * n_cells))
-            cells = torch.randint(n_cells, (n_pick,), generator=generator, device=device)
+            n_pick = max(1, int(opts.update_fraction * live_cells.numel()))
+            pick = torch.randint(live_cells.numel(), (n_pick,), generator=generator)
+            cells = live_cells[pick]
             occupied = self.occupied.reshape(-1).nonzero()[:, 0]
             if occupied.numel():
                 pick = torch.randint(occupied.numel(), (n_pick,), generator=generator)
-                cells = torch.cat([cells, occupied[pick.to(device)]])
-            n_pick_corners = max(1, int(opts.update_fraction * n_corners))
-            corners = torch.randint(
-                n_corners, (n_pick_corners,), generator=generator, device=device
-            )
+                cells = torch.cat([cells, occupied[pick]])
+            n_pick_corners = max(1, int(opts.update_fraction * live_corners.numel()))
+            pick = torch.randint(live_corners.numel(), (n_pick_corners,), generator=generator)
+            corners = live_corners[pick]
+        device = self.aabb.device
+        cells, corners = cells.to(device), corners.to(device)
         jitter = torch.rand(cells.shape[0], 3, generator=generator, device=device)
         cell_points = self._index_to_point(cells, res, jitter)
         corner_points = self._index_to_point(corners, res + 1, None)

@@ -910,6 +910,7 @@ def _loop(
                     crop_fraction=crop,
                     cameras=cameras,
                     pixels=state.ray_pixels,
+                    jitter=config.sampling.pixel_jitter,
                 )
                 lr = learning_rate(config, state.step, progress)
                 terms = train_step(state, batch, lr)

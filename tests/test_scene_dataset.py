@@ -188,3 +188,34 @@ def test_rig_is_seeded_and_near_far_hold_the_box():
         )
         dist = (corners[None].double() - eyes[:, None]).norm(dim=-1)
         assert (dist >= a.near).all() and (dist <= a.far).all()
+
+
+def test_pixel_samples_give_the_box_filtered_pixel_and_its_standard_error():
+    """A vertical edge at u = 8.3: pixel column 8 is 70 % covered. Area sampling estimates the
+    coverage (and the colour's spread) without bias; the centre ray sees a point sample."""
+    from nerf.scene.dataset import render_view
+
+    intrinsics = Intrinsics(fx=16.0, fy=16.0, cx=8.3, cy=8.0, width=16, height=16)
+    c2w = torch.eye(4)  # looking down -z; image u grows with +x
+
+    def edge(rays: Rays, seed: int) -> RayRender:
+        inside = (rays.directions[:, 0] > 0).double()
+        n = len(rays)
+        return RayRender(inside[:, None].expand(n, 3), inside, torch.full((n,), 2.0))
+
+    point = render_view(edge, intrinsics, c2w, seed=0, pixel_samples=1)
+    assert point.alpha[:, 8].eq(1.0).all() and point.alpha[:, 7].eq(0.0).all()
+    samples = 256
+    area = render_view(edge, intrinsics, c2w, seed=0, pixel_samples=samples)
+    column = area.alpha[:, 8]
+    sigma = math.sqrt(0.7 * 0.3 / samples / 16)  # of the column mean
+    assert abs(float(column.mean()) - 0.7) < 4 * sigma
+    assert area.alpha[:, 9:].eq(1.0).all() and area.alpha[:, :8].eq(0.0).all()
+    # The standard error is the spread of the passes: sqrt(p (1 - p) / S) on the edge column.
+    expected = math.sqrt(0.7 * 0.3 / samples)
+    assert float(area.rgb_error[:, 8, 0].mean()) == pytest.approx(expected, rel=0.1)
+    assert area.rgb_error[:, 9:].eq(0.0).all()
+    # Depth where something was hit, the same seed the same image.
+    assert torch.allclose(area.distance[:, 9:], torch.tensor(2.0))
+    again = render_view(edge, intrinsics, c2w, seed=0, pixel_samples=samples)
+    assert torch.equal(again.alpha, area.alpha)

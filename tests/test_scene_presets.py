@@ -212,7 +212,7 @@ surfaces:
     material: {albedo: [0.5, 0.5, 0.5]}
 environment: {type: uniform, color: [0.9, 0.8, 0.7]}
 camera: {resolution: 12, views: {train: 1, val: 0, test: 1}}
-render: {integrator: path, spp: 2, max_depth: 2}
+render: {integrator: path, spp: 2, max_depth: 2, pixel_samples: 1}
 """
 
 

@@ -119,23 +119,9 @@ class ViewImages:
         return torch.where(alpha > ALPHA_EPSILON, self.rgb / alpha.clamp_min(ALPHA_EPSILON), 0.0)
 
 
-def render_view(
-    render_fn: RenderFn,
-    intrinsics: Intrinsics,
-    c2w: torch.Tensor,
-    seed: int,
-    chunk_rays: int = 8192,
-) -> ViewImages:
-    """Renders one camera through ``render_fn`` in chunks of rays.
-
-    Each chunk gets its own seed, ``derive_seed(seed, chunk_index)``, so the image does not
-    depend on anything but ``seed`` and ``chunk_rays``. z-depth is ``distance * <d, -z_cam>``.
-
-    Returns:
-        :class:`ViewImages` of the camera's size.
-    """
-    height, width = intrinsics.height, intrinsics.width
-    rays = pixel_rays(intrinsics, c2w).reshape(-1)
+def _render_rays(render_fn: RenderFn, rays: Rays, seed: int, chunk_rays: int) -> RayRender:
+    """All rays of a flat batch through ``render_fn`` in chunks (chunk ``i`` gets seed
+    ``derive_seed(seed, "chunk", i)``), concatenated in float32."""
     parts: list[RayRender] = []
     for index, start in enumerate(range(0, len(rays), chunk_rays)):
         chunk = rays[start : start + chunk_rays]
@@ -147,24 +133,88 @@ def render_view(
                 f"distance {tuple(out.distance.shape)} for {n} rays"
             )
         parts.append(out)
-    rgb = torch.cat([p.rgb for p in parts]).to(torch.float32).reshape(height, width, 3)
-    alpha = torch.cat([p.alpha for p in parts]).to(torch.float32).clamp(0.0, 1.0)
-    alpha = alpha.reshape(height, width)
-    distance = torch.cat([p.distance for p in parts]).to(torch.float32).reshape(height, width)
+
+    def cat(name: str) -> torch.Tensor | None:
+        if getattr(parts[0], name) is None:
+            return None
+        return torch.cat([getattr(p, name) for p in parts]).to(torch.float32)
+
+    alpha = cat("alpha").clamp(0.0, 1.0)
+    return RayRender(cat("rgb"), alpha, cat("distance"), cat("normals"), cat("rgb_error"))
+
+
+def render_view(
+    render_fn: RenderFn,
+    intrinsics: Intrinsics,
+    c2w: torch.Tensor,
+    seed: int,
+    chunk_rays: int = 8192,
+    pixel_samples: int = 1,
+) -> ViewImages:
+    """Renders one camera through ``render_fn`` in chunks of rays.
+
+    With ``pixel_samples = 1`` every ray passes through its pixel's centre. With ``S > 1`` the
+    view is rendered ``S`` times, each pixel's ray through a uniformly random point of the pixel
+    (pass ``s`` draws its points from ``derive_seed(seed, "pixel", s)``), and the passes are
+    averaged: the box-filtered pixel, the area average of the radiance that a camera pixel (and
+    Blender's renderer) records, rather than a point sample that aliases edges and textures.
+    Colour, alpha (so edges get fractional coverage) and normals are averaged over the passes;
+    distance and z-depth over the passes that hit something. The standard error then comes from
+    the spread of the ``S`` passes (it includes the variation over the pixel); with one pass it
+    is the integrator's own.
+
+    Each chunk gets its own seed, so the image depends on nothing but ``seed``, ``chunk_rays``
+    and ``pixel_samples``. z-depth is ``distance * <d, -z_cam>``.
+
+    Returns:
+        :class:`ViewImages` of the camera's size.
+    """
+    if pixel_samples < 1:
+        raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
+    height, width = intrinsics.height, intrinsics.width
+    forward = -torch.as_tensor(c2w, dtype=torch.float32)[:3, 2]
+    passes: list[tuple[RayRender, torch.Tensor]] = []
+    for index in range(pixel_samples):
+        if pixel_samples == 1:
+            rays = pixel_rays(intrinsics, c2w).reshape(-1)
+            pass_seed = seed
+        else:
+            generator = torch.Generator().manual_seed(derive_seed(seed, "pixel", index))
+            offsets = torch.rand(height, width, 2, generator=generator, dtype=torch.float64)
+            rays = pixel_rays(intrinsics, c2w, offsets=offsets).reshape(-1)
+            pass_seed = derive_seed(seed, "pass", index)
+        out = _render_rays(render_fn, rays, pass_seed, chunk_rays)
+        passes.append((out, rays.directions.to(torch.float32) @ forward))
+    rgb = torch.stack([p.rgb for p, _ in passes]).mean(0)
+    alpha = torch.stack([p.alpha for p, _ in passes]).mean(0)
+    distances = torch.stack([p.distance for p, _ in passes])  # (S, N)
+    hit = torch.isfinite(distances) & (torch.stack([p.alpha for p, _ in passes]) > ALPHA_EPSILON)
+    n_hit = hit.sum(0)
+    distance_sum = torch.where(hit, distances, 0.0).sum(0)
+    z_sum = torch.where(hit, distances * torch.stack([c for _, c in passes]), 0.0).sum(0)
+    distance = torch.where(n_hit > 0, distance_sum / n_hit.clamp_min(1), math.inf)
+    depth_z = torch.where(n_hit > 0, z_sum / n_hit.clamp_min(1), math.inf)
     normals = rgb_error = None
-    if parts[0].normals is not None:
-        normals = torch.cat([p.normals for p in parts]).to(torch.float32).reshape(height, width, 3)
-    if parts[0].rgb_error is not None:
-        rgb_error = torch.cat([p.rgb_error for p in parts]).to(torch.float32)
+    if passes[0][0].normals is not None:
+        normals = torch.stack([p.normals for p, _ in passes]).mean(0)
+        normals = torch.nn.functional.normalize(normals, dim=-1)
+    if pixel_samples > 1:
+        spread = torch.stack([p.rgb for p, _ in passes]).var(dim=0, unbiased=True)
+        rgb_error = (spread / pixel_samples).sqrt()
+    elif passes[0][0].rgb_error is not None:
+        rgb_error = passes[0][0].rgb_error
+    rgb, alpha = rgb.reshape(height, width, 3), alpha.reshape(height, width)
+    distance, depth_z = distance.reshape(height, width), depth_z.reshape(height, width)
+    if normals is not None:
+        normals = normals.reshape(height, width, 3)
+    if rgb_error is not None:
         rgb_error = rgb_error.reshape(height, width, 3)
     empty = alpha <= ALPHA_EPSILON
     rgb = torch.where(empty[..., None], 0.0, rgb.clamp_min(0.0))
-    distance = torch.where(empty | ~torch.isfinite(distance), math.inf, distance)
+    distance = torch.where(empty, math.inf, distance)
+    depth_z = torch.where(empty, math.inf, depth_z)
     if rgb_error is not None:
         rgb_error = torch.where(empty[..., None], 0.0, rgb_error)
-    forward = -torch.as_tensor(c2w, dtype=torch.float32)[:3, 2]
-    cos_axis = (rays.directions.to(torch.float32) @ forward).reshape(height, width)
-    depth_z = torch.where(torch.isfinite(distance), distance * cos_axis, math.inf)
     return ViewImages(rgb, alpha, distance, depth_z, normals, rgb_error)
 
 
@@ -262,6 +312,7 @@ def write_dataset(
     metadata: dict[str, Any] | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    pixel_samples: int | Mapping[str, int] = 1,
 ) -> Path:
     """Renders every view of ``rig`` and writes the dataset to ``out_dir`` atomically.
 
@@ -277,6 +328,8 @@ def write_dataset(
         metadata: extra entries for ``dataset.json`` (settings, versions).
         overwrite: replace an existing dataset (a folder holding ``dataset.json``).
         progress: show a tqdm bar over views on stderr.
+        pixel_samples: rays per pixel through random points of it (see :func:`render_view`),
+            or one count per split.
 
     Returns:
         ``out_dir`` as a Path.
@@ -307,8 +360,13 @@ def write_dataset(
                 bar.set_description(split)
                 for index, pose in enumerate(views.poses):
                     view_seed = derive_seed(seed, split, index)
+                    samples = (
+                        pixel_samples[split]
+                        if isinstance(pixel_samples, Mapping)
+                        else pixel_samples
+                    )
                     images = render_view(
-                        split_render, views.intrinsics, pose, view_seed, chunk_rays
+                        split_render, views.intrinsics, pose, view_seed, chunk_rays, samples
                     )
                     write_view(temp / split, f"r_{index}", images)
                     n_rays += views.intrinsics.width * views.intrinsics.height

@@ -685,6 +685,12 @@ class RenderConfig:
     """Samples per pixel of the val and test views; ``null`` means ``4 * spp``. Evaluation
     images are the yardstick: their Monte Carlo noise caps the PSNR any model can score against
     them (the noise of training views is averaged out by the model), so they get more samples."""
+    pixel_samples: int | None = None
+    """Rays per pixel, each through a uniformly random point of the pixel: the image is the
+    pixel's area average (a box filter, as a camera sensor and Blender's renders record it), not
+    a point sample that aliases edges and textures. The path tracer's ``spp`` (and
+    ``eval_spp``) are split evenly among them. ``null``: ``min(spp, 8)`` for ``path``, 1 (the
+    pixel centre) for ``emission_absorption`` (each extra ray costs a whole quadrature)."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"
@@ -700,6 +706,8 @@ class RenderConfig:
     def __post_init__(self) -> None:
         if self.spp < 1 or self.max_depth < 1 or self.chunk_rays < 1:
             raise ValueError("spp, max_depth and chunk_rays must be >= 1")
+        if self.pixel_samples is not None and self.pixel_samples < 1:
+            raise ValueError(f"pixel_samples must be >= 1 or null, got {self.pixel_samples}")
         if self.eval_spp is not None and self.eval_spp < 1:
             raise ValueError(f"eval_spp must be >= 1 or null, got {self.eval_spp}")
         if self.tolerance <= 0:

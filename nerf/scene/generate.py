@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -135,13 +136,19 @@ def make_dataset(
     description = resolve(description, seed=seed, resolution=resolution, spp=spp, views=views)
     built = build_scene(description)
     rig = make_rig(description.camera, description.bbox, description.seed)
+    settings_render = description.render
+    pixel_samples = settings_render.pixel_samples
+    if pixel_samples is None:
+        pixel_samples = min(settings_render.spp, 8) if settings_render.integrator == "path" else 1
     if render_fn is not None:
         renderer = render_fn(built)
     else:
-        settings_render = description.render
+        # The samples per pixel are split among the pixel's rays (at least one path each).
         eval_spp = settings_render.eval_spp or 4 * settings_render.spp
+        train_spp = max(1, math.ceil(settings_render.spp / pixel_samples))
+        eval_spp = max(1, math.ceil(eval_spp / pixel_samples))
         renderer = {
-            "train": make_render_fn(built),
+            "train": make_render_fn(built, spp=train_spp),
             "val": make_render_fn(built, spp=eval_spp),
             "test": make_render_fn(built, spp=eval_spp),
         }
@@ -150,6 +157,7 @@ def make_dataset(
         "scene": description.name,
         "seed": description.seed,
         "settings": {"render": settings["render"], "camera": settings["camera"]},
+        "pixel_samples": pixel_samples,
         "ground_truth": [],
     }
 
@@ -167,4 +175,5 @@ def make_dataset(
         metadata=metadata,
         overwrite=overwrite,
         progress=progress,
+        pixel_samples=pixel_samples,
     )
