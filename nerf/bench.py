@@ -18,7 +18,10 @@ Every configuration runs through the training pipeline itself (``nerf.train.crea
 ``train_step``), so the figures are those of ``nerf-train``: ``--configs`` takes names of
 :data:`CONFIGS` (``fast``: the voxel grid with occupancy marching; ``vanilla``: the CPU-sized MLP
 with its levers; ``vanilla-no-levers``: the same network in fp32 with unfused Adam;
-``vanilla-occupancy``: the same network marched through the occupancy grid) or config paths.
+``vanilla-occupancy``: the same network marched through the occupancy grid; ``fast-no-carving``,
+``fast-dense-adam``, ``fast-no-occupancy``: the fast config with one lever off, for ablations at
+equal wall time) or config paths. Each dataset's table row also carries its ground-truth noise
+ceiling (:func:`nerf.evaluate.noise_psnr_ceiling`): the PSNR a perfect model would score.
 """
 
 from __future__ import annotations
@@ -268,13 +271,27 @@ REPO = Path(__file__).resolve().parents[1]
 
 CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "fast": ("configs/train/fast.yaml", ()),
+    # Lever ablations of the fast config at the same wall time.
+    "fast-no-carving": ("configs/train/fast.yaml", ("occupancy.grid.mask_carving=false",)),
+    "fast-dense-adam": ("configs/train/fast.yaml", ("field.grid.sparse_updates=false",)),
+    "fast-no-occupancy": ("configs/train/fast.yaml", ("occupancy.enabled=false",)),
     "vanilla": ("configs/train/cpu.yaml", ()),
     # The same network with the levers off: fp32, unfused Adam, no empty-space skipping.
     "vanilla-no-levers": ("configs/train/cpu.yaml", ("train.bf16=false", "optimiser.fused=false")),
     # The same network marched through the occupancy grid (one network, packed samples).
     "vanilla-occupancy": (
         "configs/train/cpu.yaml",
-        ("occupancy.enabled=true", "field.separate_fine=false", "render.n_fine=0"),
+        (
+            "occupancy.enabled=true",
+            "field.separate_fine=false",
+            "render.n_fine=0",
+            "occupancy.grid.resolution=64",
+            "occupancy.grid.n_steps=256",
+            "occupancy.grid.first_update=8",
+            "occupancy.grid.update_every=16",
+            "occupancy.grid.early_stop_eps=1e-3",
+            "occupancy.deferred_color=false",
+        ),
     ),
 }
 """Named benchmark configurations: a training config of ``configs/train`` and overrides. Any
@@ -399,8 +416,8 @@ def _markdown(report: dict[str, Any]) -> str:
         "",
         "| dataset | config | steps | rays/s | samples/s | "
         + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB)
-        + " | final PSNR | render ms/frame |",
-        "|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|",
+        + " | final PSNR | GT noise ceiling | setup s | render ms/frame |",
+        "|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|",
     ]
     for run in report["runs"]:
         times = " | ".join(
@@ -410,9 +427,21 @@ def _markdown(report: dict[str, Any]) -> str:
         lines.append(
             f"| {run['dataset']} | {run['config']} | {run['steps']} | {run['rays_per_second']:.0f} "
             f"| {run['samples_per_second']:.0f} | {times} | {run['final_psnr']:.2f} | "
+            f"{_db(run.get('noise_ceiling_db'))} | {run.get('setup_seconds', 0.0):.1f} | "
             f"{run['render_ms_per_frame']:.0f} |"
         )
+    lines += [
+        "",
+        "GT noise ceiling: the PSNR a perfect model would score against the test images, whose own",
+        "Monte Carlo error (`*_stderr.exr`) it cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`;",
+        "'-' for deterministic renders). Setup: seconds spent before the first step (carving the",
+        "occupancy grid), counted in the training time.",
+    ]
     return "\n".join(lines) + "\n"
+
+
+def _db(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
 
 
 def _plot(report: dict[str, Any], path: Path) -> Path | None:
@@ -525,6 +554,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     from .data import load_split
+    from .evaluate import noise_psnr_ceiling
 
     args.out.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}
@@ -534,14 +564,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     for data_path in args.datasets:
         test = load_split(data_path, "test")
+        ceiling = noise_psnr_ceiling(data_path)
         max_views = 1 if args.quick else None
         for name in configs:
             budget = (
                 (1.5 if args.quick else args.fast_seconds)
-                if name == "fast"
+                if name.startswith("fast")
                 else (1.5 if args.quick else args.vanilla_seconds)
             )
             state, step, render, config = _pipeline(name, data_path, args.quick, budget, args.seed)
+            setup = state.elapsed
             every = args.eval_every or (1.0 if args.quick else max(budget / 12, 5.0))
             result = time_to_quality(
                 step,
@@ -550,7 +582,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 budget_seconds=budget,
                 eval_every_seconds=every,
                 max_test_views=max_views,
-                setup_seconds=state.elapsed,
+                setup_seconds=setup,
             )
             rays = result["steps"] * config.sampling.rays_per_batch
             samples = state.samples
@@ -558,6 +590,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             run = {
                 "dataset": Path(data_path).name,
                 "config": name,
+                "noise_ceiling_db": ceiling,
+                "setup_seconds": setup,
                 "rays_per_second": rays / seconds,
                 "samples_per_second": samples / seconds,
                 **result,

@@ -47,7 +47,13 @@ from .metrics import psnr, ssim
 from .render import background_color
 from .train import RunFolderError, environment_info, load_trained, render_image
 
-__all__ = ["constant_colour_psnr", "evaluate_run", "metrics_path", "orbit_cameras"]
+__all__ = [
+    "constant_colour_psnr",
+    "evaluate_run",
+    "metrics_path",
+    "noise_psnr_ceiling",
+    "orbit_cameras",
+]
 
 _ERROR_VMAX = 0.25
 """Mean absolute error (per pixel, over channels) drawn at the top of the heat map's scale."""
@@ -64,6 +70,46 @@ def constant_colour_psnr(images: torch.Tensor) -> float:
     prediction that is one colour per view can do."""
     values = [float(psnr(img.mean(dim=(0, 1)).expand_as(img).contiguous(), img)) for img in images]
     return sum(values) / len(values)
+
+
+def noise_psnr_ceiling(
+    root: str | os.PathLike, split: str = "test", background: float = 1.0
+) -> float | None:
+    """The PSNR a perfect model would score against a Monte Carlo rendered split, or ``None``.
+
+    Path-traced ground truth carries its own noise; its per-pixel standard error is stored next
+    to each image (``*_stderr.exr``, linear premultiplied radiance, see :mod:`nerf.scene`).
+    Propagated through compositing on ``background`` and the sRGB curve (first order:
+    ``d sRGB / dL`` at the pixel), its mean square is the expected squared error of the exact
+    image against the stored one; the ceiling is ``-10 log10`` of it per view, averaged over the
+    views as PSNR is. Alpha noise is not included, so this is an upper bound on any model's
+    expected PSNR. ``None`` when the split has no standard-error images (deterministic renders,
+    photographs).
+    """
+    from .io import read_image
+
+    root = Path(root)
+    path = root / f"transforms_{split}.json"
+    if not path.is_file():
+        return None
+    frames = json.loads(path.read_text()).get("frames", [])
+    ceilings = []
+    for frame in frames:
+        stem = root / frame.get("file_path", "")
+        error_file, exr_file = Path(f"{stem}_stderr.exr"), Path(f"{stem}.exr")
+        if not (error_file.is_file() and exr_file.is_file()):
+            return None
+        error = read_image(error_file)[..., :3].double()
+        linear = read_image(exr_file).double()
+        colour = (linear[..., :3] + (1.0 - linear[..., 3:4]) * background).clamp(1e-6, 1.0)
+        slope = torch.where(
+            colour <= 0.0031308,
+            torch.full_like(colour, 12.92),
+            1.055 / 2.4 * colour ** (1.0 / 2.4 - 1.0),
+        )
+        mse = float((slope * error).square().mean())
+        ceilings.append(math.inf if mse == 0 else -10.0 * math.log10(mse))
+    return sum(ceilings) / len(ceilings) if ceilings else None
 
 
 def orbit_cameras(images: ImageSet, n_frames: int, target=(0.0, 0.0, 0.0)) -> torch.Tensor:

@@ -109,3 +109,24 @@ def test_bad_run_folders(tmp_path, smoke_run):
     with pytest.raises(RunFolderError, match="corrupt checkpoint"):
         evaluate_run(broken, progress=False)
     assert not (broken / "metrics.json").exists()
+
+
+def test_noise_ceiling_propagates_the_stored_standard_error(tmp_path):
+    """Constant linear colour c with standard error e: the ceiling is -10 log10((V'(c) e)^2),
+    V' the slope of the sRGB curve; no standard-error images, no ceiling."""
+    from nerf.evaluate import noise_psnr_ceiling
+    from nerf.io import write_image
+
+    c, e = 0.2, 0.01
+    (tmp_path / "test").mkdir()
+    frame = {"file_path": "./test/r_0", "transform_matrix": torch.eye(4).tolist()}
+    (tmp_path / "transforms_test.json").write_text(
+        json.dumps({"camera_angle_x": 0.7, "frames": [frame]})
+    )
+    rgba = torch.cat([torch.full((8, 8, 3), c), torch.ones(8, 8, 1)], dim=-1)
+    write_image(tmp_path / "test" / "r_0.exr", rgba)
+    assert noise_psnr_ceiling(tmp_path) is None
+    write_image(tmp_path / "test" / "r_0_stderr.exr", torch.full((8, 8, 3), e))
+    slope = 1.055 / 2.4 * c ** (1 / 2.4 - 1)
+    expected = -10 * math.log10((slope * e) ** 2)
+    assert noise_psnr_ceiling(tmp_path) == pytest.approx(expected, abs=1e-3)

@@ -40,8 +40,11 @@ environment:
   color: [0.08, 0.08, 0.1]
 camera:
   resolution: 100
-  views: {train: 100, val: 10, test: 20}
+  views: {train: 100, val: 5, test: 20}
 render:
   integrator: path
   spp: 32
+  # Val and test views get 4x spp (128), every path through its own point of the pixel: their
+  # own Monte Carlo error (*_stderr.exr) caps a perfect model near 34 dB PSNR. Five val views
+  # keep the render time down (val only monitors training).
   max_depth: 4

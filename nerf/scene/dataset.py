@@ -173,36 +173,62 @@ def render_view(
         raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
     height, width = intrinsics.height, intrinsics.width
     forward = -torch.as_tensor(c2w, dtype=torch.float32)[:3, 2]
-    passes: list[tuple[RayRender, torch.Tensor]] = []
-    for index in range(pixel_samples):
-        if pixel_samples == 1:
-            rays = pixel_rays(intrinsics, c2w).reshape(-1)
-            pass_seed = seed
-        else:
-            generator = torch.Generator().manual_seed(derive_seed(seed, "pixel", index))
-            offsets = torch.rand(height, width, 2, generator=generator, dtype=torch.float64)
-            rays = pixel_rays(intrinsics, c2w, offsets=offsets).reshape(-1)
-            pass_seed = derive_seed(seed, "pass", index)
-        out = _render_rays(render_fn, rays, pass_seed, chunk_rays)
-        passes.append((out, rays.directions.to(torch.float32) @ forward))
-    rgb = torch.stack([p.rgb for p, _ in passes]).mean(0)
-    alpha = torch.stack([p.alpha for p, _ in passes]).mean(0)
-    distances = torch.stack([p.distance for p, _ in passes])  # (S, N)
-    hit = torch.isfinite(distances) & (torch.stack([p.alpha for p, _ in passes]) > ALPHA_EPSILON)
-    n_hit = hit.sum(0)
-    distance_sum = torch.where(hit, distances, 0.0).sum(0)
-    z_sum = torch.where(hit, distances * torch.stack([c for _, c in passes]), 0.0).sum(0)
-    distance = torch.where(n_hit > 0, distance_sum / n_hit.clamp_min(1), math.inf)
-    depth_z = torch.where(n_hit > 0, z_sum / n_hit.clamp_min(1), math.inf)
-    normals = rgb_error = None
-    if passes[0][0].normals is not None:
-        normals = torch.stack([p.normals for p, _ in passes]).mean(0)
-        normals = torch.nn.functional.normalize(normals, dim=-1)
-    if pixel_samples > 1:
-        spread = torch.stack([p.rgb for p, _ in passes]).var(dim=0, unbiased=True)
-        rgb_error = (spread / pixel_samples).sqrt()
-    elif passes[0][0].rgb_error is not None:
-        rgb_error = passes[0][0].rgb_error
+    n = height * width
+    if pixel_samples == 1:
+        rays = pixel_rays(intrinsics, c2w).reshape(-1)
+        out = _render_rays(render_fn, rays, seed, chunk_rays)
+        hit = torch.isfinite(out.distance) & (out.alpha > ALPHA_EPSILON)
+        cos_axis = rays.directions.to(torch.float32) @ forward
+        rgb, alpha, normals, rgb_error = out.rgb, out.alpha, out.normals, out.rgb_error
+        distance = torch.where(hit, out.distance, math.inf)
+        depth_z = torch.where(hit, out.distance * cos_axis, math.inf)
+    else:
+        # Passes are rendered in groups of about ``max(chunk_rays, n)`` rays (few renderer
+        # calls, bounded memory) and reduced into float64 running sums.
+        group = max(1, max(chunk_rays, n) // n)
+        sums = {k: torch.zeros(n, dtype=torch.float64) for k in ("alpha", "hits", "d", "z")}
+        rgb_sum = torch.zeros(n, 3, dtype=torch.float64)
+        rgb_sq = torch.zeros(n, 3, dtype=torch.float64)
+        normal_sum = None
+        for first in range(0, pixel_samples, group):
+            indices = range(first, min(first + group, pixel_samples))
+            ray_sets = []
+            for index in indices:
+                g = torch.Generator().manual_seed(derive_seed(seed, "pixel", index))
+                offsets = torch.rand(height, width, 2, generator=g, dtype=torch.float64)
+                ray_sets.append(pixel_rays(intrinsics, c2w, offsets=offsets).reshape(-1))
+            rays = Rays(
+                torch.cat([r.origins for r in ray_sets]),
+                torch.cat([r.directions for r in ray_sets]),
+            )
+            out = _render_rays(render_fn, rays, derive_seed(seed, "passes", first), chunk_rays)
+            k = len(ray_sets)
+            value = out.rgb.double().reshape(k, n, 3)
+            rgb_sum += value.sum(0)
+            rgb_sq += value.square().sum(0)
+            alpha_k = out.alpha.double().reshape(k, n)
+            sums["alpha"] += alpha_k.sum(0)
+            dist = out.distance.double().reshape(k, n)
+            hit = torch.isfinite(dist) & (alpha_k > ALPHA_EPSILON)
+            cos_axis = (rays.directions.to(torch.float64) @ forward.double()).reshape(k, n)
+            sums["hits"] += hit.sum(0)
+            sums["d"] += torch.where(hit, dist, 0.0).sum(0)
+            sums["z"] += torch.where(hit, dist * cos_axis, 0.0).sum(0)
+            if out.normals is not None:
+                part = out.normals.double().reshape(k, n, 3).sum(0)
+                normal_sum = part if normal_sum is None else normal_sum + part
+        s_count = float(pixel_samples)
+        rgb = (rgb_sum / s_count).float()
+        alpha = (sums["alpha"] / s_count).float()
+        hits = sums["hits"]
+        distance = torch.where(hits > 0, sums["d"] / hits.clamp_min(1), math.inf).float()
+        depth_z = torch.where(hits > 0, sums["z"] / hits.clamp_min(1), math.inf).float()
+        normals = None
+        if normal_sum is not None:
+            normals = torch.nn.functional.normalize(normal_sum, dim=-1).float()
+        # Unbiased variance of one pass, over the S passes; the mean's is 1 / S of it.
+        variance = (rgb_sq - rgb_sum.square() / s_count).clamp_min(0.0) / (s_count - 1.0)
+        rgb_error = (variance / s_count).sqrt().float()
     rgb, alpha = rgb.reshape(height, width, 3), alpha.reshape(height, width)
     distance, depth_z = distance.reshape(height, width), depth_z.reshape(height, width)
     if normals is not None:
@@ -211,8 +237,8 @@ def render_view(
         rgb_error = rgb_error.reshape(height, width, 3)
     empty = alpha <= ALPHA_EPSILON
     rgb = torch.where(empty[..., None], 0.0, rgb.clamp_min(0.0))
-    distance = torch.where(empty, math.inf, distance)
-    depth_z = torch.where(empty, math.inf, depth_z)
+    distance = torch.where(empty | ~torch.isfinite(distance), math.inf, distance)
+    depth_z = torch.where(empty | ~torch.isfinite(depth_z), math.inf, depth_z)
     if rgb_error is not None:
         rgb_error = torch.where(empty[..., None], 0.0, rgb_error)
     return ViewImages(rgb, alpha, distance, depth_z, normals, rgb_error)

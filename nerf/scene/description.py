@@ -689,8 +689,10 @@ class RenderConfig:
     """Rays per pixel, each through a uniformly random point of the pixel: the image is the
     pixel's area average (a box filter, as a camera sensor and Blender's renders record it), not
     a point sample that aliases edges and textures. The path tracer's ``spp`` (and
-    ``eval_spp``) are split evenly among them. ``null``: ``min(spp, 8)`` for ``path``, 1 (the
-    pixel centre) for ``emission_absorption`` (each extra ray costs a whole quadrature)."""
+    ``eval_spp``) are split evenly among them. ``null``: one per path for ``path`` (every path
+    through its own point of the pixel, so the pixel's area is sampled as finely as its light),
+    1 (the pixel centre) for ``emission_absorption`` (each extra ray costs a whole
+    quadrature)."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"

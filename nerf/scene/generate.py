@@ -139,14 +139,20 @@ def make_dataset(
     settings_render = description.render
     pixel_samples = settings_render.pixel_samples
     if pixel_samples is None:
-        pixel_samples = min(settings_render.spp, 8) if settings_render.integrator == "path" else 1
+        # Path tracing: every path through its own point of the pixel.
+        pixel_samples = 0 if settings_render.integrator == "path" else 1
     if render_fn is not None:
         renderer = render_fn(built)
     else:
         # The samples per pixel are split among the pixel's rays (at least one path each).
         eval_spp = settings_render.eval_spp or 4 * settings_render.spp
-        train_spp = max(1, math.ceil(settings_render.spp / pixel_samples))
-        eval_spp = max(1, math.ceil(eval_spp / pixel_samples))
+        if pixel_samples == 0:
+            samples = {"train": settings_render.spp, "val": eval_spp, "test": eval_spp}
+            train_spp = eval_spp = 1
+        else:
+            samples = pixel_samples
+            train_spp = max(1, math.ceil(settings_render.spp / pixel_samples))
+            eval_spp = max(1, math.ceil(eval_spp / pixel_samples))
         renderer = {
             "train": make_render_fn(built, spp=train_spp),
             "val": make_render_fn(built, spp=eval_spp),
@@ -157,7 +163,7 @@ def make_dataset(
         "scene": description.name,
         "seed": description.seed,
         "settings": {"render": settings["render"], "camera": settings["camera"]},
-        "pixel_samples": pixel_samples,
+        "pixel_samples": "spp" if pixel_samples == 0 else pixel_samples,
         "ground_truth": [],
     }
 
@@ -175,5 +181,5 @@ def make_dataset(
         metadata=metadata,
         overwrite=overwrite,
         progress=progress,
-        pixel_samples=pixel_samples,
+        pixel_samples=samples if render_fn is None else max(pixel_samples, 1),
     )
