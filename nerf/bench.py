@@ -19,7 +19,7 @@ Every configuration runs through the training pipeline itself (``nerf.train.crea
 :data:`CONFIGS` (``fast``: the voxel grid with occupancy marching; ``vanilla``: the CPU-sized MLP
 with its levers; ``vanilla-no-levers``: the same network in fp32 with unfused Adam;
 ``vanilla-occupancy``: the same network marched through the occupancy grid; ``fast-no-carving``,
-``fast-dense-adam``, ``fast-no-occupancy``: the fast config with one lever off, for ablations at
+``fast-dense-adam``, ``fast-no-occupancy``, ``fast-no-deferred``: the fast config with one lever off, for ablations at
 equal wall time) or config paths. Each dataset's table row also carries its ground-truth noise
 ceiling (:func:`nerf.evaluate.noise_psnr_ceiling`): the PSNR a perfect model would score.
 """
@@ -275,6 +275,7 @@ CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "fast-no-carving": ("configs/train/fast.yaml", ("occupancy.grid.mask_carving=false",)),
     "fast-dense-adam": ("configs/train/fast.yaml", ("field.grid.sparse_updates=false",)),
     "fast-no-occupancy": ("configs/train/fast.yaml", ("occupancy.enabled=false",)),
+    "fast-no-deferred": ("configs/train/fast.yaml", ("occupancy.deferred_color=false",)),
     "vanilla": ("configs/train/cpu.yaml", ()),
     # The same network with the levers off: fp32, unfused Adam, no empty-space skipping.
     "vanilla-no-levers": ("configs/train/cpu.yaml", ("train.bf16=false", "optimiser.fused=false")),
