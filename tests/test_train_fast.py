@@ -60,3 +60,24 @@ def test_fast_resume_across_an_upsampling_equals_an_uninterrupted_run(blob_datas
         assert torch.equal(_params(resumed.state), _params(straight.state))
         for key, value in straight.state.occupancy.state_dict().items():
             assert torch.equal(resumed.state.occupancy.state_dict()[key], value), key
+
+
+def test_fast_config_learns_the_blob_through_the_carved_grid(blob_dataset, tmp_path):
+    """Real learning on the fast path: the grid field through the occupancy grid, deferred
+    colour, row-sparse Adam -- 150 steps reach far above a constant colour (measured: 37.5 dB
+    against 13.4 dB). The blob's Gaussian tails leave no pixel transparent, so the masks carve
+    nothing here (carving itself: tests/test_occupancy.py)."""
+    from nerf.evaluate import evaluate_run
+
+    config = _fast(
+        blob_dataset,
+        "train.max_steps=150",
+        "field.grid.upsample_steps=[40]",
+        "field.grid.upsample_progress=null",
+    )
+    result = train(config, tmp_path / "run", echo=lambda m: None)
+    assert result.step == 150 and result.state.occupancy.occupied_fraction < 1.0
+    report = evaluate_run(tmp_path / "run", progress=False, video_frames=0)
+    baseline = report["baseline_constant_colour_psnr"]
+    assert report["mean"]["psnr"] > baseline + 15.0, (report["mean"], baseline)
+    assert report["mean"]["ssim"] > 0.9
