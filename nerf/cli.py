@@ -164,7 +164,13 @@ def _print_report(report: dict) -> None:
     print(
         f"{report['split']}: PSNR {mean['psnr']:.2f} dB, SSIM {mean['ssim']:.4f} over "
         f"{report['n_views']} views (best constant colour: "
-        f"{report['baseline_constant_colour_psnr']:.2f} dB); report {report['path']}"
+        f"{report['baseline_constant_colour_psnr']:.2f} dB"
+        + (
+            ""
+            if report.get("noise_ceiling_psnr") is None
+            else f", ground-truth noise ceiling: {report['noise_ceiling_psnr']:.2f} dB"
+        )
+        + f"); report {report['path']}"
     )
 
 

@@ -16,7 +16,8 @@ over ``eval.background`` (white: the Blender synthetic convention), and writes::
 PSNR is on ``[0, 1]`` colours (predictions clamped), averaged over views; SSIM is
 :func:`nerf.metrics.ssim`, the Gaussian-window SSIM of the NeRF papers and scikit-image. The
 report also gives the PSNR of the best constant colour per view (each view's mean colour), the
-floor a model has to beat to have learned anything.
+floor a model has to beat to have learned anything, and for path-traced ground truth the
+ceiling its own Monte Carlo noise puts on any model (:func:`noise_psnr_ceiling`).
 """
 
 from __future__ import annotations
@@ -73,7 +74,10 @@ def constant_colour_psnr(images: torch.Tensor) -> float:
 
 
 def noise_psnr_ceiling(
-    root: str | os.PathLike, split: str = "test", background: float = 1.0
+    root: str | os.PathLike,
+    split: str = "test",
+    background: float | torch.Tensor = 1.0,
+    max_views: int | None = None,
 ) -> float | None:
     """The PSNR a perfect model would score against a Monte Carlo rendered split, or ``None``.
 
@@ -84,7 +88,8 @@ def noise_psnr_ceiling(
     image against the stored one; the ceiling is ``-10 log10`` of it per view, averaged over the
     views as PSNR is. Alpha noise is not included, so this is an upper bound on any model's
     expected PSNR. ``None`` when the split has no standard-error images (deterministic renders,
-    photographs).
+    photographs). ``background`` is a grey level or an RGB ``(3,)``; ``max_views`` limits the
+    average to the first views (as an evaluation of fewer views does).
     """
     from .io import read_image
 
@@ -92,7 +97,8 @@ def noise_psnr_ceiling(
     path = root / f"transforms_{split}.json"
     if not path.is_file():
         return None
-    frames = json.loads(path.read_text()).get("frames", [])
+    frames = json.loads(path.read_text()).get("frames", [])[:max_views]
+    background = torch.as_tensor(background, dtype=torch.float64)
     ceilings = []
     for frame in frames:
         stem = root / frame.get("file_path", "")
@@ -263,6 +269,13 @@ def evaluate_run(
         "n_views": n_views,
         "mean": {"psnr": sum(psnrs) / n_views, "ssim": sum(ssims) / n_views},
         "baseline_constant_colour_psnr": constant_colour_psnr(torch.stack(truths)),
+        # What a perfect model would score against Monte Carlo ground truth (None: no stderr
+        # images, or downscaled images whose noise the full-size stderr does not describe).
+        "noise_ceiling_psnr": (
+            noise_psnr_ceiling(config.data.path, split, background, n_views)
+            if config.data.downscale == 1
+            else None
+        ),
         "views": views,
         "background": eval_cfg.background,
         "image_size": [images.width, images.height],
