@@ -254,7 +254,7 @@ class OccupancyGrid(nn.Module):
     def _index_to_point(
         self, flat: torch.Tensor, res: int, jitter: torch.Tensor | None
     ) -> torch.Tensor:
-        ijk = torch.stack([flat // (res * res), (flat // res) % res, flat % res], dim=-1).float()
+        ijk = _unravel(flat, res).float()
         if jitter is not None:
             ijk = ijk + jitter
         return self.aabb[:3] + ijk * self.cell_size
@@ -348,25 +348,20 @@ class OccupancyGrid(nn.Module):
         footprint is the rectangle around its projected corners widened by one pixel, and a cell
         with a corner behind a camera marks the whole image.
         """
-        res = self.resolution
         remaining = (~self.carved).reshape(-1).nonzero()[:, 0]
-        device = self.aabb.device
+        res, device = self.resolution, self.aabb.device
         marked = torch.zeros(c2w.shape[0], height, width, dtype=torch.bool, device=device)
         if remaining.numel() == 0:
             return marked
-        ijk = torch.stack([remaining // (res * res), (remaining // res) % res, remaining % res], -1)
-        points = self.aabb[:3] + (ijk[:, None, :] + _CELL_CORNERS.to(device)).float() * (
-            self.cell_size
-        )
         for view in range(c2w.shape[0]):
-            uv, z = project_points(points, intrinsics[view], c2w[view])  # (n, 8, 2), (n, 8)
-            if bool((z.amin(dim=1) <= 1e-6).any()):
+            u_lo, u_hi, v_lo, v_hi, z_min = _cell_footprints(
+                self.aabb, res, remaining, intrinsics[view], c2w[view], margin=1
+            )
+            if bool((z_min <= 1e-6).any()):
                 marked[view] = True
                 continue
-            c0 = (torch.floor(uv[..., 0].amin(dim=1)) - 1).clamp(0, width).long()
-            c1 = (torch.floor(uv[..., 0].amax(dim=1)) + 2).clamp(0, width).long()
-            r0 = (torch.floor(uv[..., 1].amin(dim=1)) - 1).clamp(0, height).long()
-            r1 = (torch.floor(uv[..., 1].amax(dim=1)) + 2).clamp(0, height).long()
+            c0, c1 = u_lo.clamp(0, width).long(), (u_hi + 1).clamp(0, width).long()
+            r0, r1 = v_lo.clamp(0, height).long(), (v_hi + 1).clamp(0, height).long()
             # Rectangles [r0, r1) x [c0, c1) through a 2-D difference array and two cumsums.
             diff = torch.zeros(height + 1, width + 1, dtype=torch.int32, device=device)
             ones = torch.ones_like(r0, dtype=torch.int32)
@@ -551,6 +546,40 @@ def render_rays_occupancy(
     return render_packed(field_fn, rays, samples, bg, far=far, autocast=autocast)
 
 
+def _unravel(flat: torch.Tensor, res: int) -> torch.Tensor:
+    """Cell (or vertex) coordinates ``(N, 3)`` of flat indices ``(i R + j) R + k``."""
+    return torch.stack([flat // (res * res), (flat // res) % res, flat % res], dim=-1)
+
+
+def _cell_footprints(
+    aabb: torch.Tensor,
+    res: int,
+    cells: torch.Tensor,
+    intrinsics: Intrinsics,
+    c2w: torch.Tensor,
+    margin: int,
+) -> tuple[torch.Tensor, ...]:
+    """Pixel rectangles covering the projections of cells of a ``res^3`` grid over ``aabb``.
+
+    A cell's projection lies in the rectangle around its eight projected corners (for a cell in
+    front of the camera); the pixels meeting it are columns ``floor(u_min) .. floor(u_max)`` and
+    rows ``floor(v_min) .. floor(v_max)``, widened by ``margin``.
+
+    Returns:
+        ``(u_lo, u_hi, v_lo, v_hi, z_min)``, each ``(N,)``: inclusive pixel bounds (floats, not
+        clipped to the image) and the smallest corner depth (a cell with ``z_min <= 0`` reaches
+        behind the camera and its rectangle means nothing).
+    """
+    cell_size = (aabb[3:] - aabb[:3]) / res
+    corners = _unravel(cells, res)[:, None, :] + _CELL_CORNERS.to(cells.device)
+    uv, z = project_points(aabb[:3] + corners.float() * cell_size, intrinsics, c2w)
+    u_lo = torch.floor(uv[..., 0].amin(dim=1)) - margin
+    u_hi = torch.floor(uv[..., 0].amax(dim=1)) + margin
+    v_lo = torch.floor(uv[..., 1].amin(dim=1)) - margin
+    v_hi = torch.floor(uv[..., 1].amax(dim=1)) + margin
+    return u_lo, u_hi, v_lo, v_hi, z.amin(dim=1)
+
+
 def _visual_hull(
     aabb: torch.Tensor,
     res: int,
@@ -571,12 +600,10 @@ def _visual_hull(
     if res % 2 == 0 and res >= 32:
         parents = _visual_hull(aabb, res // 2, alpha, c2w, intrinsics, mask_alpha, margin)
         half = res // 2
-        pijk = torch.stack([parents // (half * half), (parents // half) % half, parents % half], -1)
-        ijk = (2 * pijk[:, None, :] + offsets).reshape(-1, 3)
+        ijk = (2 * _unravel(parents, half)[:, None, :] + offsets).reshape(-1, 3)
         remaining = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
     else:
         remaining = torch.arange(res**3, device=device)
-    cell_size = (aabb[3:] - aabb[:3]) / res
     height, width = alpha.shape[1:]
     for view in range(alpha.shape[0]):
         if remaining.numel() == 0:
@@ -585,14 +612,10 @@ def _visual_hull(
         # Summed-area table with a zero row and column in front: sat[i, j] = sum over rows < i
         # and columns < j.
         sat = F.pad(opaque.cumsum(0).cumsum(1), (1, 0, 1, 0))
-        ijk = torch.stack([remaining // (res * res), (remaining // res) % res, remaining % res], -1)
-        points = aabb[:3] + (ijk[:, None, :] + offsets).float() * cell_size
-        uv, z = project_points(points, intrinsics[view], c2w[view])  # (n, 8, 2), (n, 8)
-        u_lo = torch.floor(uv[..., 0].amin(dim=1)) - margin
-        u_hi = torch.floor(uv[..., 0].amax(dim=1)) + margin
-        v_lo = torch.floor(uv[..., 1].amin(dim=1)) - margin
-        v_hi = torch.floor(uv[..., 1].amax(dim=1)) + margin
-        valid = (z.amin(dim=1) > 1e-6) & (u_lo >= 0) & (v_lo >= 0)
+        u_lo, u_hi, v_lo, v_hi, z_min = _cell_footprints(
+            aabb, res, remaining, intrinsics[view], c2w[view], margin
+        )
+        valid = (z_min > 1e-6) & (u_lo >= 0) & (v_lo >= 0)
         valid &= (u_hi <= width - 1) & (v_hi <= height - 1)
         # Inclusive pixel rectangle [u_lo, u_hi] x [v_lo, v_hi] (columns u, rows v).
         c0 = u_lo.clamp(0, width - 1).long()
