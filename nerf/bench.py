@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -42,7 +43,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .fields import NeRFField
 from .grid_fields import GridField, GridFieldOptions
+from .runtime import set_memory_retention
 
 __all__ = [
     "CONFIGS",
@@ -52,6 +55,7 @@ __all__ = [
     "main",
     "matmul_roofline",
     "time_to_quality",
+    "training_matmuls",
 ]
 
 THRESHOLDS_DB = (25.0, 28.0, 30.0)
@@ -132,6 +136,30 @@ def linear_flops(module: nn.Module, n_points: int) -> tuple[float, list[tuple[in
     return float(sum(2 * m * k * n for m, k, n in shapes)), shapes
 
 
+def training_matmuls(field: NeRFField, n_points: int) -> list[tuple[int, int, int]]:
+    """The ``(M, K, N)`` matrix products of one forward + backward pass of a NeRF MLP over
+    ``n_points`` points: per layer the forward ``X W^T`` ``(n, in, out)``, the weight gradient
+    ``G^T X`` ``(out, n, in)`` and the input gradient ``G W`` ``(n, out, hidden)`` -- the latter
+    only for the hidden-state part of the input, since the encodings need no gradient."""
+    width = field.options.width
+    layers = []  # (linear, hidden part of its input)
+    for i, layer in enumerate(field.trunk):
+        layers.append((layer, 0 if i == 0 else width))
+    layers.append((field.density_head, width))
+    if field.options.view_dependent:
+        layers += [(field.feature, width), (field.color_hidden, width)]
+        layers.append((field.color_out, field.color_out.in_features))
+    else:
+        layers.append((field.color_out, width))
+    shapes = []
+    for layer, hidden in layers:
+        k, n = layer.in_features, layer.out_features
+        shapes += [(n_points, k, n), (n, n_points, k)]
+        if hidden:
+            shapes.append((n_points, n, hidden))
+    return shapes
+
+
 def _autocast_factory(bf16: bool):
     if not bf16:
         return None
@@ -148,8 +176,9 @@ def field_throughput(
 ) -> dict[str, Any]:
     """Forward + backward time of a field on ``n_points`` random points and its linear FLOP/s.
 
-    The FLOPs counted are those of the linear layers: ``2 M K N`` forward and twice that
-    backward (input and weight gradients), i.e. ``3x`` the forward.
+    The FLOPs counted are those of the matrix products the pass needs: for a NeRF MLP the
+    products of :func:`training_matmuls`, otherwise ``3x`` the forward FLOPs of the linear
+    layers (forward, input and weight gradients).
     """
     g = torch.Generator().manual_seed(0)
     lo, hi = torch.tensor(aabb[:3]), torch.tensor(aabb[3:])
@@ -165,14 +194,18 @@ def field_throughput(
         field_module.zero_grad(set_to_none=True)
 
     t = _time(step, reps, warmup=1)
-    flops, _ = linear_flops(field_module, n_points)
+    if isinstance(field_module, NeRFField):
+        flops = sum(2.0 * m * k * n for m, k, n in training_matmuls(field_module, n_points))
+    else:
+        flops = 3 * linear_flops(field_module, n_points)[0]
     return {
         "n_points": n_points,
         "bf16": bf16,
+        "fused": bool(getattr(getattr(field_module, "options", None), "fused", False)),
         "seconds": t["median"],
         "seconds_min": t["min"],
         "points_per_second": n_points / t["median"],
-        "linear_gflops": 3 * flops / t["median"] / 1e9 if flops else None,
+        "linear_gflops": flops / t["median"] / 1e9 if flops else None,
     }
 
 
@@ -278,7 +311,15 @@ CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "fast-no-deferred": ("configs/train/fast.yaml", ("occupancy.deferred_color=false",)),
     "vanilla": ("configs/train/cpu.yaml", ()),
     # The same network with the levers off: fp32, unfused Adam, no empty-space skipping.
-    "vanilla-no-levers": ("configs/train/cpu.yaml", ("train.bf16=false", "optimiser.fused=false")),
+    "vanilla-no-levers": (
+        "configs/train/cpu.yaml",
+        (
+            "train.bf16=false",
+            "optimiser.fused=false",
+            "field.mlp.fused=false",
+            "train.retain_memory=false",
+        ),
+    ),
     # The same network marched through the occupancy grid (one network, packed samples).
     "vanilla-occupancy": (
         "configs/train/cpu.yaml",
@@ -337,6 +378,7 @@ def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int)
         config = load_config(config_path, [*overrides, *_QUICK.get(config.field.kind, ())])
     dataset = load_dataset(data_path, val_split=None, fallback_val_split=None)
     config = resolve_config(config, dataset)
+    set_memory_retention(config.train.retain_memory)
     state = create_state(config, dataset.train)
     cameras = dataset.train.camera_tensor()
 
@@ -398,18 +440,25 @@ def _markdown(report: dict[str, Any]) -> str:
             "",
             "## Field forward + backward",
             "",
-            "| field | bf16 | points | ms | Mpoints/s | linear GFLOP/s | % of bf16 roofline |",
-            "|---|---|---|---|---|---|---|",
+            "Matmul GFLOP/s count the products the pass needs (forward, weight and hidden-input"
+            " gradients); the roofline is the time of those products at the best bf16 rate of"
+            " each shape (table above). Times are medians (best in brackets).",
+            "",
+            "| field | bf16 | fused | points | ms | Mpoints/s | matmul GFLOP/s "
+            "| % of bf16 roofline |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in report["fields"]:
             gf = r["linear_gflops"]
-            frac = f"{100 * r['roofline_fraction']:.0f}" if r.get("roofline_fraction") else "-"
+            frac = "-"
+            if r.get("roofline_fraction"):
+                frac = (
+                    f"{100 * r['roofline_fraction']:.0f} ({100 * r['roofline_fraction_best']:.0f})"
+                )
             lines.append(
-                f"| {r['name']} | {r['bf16']} | {r['n_points']} | {1e3 * r['seconds']:.0f} | "
-                f"{r['points_per_second'] / 1e6:.2f} | {gf:.0f} | {frac} |"
-                if gf
-                else f"| {r['name']} | {r['bf16']} | {r['n_points']} | {1e3 * r['seconds']:.0f} | "
-                f"{r['points_per_second'] / 1e6:.2f} | - | - |"
+                f"| {r['name']} | {r['bf16']} | {r.get('fused', False)} | {r['n_points']} "
+                f"| {1e3 * r['seconds']:.0f} ({1e3 * r['seconds_min']:.0f}) "
+                f"| {r['points_per_second'] / 1e6:.2f} | {f'{gf:.0f}' if gf else '-'} | {frac} |"
             )
     lines += [
         "",
@@ -505,32 +554,28 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _micro(quick: bool) -> tuple[list, list]:
-    from .fields import NeRFField, NeRFFieldOptions
+    """Roofline at every matrix product the MLPs' training pass runs, and field timings."""
+    from .config import load_config
+    from .fields import NeRFFieldOptions
 
     n = 4096 if quick else 65536
-    cpu_mlp = NeRFFieldOptions(
-        depth=4,
-        width=128,
-        skips=[2],
-        position_frequencies=8,
-        direction_frequencies=3,
-        head_width=64,
-    )
     candidates = {
         "mlp 8x256 (paper)": NeRFFieldOptions(),
-        "mlp 4x128 (cpu)": cpu_mlp,
+        "mlp 4x128 (cpu.yaml)": load_config(REPO / "configs/train/cpu.yaml").field.mlp,
     }
     if quick:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
-    shapes = set()
+    shapes: set[tuple[int, int, int]] = set()
     fields = []
+    # (bf16, fused): fp32 module code, bf16 autocast module code, bf16 fused kernels.
+    variants = ((False, False), (True, False), (True, True))
     for name, opts in candidates.items():
         torch.manual_seed(0)
-        module = NeRFField(opts)
-        _, layer_shapes = linear_flops(module, n)
-        shapes.update(layer_shapes)
-        for bf16 in (False, True):
-            record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 5)
+        module = NeRFField(dataclasses.replace(opts))
+        shapes.update(training_matmuls(module, n))
+        for bf16, fused in variants:
+            module.options.fused = fused
+            record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 7)
             fields.append({"name": name, **record})
     res = 24 if quick else 128
     grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
@@ -539,13 +584,13 @@ def _micro(quick: bool) -> tuple[list, list]:
     roofline = matmul_roofline(sorted(shapes), reps=3 if quick else 10)
     best = {tuple(r["shape"]): r["bf16_gflops"] for r in roofline}
     for record in fields:
-        if record.get("linear_gflops") and record["name"] in candidates:
-            torch.manual_seed(0)
-            _, layer_shapes = linear_flops(NeRFField(candidates[record["name"]]), n)
-            flops = [2 * m * k * nn_ for m, k, nn_ in layer_shapes]
-            # The roofline of the whole network: its FLOPs at each layer's own best rate.
-            seconds = sum(f / (best[s] * 1e9) for f, s in zip(flops, layer_shapes, strict=True))
-            record["roofline_fraction"] = record["linear_gflops"] / (sum(flops) / seconds / 1e9)
+        if record["name"] in candidates:
+            products = training_matmuls(NeRFField(candidates[record["name"]]), n)
+            # The roofline time of the pass: every product at the best bf16 rate of its shape.
+            seconds = sum(2.0 * m * k * nn_ / (best[(m, k, nn_)] * 1e9) for m, k, nn_ in products)
+            record["roofline_seconds"] = seconds
+            record["roofline_fraction"] = seconds / record["seconds"]
+            record["roofline_fraction_best"] = seconds / record["seconds_min"]
     return roofline, fields
 
 
@@ -561,6 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}
     report["arguments"] = {k: str(v) for k, v in vars(args).items()}
     if not args.skip_micro:
+        set_memory_retention(True)  # as in training (train.retain_memory)
         report["roofline"], report["fields"] = _micro(args.quick)
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     for data_path in args.datasets:

@@ -236,6 +236,9 @@ class TrainLoopConfig:
     """Evaluate the fields under bfloat16 autocast (AMX/AVX-512 CPUs); compositing stays float32."""
     threads: int | None = None
     """``torch.set_num_threads`` for the run; ``null`` keeps PyTorch's default (physical cores)."""
+    retain_memory: bool = True
+    """Keep freed memory in the process for the next step (glibc ``mallopt``; see
+    :mod:`nerf.runtime`): no page faults on every step's activations, about 7 % faster."""
     deterministic: bool = True
     """``torch.use_deterministic_algorithms`` (warn-only): same seed and threads, same result."""
 

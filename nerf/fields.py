@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .encoding import PositionalEncoding
+from .fused import fused_available, fused_density, fused_forward
 
 __all__ = ["PAPER_NERF_PARAMETERS", "NeRFField", "NeRFFieldOptions"]
 
@@ -45,6 +46,10 @@ class NeRFFieldOptions:
     """``relu`` (paper) or ``softplus`` (smoother gradients when density starts at zero)."""
     density_bias: float = 0.0
     """Added to the raw density before the activation; negative values start the scene empty."""
+    fused: bool = True
+    """Run forward and backward through the hand-fused kernels of :mod:`nerf.fused` (oneDNN
+    linear + ReLU, no concatenations, one autograd node): the same function, about twice as fast
+    under bf16 autocast. Off: plain module code (also used whenever an input needs a gradient)."""
 
     @classmethod
     def paper(cls) -> NeRFFieldOptions:
@@ -113,7 +118,14 @@ class NeRFField(nn.Module):
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """Density ``sigma`` ``(...)`` at ``positions`` ``(..., 3)``."""
+        if self._use_fused(positions) and not torch.is_grad_enabled():
+            return fused_density(self, positions)
         return self._sigma(self._trunk(positions))
+
+    def _use_fused(self, positions: torch.Tensor, directions: torch.Tensor | None = None) -> bool:
+        return (
+            self.options.fused and positions.numel() > 0 and fused_available(positions, directions)
+        )
 
     def forward(
         self, positions: torch.Tensor, directions: torch.Tensor
@@ -122,6 +134,8 @@ class NeRFField(nn.Module):
 
         Returns: ``(rgb (..., 3) in (0, 1), sigma (...) >= 0)``.
         """
+        if self._use_fused(positions, directions):
+            return fused_forward(self, positions, directions)
         h = self._trunk(positions)
         sigma = self._sigma(h)
         if self.options.view_dependent:

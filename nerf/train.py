@@ -53,6 +53,7 @@ from .models import build_fields
 from .occupancy import OccupancyGrid, render_rays_occupancy
 from .optim import RowSparseAdam, is_row_sparse
 from .render import RenderOptions, background_color, render_rays, render_rays_chunked
+from .runtime import set_memory_retention
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -822,6 +823,7 @@ def train(
     try:
         if config.train.threads is not None:
             torch.set_num_threads(config.train.threads)
+        set_memory_retention(config.train.retain_memory)
         torch.use_deterministic_algorithms(config.train.deterministic, warn_only=True)
         state = create_state(config, dataset.train)
         if checkpoint is not None:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-from nerf.bench import linear_flops, main, matmul_roofline
+from nerf.bench import linear_flops, main, matmul_roofline, training_matmuls
 from nerf.fields import NeRFField, NeRFFieldOptions
 
 
@@ -15,6 +16,23 @@ def test_linear_flops_counts_every_layer():
     flops, shapes = linear_flops(field, 10)
     assert flops == sum(2 * m * k * n for m, k, n in shapes)
     assert len(shapes) == 2 + 1 + 1 + 1 + 1  # trunk, density, feature, colour hidden, colour out
+
+
+def test_training_matmuls_are_the_products_autograd_runs():
+    """Without concatenated inputs (no skips, no view head) autograd's forward + backward runs
+    exactly the products training_matmuls lists: PyTorch's own FLOP counter is the reference."""
+    field = NeRFField(
+        NeRFFieldOptions(depth=3, width=16, skips=[], view_dependent=False, fused=False)
+    )
+    positions = torch.rand(50, 3)
+    with FlopCounterMode(display=False) as counter:
+        rgb, sigma = field(positions, torch.zeros(50, 3))
+        (rgb.sum() + sigma.sum()).backward()
+    products = training_matmuls(field, 50)
+    assert counter.get_total_flops() == sum(2 * m * k * n for m, k, n in products)
+    # Five layers of three products each, less the first layer's input gradient (its input is
+    # the encoding).
+    assert len(products) == 14
 
 
 def test_roofline_reports_both_dtypes():

@@ -1,0 +1,262 @@
+"""A hand-fused forward and backward pass of the NeRF MLP: one autograd node per field call.
+
+Under ``torch.autocast`` a CPU-sized NeRF MLP (4 x 128) spends less than half of its training
+step in matrix products. The rest is memory traffic around them: the skip and colour-head
+concatenations, which autocast promotes to float32 and casts back; bias additions and ReLUs as
+separate passes; and the autograd bookkeeping of some sixty nodes. Measured on 65,536 points
+(2 cores, AMX): the matrix products take 75 ms of a 197 ms step.
+
+This module computes the same function with the same parameters, but:
+
+* every linear layer and its ReLU is one oneDNN call (``mkldnn._linear_pointwise``: bias and
+  activation fused into the matmul epilogue); where oneDNN is missing, ``addmm`` + ``relu_``;
+* the skip layer and the colour layer split their weight instead of concatenating their input
+  (``W [h, e] = W_h h + W_e e``, accumulated in place);
+* activations are kept in the compute dtype (bfloat16 under CPU autocast, else float32) and the
+  backward pass is written out: ``threshold_backward`` on the stored ReLU outputs, weight
+  gradients ``G^T X`` and bias gradients ``sum(G)`` per layer, no gradient for the inputs;
+* ``sigma`` and ``rgb`` are returned in float32 (their activations run in float32).
+
+:class:`~nerf.fields.NeRFField` uses it when ``fused`` is set, the inputs need no gradient and
+the tensors live on the CPU; otherwise it runs its module code. In float32 the two agree to
+rounding (``tests/test_fused.py``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    from .fields import NeRFField
+
+__all__ = ["fused_available", "fused_density", "fused_forward"]
+
+_HAS_LINEAR_POINTWISE = torch.backends.mkldnn.is_available() and hasattr(
+    torch.ops.mkldnn, "_linear_pointwise"
+)
+
+
+def fused_available(positions: torch.Tensor, directions: torch.Tensor | None = None) -> bool:
+    """Whether :func:`fused_forward` applies: CPU tensors that need no gradient."""
+    tensors = [positions] if directions is None else [positions, directions]
+    return all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+
+
+def compute_dtype() -> torch.dtype:
+    """bfloat16 inside a bfloat16 CPU autocast region, else float32."""
+    if torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16:
+        return torch.bfloat16
+    return torch.float32
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
+    """``x W^T + b``, then ReLU if asked, in one oneDNN call where available."""
+    if _HAS_LINEAR_POINTWISE:
+        return torch.ops.mkldnn._linear_pointwise(
+            x, weight, bias, "relu" if relu else "none", [], ""
+        )
+    out = torch.addmm(bias, x, weight.t())
+    return out.relu_() if relu else out
+
+
+def _relu_backward(grad: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.threshold_backward(grad, output, 0)
+
+
+class _Weights:
+    """The field's parameters cast to the compute dtype, with the skip / colour weights split
+    into the block that multiplies the hidden state and the block that multiplies an encoding."""
+
+    def __init__(self, field: NeRFField, dtype: torch.dtype) -> None:
+        def cast(t: torch.Tensor) -> torch.Tensor:
+            return t.detach().to(dtype).contiguous()
+
+        width = field.options.width
+        self.trunk = []  # (W_h or None, W_e or None, b) per layer
+        for i, layer in enumerate(field.trunk):
+            w, b = cast(layer.weight), cast(layer.bias)
+            if i == 0:
+                self.trunk.append((None, w, b))
+            elif i in field.skips:
+                self.trunk.append((w[:, :width].contiguous(), w[:, width:].contiguous(), b))
+            else:
+                self.trunk.append((w, None, b))
+        self.density = (cast(field.density_head.weight), cast(field.density_head.bias))
+        self.view_dependent = field.options.view_dependent
+        if self.view_dependent:
+            self.feature = (cast(field.feature.weight), cast(field.feature.bias))
+            w = cast(field.color_hidden.weight)
+            self.color_hidden = (
+                w[:, :width].contiguous(),
+                w[:, width:].contiguous(),
+                cast(field.color_hidden.bias),
+            )
+        self.color_out = (cast(field.color_out.weight), cast(field.color_out.bias))
+
+
+def _parameters(field: NeRFField) -> list[torch.nn.Parameter]:
+    """The field's parameters in the order :class:`_FusedNeRF` returns their gradients."""
+    params = []
+    for layer in field.trunk:
+        params += [layer.weight, layer.bias]
+    params += [field.density_head.weight, field.density_head.bias]
+    if field.options.view_dependent:
+        params += [field.feature.weight, field.feature.bias]
+        params += [field.color_hidden.weight, field.color_hidden.bias]
+    params += [field.color_out.weight, field.color_out.bias]
+    return params
+
+
+def _trunk(field: NeRFField, weights: _Weights, encoded: torch.Tensor) -> list[torch.Tensor]:
+    """The ReLU outputs of every trunk layer."""
+    hidden: list[torch.Tensor] = []
+    for i, (w_h, w_e, b) in enumerate(weights.trunk):
+        if i == 0:
+            h = _linear(encoded, w_e, b, relu=True)
+        elif w_e is None:
+            h = _linear(hidden[-1], w_h, b, relu=True)
+        else:
+            h = _linear(encoded, w_e, b, relu=False).addmm_(hidden[-1], w_h.t()).relu_()
+        hidden.append(h)
+    return hidden
+
+
+def _sigma(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
+    raw = raw + field.options.density_bias
+    return F.relu(raw) if field.options.density_activation == "relu" else F.softplus(raw)
+
+
+def _sigma_derivative(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
+    raw = raw + field.options.density_bias
+    if field.options.density_activation == "relu":
+        return (raw > 0).to(raw.dtype)
+    return torch.sigmoid(raw)
+
+
+class _FusedNeRF(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, positions, directions, field, dtype, *params):
+        with torch.autocast("cpu", enabled=False):
+            weights = _Weights(field, dtype)
+            encoded = field.position_encoding(positions).to(dtype)
+            hidden = _trunk(field, weights, encoded)
+            h = hidden[-1]
+            w_d, b_d = weights.density
+            raw = torch.addmm(b_d, h, w_d.t())[:, 0].float()
+            sigma = _sigma(field, raw)
+            if weights.view_dependent:
+                w_f, b_f = weights.feature
+                feature = _linear(h, w_f, b_f, relu=False)
+                w_cf, w_cd, b_c = weights.color_hidden
+                dir_encoded = field.direction_encoding(directions).to(dtype)
+                color = _linear(feature, w_cf, b_c, relu=False)
+                color.addmm_(dir_encoded, w_cd.t()).relu_()
+                head_input = color
+            else:
+                feature = dir_encoded = None
+                head_input = h
+            w_o, b_o = weights.color_out
+            rgb = torch.sigmoid(torch.addmm(b_o, head_input, w_o.t()).float())
+        ctx.field, ctx.weights = field, weights
+        ctx.save_for_backward(encoded, *hidden)
+        ctx.extra = (raw, feature, dir_encoded, head_input, rgb)
+        return rgb, sigma
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_sigma):
+        field, weights = ctx.field, ctx.weights
+        encoded, *hidden = ctx.saved_tensors
+        raw, feature, dir_encoded, head_input, rgb = ctx.extra
+        dtype = encoded.dtype
+        h = hidden[-1]
+        grads: list[torch.Tensor | None] = []  # in reverse parameter order, then reversed
+
+        def linear_grads(grad_out: torch.Tensor, *inputs: torch.Tensor) -> None:
+            """Append ``(dL/db, dL/dW)`` (reverse order) of a layer fed ``cat(inputs)``."""
+            parts = [grad_out.t().mm(x) for x in inputs]
+            grads.append(grad_out.sum(0))
+            grads.append(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
+
+        grad_h = None
+        if grad_rgb is not None:
+            grad_logits = (grad_rgb * rgb * (1.0 - rgb)).to(dtype)
+            w_o, _ = weights.color_out
+            linear_grads(grad_logits, head_input)
+            grad_head = grad_logits.mm(w_o)
+            if weights.view_dependent:
+                grad_color = _relu_backward(grad_head, head_input)
+                w_cf, _, _ = weights.color_hidden
+                linear_grads(grad_color, feature, dir_encoded)
+                grad_feature = grad_color.mm(w_cf)
+                w_f, _ = weights.feature
+                linear_grads(grad_feature, h)
+                grad_h = grad_feature.mm(w_f)
+            else:
+                grad_h = grad_head
+        elif weights.view_dependent:
+            grads += [None] * 6
+        else:
+            grads += [None] * 2
+        if grad_sigma is not None:
+            grad_raw = (grad_sigma * _sigma_derivative(field, raw)).to(dtype)[:, None]
+            w_d, _ = weights.density
+            linear_grads(grad_raw, h)
+            grad_h = grad_raw.mm(w_d) if grad_h is None else grad_h.addmm_(grad_raw, w_d)
+        else:
+            grads += [None, None]
+        for i in reversed(range(len(hidden))):
+            if grad_h is None:
+                grads += [None, None]
+                continue
+            grad_pre = _relu_backward(grad_h, hidden[i])
+            w_h, _, _ = weights.trunk[i]
+            if i == 0:
+                linear_grads(grad_pre, encoded)
+            elif i in field.skips:
+                linear_grads(grad_pre, hidden[i - 1], encoded)
+            else:
+                linear_grads(grad_pre, hidden[i - 1])
+            grad_h = grad_pre.mm(w_h) if i > 0 else None
+        grads.reverse()
+        params = [g if g is None else g.float() for g in grads]
+        params = [
+            g if g is None else g.reshape(p.shape)
+            for g, p in zip(params, _parameters(field), strict=True)
+        ]
+        return (None, None, None, None, *params)
+
+
+def fused_forward(
+    field: NeRFField, positions: torch.Tensor, directions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``field(positions, directions)`` through the fused kernels: ``(rgb, sigma)`` in float32.
+
+    Args:
+        field: a :class:`~nerf.fields.NeRFField`.
+        positions: ``(..., 3)`` points (no gradient).
+        directions: ``(..., 3)`` unit view directions (no gradient).
+    """
+    shape = positions.shape[:-1]
+    rgb, sigma = _FusedNeRF.apply(
+        positions.reshape(-1, 3).float(),
+        directions.reshape(-1, 3).float(),
+        field,
+        compute_dtype(),
+        *_parameters(field),
+    )
+    return rgb.reshape(*shape, 3), sigma.reshape(shape)
+
+
+def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
+    """``field.density(positions)`` through the fused kernels, without gradients."""
+    dtype = compute_dtype()
+    with torch.no_grad(), torch.autocast("cpu", enabled=False):
+        weights = _Weights(field, dtype)
+        encoded = field.position_encoding(positions.reshape(-1, 3).float()).to(dtype)
+        h = _trunk(field, weights, encoded)[-1]
+        w_d, b_d = weights.density
+        raw = torch.addmm(b_d, h, w_d.t())[:, 0].float()
+        return _sigma(field, raw).reshape(positions.shape[:-1])

@@ -1,0 +1,94 @@
+"""The hand-fused NeRF MLP (nerf.fused) against the module code it replaces."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nerf import NeRFField, NeRFFieldOptions
+
+
+def _inputs(n: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    positions = 3.0 * torch.rand(n, 3, generator=g) - 1.5
+    directions = F.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    return positions, directions, torch.randn(n, 3, generator=g), torch.randn(n, generator=g)
+
+
+def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
+    """Outputs and parameter gradients of a random linear functional of (rgb, sigma)."""
+    positions, directions, w_rgb, w_sigma = _inputs(n)
+    field.options.fused = fused
+    field.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        rgb, sigma = field(positions, directions)
+    ((rgb.float() * w_rgb).sum() + (sigma.float() * w_sigma).sum()).backward()
+    grads = [p.grad.clone() for p in field.parameters()]
+    return rgb.detach().float(), sigma.detach().float(), grads
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(depth=4, width=32, skips=[2], density_activation="softplus", density_bias=-0.5),
+        dict(depth=3, width=24, skips=[1, 2], density_activation="relu", view_dependent=False),
+        dict(depth=2, width=16, skips=[], head_width=8, position_frequencies=0),
+    ],
+    ids=["skip-softplus", "two-skips-relu-no-view", "no-skip-no-encoding"],
+)
+def test_fused_float32_equals_module_code(options):
+    torch.manual_seed(0)
+    field = NeRFField(NeRFFieldOptions(**options))
+    rgb_ref, sigma_ref, grads_ref = _run(field, fused=False, bf16=False)
+    rgb, sigma, grads = _run(field, fused=True, bf16=False)
+    torch.testing.assert_close(rgb, rgb_ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(sigma, sigma_ref, rtol=1e-5, atol=1e-6)
+    names = [name for name, _ in field.named_parameters()]
+    for name, g, g_ref in zip(names, grads, grads_ref, strict=True):
+        scale = g_ref.abs().max().clamp_min(1e-12)
+        assert (g - g_ref).abs().max() / scale < 1e-5, name
+
+
+def test_fused_bf16_is_as_accurate_as_autocast():
+    """Against the float32 gradient, the fused bf16 pass errs no more than autocast does (both
+    round the same operands to bf16; measured: 0.2-7 % relative error per parameter for both,
+    the deep trunk layers worst, where ReLU masks flip)."""
+    torch.manual_seed(1)
+    field = NeRFField(NeRFFieldOptions(depth=4, width=64, skips=[2], head_width=32))
+    rgb_ref, sigma_ref, exact = _run(field, fused=False, bf16=False, n=2000)
+    _, _, autocast = _run(field, fused=False, bf16=True, n=2000)
+    rgb, sigma, fused = _run(field, fused=True, bf16=True, n=2000)
+    assert (rgb - rgb_ref).abs().max() < 2e-2
+    assert ((sigma - sigma_ref).abs() / (1 + sigma_ref.abs())).max() < 3e-2
+    for g_exact, g_auto, g_fused in zip(exact, autocast, fused, strict=True):
+        norm = g_exact.norm()
+        err_fused = ((g_fused - g_exact).norm() / norm).item()
+        err_auto = ((g_auto - g_exact).norm() / norm).item()
+        assert err_fused < 0.15
+        assert err_fused < 1.5 * err_auto + 5e-3
+
+
+def test_fused_density_equals_module_density():
+    torch.manual_seed(2)
+    field = NeRFField(NeRFFieldOptions(depth=3, width=32, skips=[1], density_bias=-0.2))
+    positions, *_ = _inputs(300)
+    field.options.fused = False
+    reference = field.density(positions)
+    field.options.fused = True
+    with torch.no_grad():
+        fused = field.density(positions)
+        _, sigma = field(positions, F.normalize(positions, dim=-1))
+    torch.testing.assert_close(fused, reference.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(sigma, reference.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_inputs_that_need_gradients_take_the_module_path():
+    """The fused pass gives no input gradients, so such calls must not use it."""
+    torch.manual_seed(3)
+    field = NeRFField(NeRFFieldOptions(depth=2, width=16, skips=[]))
+    positions, directions, *_ = _inputs(50)
+    positions = positions.clone().requires_grad_(True)
+    rgb, sigma = field(positions, directions)
+    (sigma.sum() + rgb.sum()).backward()
+    assert positions.grad is not None and positions.grad.abs().sum() > 0
+    empty = field(torch.zeros(0, 3), torch.zeros(0, 3))
+    assert empty[0].shape == (0, 3) and empty[1].shape == (0,)
