@@ -45,11 +45,13 @@ from torch import nn
 
 from .fields import NeRFField
 from .grid_fields import GridField, GridFieldOptions
+from .io import atomic_write_text
 from .runtime import set_memory_retention
 
 __all__ = [
     "CONFIGS",
     "field_throughput",
+    "lever_speedups",
     "linear_flops",
     "machine_info",
     "main",
@@ -240,6 +242,8 @@ def time_to_quality(
     eval_every_seconds: float,
     max_steps: int | None = None,
     max_test_views: int | None = None,
+    curve_views: int | None = None,
+    eval_growth: float = 0.0,
     thresholds: Sequence[float] = THRESHOLDS_DB,
     setup_seconds: float = 0.0,
 ) -> dict[str, Any]:
@@ -256,12 +260,21 @@ def time_to_quality(
         eval_every_seconds: training seconds between evaluations.
         max_steps: optional step limit.
         max_test_views: evaluate on the first views only (``None``: all).
+        curve_views: evaluate the curve (and so the times to quality) on the first views only,
+            the final PSNR on ``max_test_views``; ``None``: the same views for both.
+        eval_growth: space evaluations by ``max(eval_every_seconds, eval_growth * elapsed)``:
+            a constant relative precision of the times to quality over long budgets.
         setup_seconds: training time already spent when the first step starts.
 
     Returns:
         ``{"curve": [[seconds, step, psnr], ...], "time_to": {"25": s or None, ...},
-        "final_psnr", "steps", "train_seconds", "render_ms_per_frame"}``.
+        "time_after": {"25": s, ...}, "final_psnr", "steps", "train_seconds",
+        "render_ms_per_frame"}``. ``time_to`` is the first evaluation at or above the
+        threshold; ``time_after`` the evaluation before it (the threshold was crossed in
+        between), or ``0`` when the first evaluation already reached it.
     """
+    if curve_views is None:
+        curve_views = max_test_views
     elapsed, steps, next_eval = setup_seconds, 0, setup_seconds + eval_every_seconds
     curve = []
     while elapsed < budget_seconds and (max_steps is None or steps < max_steps):
@@ -273,21 +286,23 @@ def time_to_quality(
         elapsed += time.perf_counter() - start
         steps += 1
         if elapsed >= next_eval:
-            curve.append([elapsed, steps, _test_psnr(render_fn, test_images, max_test_views)])
-            next_eval = elapsed + eval_every_seconds
+            curve.append([elapsed, steps, _test_psnr(render_fn, test_images, curve_views)])
+            next_eval = elapsed + max(eval_every_seconds, eval_growth * elapsed)
     start = time.perf_counter()
     final = _test_psnr(render_fn, test_images, max_test_views)
     n_views = len(test_images) if max_test_views is None else min(max_test_views, len(test_images))
     render_ms = 1e3 * (time.perf_counter() - start) / max(n_views, 1)
-    if not curve or curve[-1][1] != steps:
+    if curve_views == max_test_views and (not curve or curve[-1][1] != steps):
         curve.append([elapsed, steps, final])
-    time_to = {}
+    time_to, time_after = {}, {}
     for db in thresholds:
-        hit = next((t for t, _, p in curve if p >= db), None)
-        time_to[f"{db:g}"] = hit
+        hit = next((i for i, (_, _, p) in enumerate(curve) if p >= db), None)
+        time_to[f"{db:g}"] = None if hit is None else curve[hit][0]
+        time_after[f"{db:g}"] = None if hit is None else (curve[hit - 1][0] if hit else 0.0)
     return {
         "curve": curve,
         "time_to": time_to,
+        "time_after": time_after,
         "final_psnr": final,
         "steps": steps,
         "train_seconds": elapsed,
@@ -358,7 +373,14 @@ _QUICK = {
 }
 
 
-def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int):
+def _pipeline(
+    name: str,
+    data_path: Path,
+    quick: bool,
+    budget: float,
+    seed: int,
+    extra_overrides: Sequence[str] = (),
+):
     """The training pipeline's own state, step and renderer for a named or given config."""
     from .config import load_config
     from .data import load_dataset, sample_ray_batch
@@ -368,6 +390,7 @@ def _pipeline(name: str, data_path: Path, quick: bool, budget: float, seed: int)
     config_path = Path(path) if Path(path).is_absolute() or Path(path).exists() else REPO / path
     overrides = [
         *overrides,
+        *extra_overrides,
         f"data.path={data_path}",
         f"seed={seed}",
         "train.max_steps=null",
@@ -470,10 +493,7 @@ def _markdown(report: dict[str, Any]) -> str:
         "|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|",
     ]
     for run in report["runs"]:
-        times = " | ".join(
-            "-" if run["time_to"][f"{db:g}"] is None else f"{run['time_to'][f'{db:g}']:.1f}"
-            for db in THRESHOLDS_DB
-        )
+        times = " | ".join(_crossing(run, db) for db in THRESHOLDS_DB)
         lines.append(
             f"| {run['dataset']} | {run['config']} | {run['steps']} | {run['rays_per_second']:.0f} "
             f"| {run['samples_per_second']:.0f} | {times} | {run['final_psnr']:.2f} | "
@@ -482,12 +502,77 @@ def _markdown(report: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        "GT noise ceiling: the PSNR a perfect model would score against the test images, whose own",
-        "Monte Carlo error (`*_stderr.exr`) it cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`;",
-        "'-' for deterministic renders). Setup: seconds spent before the first step (carving the",
-        "occupancy grid), counted in the training time.",
+        "Times to quality: the threshold was crossed between the two evaluations shown (the",
+        "first one at or above it is the upper bound). GT noise ceiling: the PSNR a perfect model",
+        "would score against the test images, whose own Monte Carlo error (`*_stderr.exr`) it",
+        "cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`; '-' for deterministic renders).",
+        "Setup: seconds spent before the first step (carving the occupancy grid), counted in the",
+        "training time.",
     ]
+    speedups = lever_speedups(report["runs"])
+    if speedups:
+        lines += [
+            "",
+            f"## Speed-up to {THRESHOLDS_DB[0]:g} dB over the same network with its levers off",
+            "",
+            "| dataset | config | baseline | speed-up |",
+            "|---|---|---|---|",
+        ]
+        for row in speedups:
+            low, high = row["low"], row["high"]
+            value = f"> {low:.1f}x" if high is None else f"{low:.1f}x - {high:.1f}x"
+            lines.append(f"| {row['dataset']} | {row['config']} | {row['baseline']} | {value} |")
+        lines += [
+            "",
+            "Bounds from the evaluation times on both sides; '> x' when the baseline never reached",
+            "the threshold (its whole budget over the config's upper bound).",
+        ]
     return "\n".join(lines) + "\n"
+
+
+def _crossing(run: dict[str, Any], db: float) -> str:
+    hit, after = run["time_to"][f"{db:g}"], run.get("time_after", {}).get(f"{db:g}")
+    if hit is None:
+        return "-"
+    return f"{hit:.1f}" if after is None else f"{after:.1f}-{hit:.1f}"
+
+
+def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0]) -> list[dict]:
+    """Speed-up bounds to ``db`` of every run over its levers-off baseline on the same dataset.
+
+    The baseline of ``NAME`` and ``NAME-*`` configs is ``NAME-no-levers``. With the crossing of
+    the run in ``(a, t]`` and the baseline's in ``(A, T]``, the speed-up lies in ``[A / t, T / a]``
+    (``high`` is ``None`` for ``a = 0``); a baseline that never got there gives the lower bound
+    ``budget / t`` only.
+    """
+    key = f"{db:g}"
+    baselines = {
+        (r["dataset"], r["config"].removesuffix("-no-levers")): r
+        for r in runs
+        if r["config"].endswith("-no-levers")
+    }
+    rows = []
+    for run in runs:
+        family = run["config"].split("-")[0]
+        base = baselines.get((run["dataset"], family))
+        if base is None or base is run or run["time_to"][key] is None:
+            continue
+        t, a = run["time_to"][key], run["time_after"][key]
+        if base["time_to"][key] is None:
+            low, high = base["train_seconds"] / t, None
+        else:
+            big_t, big_a = base["time_to"][key], base["time_after"][key]
+            low, high = big_a / t, (big_t / a if a > 0 else None)
+        rows.append(
+            {
+                "dataset": run["dataset"],
+                "config": run["config"],
+                "baseline": base["config"],
+                "low": low,
+                "high": high,
+            }
+        )
+    return rows
 
 
 def _db(value: float | None) -> str:
@@ -548,7 +633,27 @@ def _parser() -> argparse.ArgumentParser:
         default="fast,vanilla,vanilla-no-levers",
         help=f"comma list of names ({', '.join(CONFIGS)}) or training config paths",
     )
+    p.add_argument(
+        "--eval-growth",
+        type=float,
+        default=0.0,
+        help="space evaluations by max(--eval-every, GROWTH x elapsed): e.g. 0.1 for a 10 %% "
+        "precision of the times to quality over long budgets",
+    )
+    p.add_argument(
+        "--curve-views",
+        type=int,
+        default=None,
+        help="evaluate the PSNR curve on the first N test views (the final PSNR uses all)",
+    )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override applied to every config (repeatable), e.g. render.n_fine=32",
+    )
     p.add_argument("--skip-micro", action="store_true", help="no roofline / field timings")
     return p
 
@@ -619,7 +724,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if name.startswith("fast")
                 else (1.5 if args.quick else args.vanilla_seconds)
             )
-            state, step, render, config = _pipeline(name, data_path, args.quick, budget, args.seed)
+            state, step, render, config = _pipeline(
+                name, data_path, args.quick, budget, args.seed, args.set
+            )
             setup = state.elapsed
             every = args.eval_every or (1.0 if args.quick else max(budget / 12, 5.0))
             result = time_to_quality(
@@ -629,6 +736,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 budget_seconds=budget,
                 eval_every_seconds=every,
                 max_test_views=max_views,
+                curve_views=args.curve_views,
+                eval_growth=args.eval_growth,
                 setup_seconds=setup,
             )
             rays = result["steps"] * config.sampling.rays_per_batch
@@ -644,13 +753,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 **result,
             }
             report["runs"].append(run)
+            # After every run, so that an interrupted benchmark keeps what it measured.
+            atomic_write_text(args.out / "bench.json", json.dumps(report, indent=2) + "\n")
             print(
                 f"{run['dataset']} {name}: {result['final_psnr']:.2f} dB after "
                 f"{result['steps']} steps / {seconds:.1f} s; time to {result['time_to']}",
                 file=sys.stderr,
             )
-    (args.out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
-    (args.out / "bench.md").write_text(_markdown(report))
+    atomic_write_text(args.out / "bench.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(args.out / "bench.md", _markdown(report))
     if report["runs"]:
         _plot(report, args.out / "psnr_vs_time.png")
     print(_markdown(report))

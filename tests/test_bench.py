@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import json
+import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -67,3 +69,80 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
     assert run["curve"][-1][1] == run["steps"]
     assert "time to quality" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "psnr_vs_time.png").stat().st_size > 0
+
+
+def _run(dataset, config, time_to, time_after, seconds=100.0):
+    return {
+        "dataset": dataset,
+        "config": config,
+        "time_to": {"25": time_to},
+        "time_after": {"25": time_after},
+        "train_seconds": seconds,
+    }
+
+
+def test_lever_speedups_bound_the_ratio_from_both_evaluations():
+    from nerf.bench import lever_speedups
+
+    runs = [
+        _run("blob", "vanilla", 12.0, 10.0),
+        _run("blob", "vanilla-no-levers", 96.0, 80.0),
+        _run("blob", "vanilla-occupancy", 30.0, 0.0),
+        _run("solids", "vanilla", 50.0, 40.0),
+        _run("solids", "vanilla-no-levers", None, None, seconds=600.0),
+        _run("solids", "fast", 5.0, 4.0),  # no fast-no-levers baseline: no row
+    ]
+    rows = {(r["dataset"], r["config"]): r for r in lever_speedups(runs)}
+    assert set(rows) == {("blob", "vanilla"), ("blob", "vanilla-occupancy"), ("solids", "vanilla")}
+    assert rows["blob", "vanilla"]["low"] == 80.0 / 12.0
+    assert rows["blob", "vanilla"]["high"] == 96.0 / 10.0
+    assert rows["blob", "vanilla-occupancy"]["high"] is None  # reached at the first evaluation
+    assert (
+        rows["solids", "vanilla"]["low"] == 600.0 / 50.0
+        and rows["solids", "vanilla"]["high"] is None
+    )
+
+
+def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():
+    """A fake run whose PSNR is its step count: the crossing of 25 dB lies between the two
+    evaluations around step 25, and evaluations thin out geometrically."""
+    from nerf.bench import time_to_quality
+
+    class Views:
+        def __len__(self):
+            return 1
+
+        def rays(self, i):
+            return None
+
+        def image(self, i, background):
+            return torch.zeros(2, 2, 3)
+
+    steps = {"n": 0}
+
+    def step(progress):
+        steps["n"] += 1
+        end = time.perf_counter() + 2e-3
+        while time.perf_counter() < end:
+            pass
+
+    def render(rays):
+        # PSNR of a constant error e against zeros is -20 log10(e): pick e for PSNR = steps.
+        return torch.full((2, 2, 3), 10.0 ** (-steps["n"] / 20.0))
+
+    result = time_to_quality(
+        step,
+        render,
+        Views(),
+        budget_seconds=0.2,
+        eval_every_seconds=0.004,
+        eval_growth=0.5,
+        max_steps=60,
+    )
+    times = [t for t, _, _ in result["curve"]]
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert all(g >= 0.004 for g in gaps) and gaps[-1] > gaps[0]
+    crossed = [(t, s, p) for t, s, p in result["curve"] if p >= 25.0]
+    before = [(t, s, p) for t, s, p in result["curve"] if p < 25.0]
+    assert result["time_to"]["25"] == crossed[0][0]
+    assert result["time_after"]["25"] == before[-1][0] < result["time_to"]["25"]
