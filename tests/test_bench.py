@@ -139,9 +139,10 @@ def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():
         eval_growth=0.5,
         max_steps=60,
     )
-    times = [t for t, _, _ in result["curve"]]
-    gaps = [b - a for a, b in itertools.pairwise(times)]
-    assert all(g >= 0.004 for g in gaps) and gaps[-1] > gaps[0]
+    times = [t for t, _, _ in result["curve"]][:-1]  # the last point is the final evaluation
+    assert len(times) >= 3
+    for a, b in itertools.pairwise(times):
+        assert b - a >= max(0.004, 0.5 * a)
     crossed = [(t, s, p) for t, s, p in result["curve"] if p >= 25.0]
     before = [(t, s, p) for t, s, p in result["curve"] if p < 25.0]
     assert result["time_to"]["25"] == crossed[0][0]
