@@ -4,9 +4,10 @@
 activation buffers every step. glibc serves blocks that large with ``mmap`` and returns them to
 the kernel on ``free``, so every step page-faults its activations in afresh (zeroed pages, one
 fault per 4 KiB). Telling glibc to keep freed memory in its heap (``M_MMAP_MAX = 0``, no
-trimming) lets every later step reuse warm pages. Measured on the 4 x 128 MLP's forward +
-backward over 65,536 points (bf16, fused, 2 cores): 110 -> 103 ms (best of 9, two runs each).
-The process's resident memory stays at its peak instead of shrinking between steps.
+trimming) lets later steps reuse warm pages. Measured on the 4 x 128 MLP's forward + backward
+over 65,536 points (bf16, fused, 2 cores): 85,900 -> 4,900 page faults per step, 110 -> 103 ms
+(best of 9, two runs each). The process's resident memory stays at its peak instead of
+shrinking between steps.
 """
 
 from __future__ import annotations
