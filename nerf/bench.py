@@ -540,10 +540,10 @@ def _crossing(run: dict[str, Any], db: float) -> str:
 def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0]) -> list[dict]:
     """Speed-up bounds to ``db`` of every run over its levers-off baseline on the same dataset.
 
-    The baseline of ``NAME`` and ``NAME-*`` configs is ``NAME-no-levers``. With the crossing of
-    the run in ``(a, t]`` and the baseline's in ``(A, T]``, the speed-up lies in ``[A / t, T / a]``
-    (``high`` is ``None`` for ``a = 0``); a baseline that never got there gives the lower bound
-    ``budget / t`` only.
+    The baseline of ``NAME`` and ``NAME-*`` configs is ``NAME-no-levers`` (the longest such
+    ``NAME``). With the crossing of the run in ``(a, t]`` and the baseline's in ``(A, T]``, the
+    speed-up lies in ``[A / t, T / a]`` (``high`` is ``None`` for ``a = 0``); a baseline that
+    never got there gives the lower bound ``(its last evaluation) / t`` only.
     """
     key = f"{db:g}"
     baselines = {
@@ -553,15 +553,21 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
     }
     rows = []
     for run in runs:
-        family = run["config"].split("-")[0]
-        base = baselines.get((run["dataset"], family))
-        if base is None or base is run or run["time_to"][key] is None:
+        parts = run["config"].split("-")
+        families = ["-".join(parts[:i]) for i in range(len(parts), 0, -1)]
+        base = next(
+            (baselines[run["dataset"], f] for f in families if (run["dataset"], f) in baselines),
+            None,
+        )
+        if base is None or base is run or run["time_to"].get(key) is None:
             continue
-        t, a = run["time_to"][key], run["time_after"][key]
-        if base["time_to"][key] is None:
-            low, high = base["train_seconds"] / t, None
+        t, a = run["time_to"][key], run.get("time_after", {}).get(key, 0.0) or 0.0
+        if base["time_to"].get(key) is None:
+            last = base["curve"][-1][0] if base.get("curve") else base["train_seconds"]
+            low, high = last / t, None
         else:
-            big_t, big_a = base["time_to"][key], base["time_after"][key]
+            big_t = base["time_to"][key]
+            big_a = base.get("time_after", {}).get(key, 0.0) or 0.0
             low, high = big_a / t, (big_t / a if a > 0 else None)
         rows.append(
             {
@@ -646,6 +652,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="evaluate the PSNR curve on the first N test views (the final PSNR uses all)",
     )
+    p.add_argument(
+        "--no-isolate",
+        dest="isolate",
+        action="store_false",
+        help="measure every configuration in this process instead of a fresh one each",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--set",
@@ -699,12 +711,55 @@ def _micro(quick: bool) -> tuple[list, list]:
     return roofline, fields
 
 
+def _measure(job: dict[str, Any]) -> dict[str, Any]:
+    """One configuration on one dataset: train against the clock, evaluate, return the record."""
+    from .data import load_split
+
+    torch.set_num_threads(job["threads"])
+    test = load_split(job["data_path"], "test")
+    budget = job["budget"]
+    state, step, render, config = _pipeline(
+        job["name"], Path(job["data_path"]), job["quick"], budget, job["seed"], job["overrides"]
+    )
+    setup = state.elapsed
+    every = job["eval_every"] or (1.0 if job["quick"] else max(budget / 12, 5.0))
+    result = time_to_quality(
+        step,
+        render,
+        test,
+        budget_seconds=budget,
+        eval_every_seconds=every,
+        max_test_views=job["max_views"],
+        curve_views=job["curve_views"],
+        eval_growth=job["eval_growth"],
+        setup_seconds=setup,
+    )
+    seconds = max(result["train_seconds"], 1e-9)
+    return {
+        "dataset": Path(job["data_path"]).name,
+        "config": job["name"],
+        "setup_seconds": setup,
+        "rays_per_second": result["steps"] * config.sampling.rays_per_batch / seconds,
+        "samples_per_second": state.samples / seconds,
+        **result,
+    }
+
+
+def _run_isolated(job: dict[str, Any]) -> dict[str, Any]:
+    """:func:`_measure` in a fresh interpreter: no allocator, thread-pool or cache state carries
+    over from the configurations measured before it (glibc's malloc thresholds in particular
+    cannot be reset within a process, see :mod:`nerf.runtime`)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(_measure, (job,))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``nerf-bench`` entry point; returns the exit status."""
     args = _parser().parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    from .data import load_split
     from .evaluate import noise_psnr_ceiling
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -715,7 +770,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         report["roofline"], report["fields"] = _micro(args.quick)
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     for data_path in args.datasets:
-        test = load_split(data_path, "test")
         ceiling = noise_psnr_ceiling(data_path)
         max_views = 1 if args.quick else None
         for name in configs:
@@ -724,40 +778,28 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if name.startswith("fast")
                 else (1.5 if args.quick else args.vanilla_seconds)
             )
-            state, step, render, config = _pipeline(
-                name, data_path, args.quick, budget, args.seed, args.set
-            )
-            setup = state.elapsed
-            every = args.eval_every or (1.0 if args.quick else max(budget / 12, 5.0))
-            result = time_to_quality(
-                step,
-                render,
-                test,
-                budget_seconds=budget,
-                eval_every_seconds=every,
-                max_test_views=max_views,
-                curve_views=args.curve_views,
-                eval_growth=args.eval_growth,
-                setup_seconds=setup,
-            )
-            rays = result["steps"] * config.sampling.rays_per_batch
-            samples = state.samples
-            seconds = max(result["train_seconds"], 1e-9)
-            run = {
-                "dataset": Path(data_path).name,
-                "config": name,
-                "noise_ceiling_db": ceiling,
-                "setup_seconds": setup,
-                "rays_per_second": rays / seconds,
-                "samples_per_second": samples / seconds,
-                **result,
+            job = {
+                "name": name,
+                "data_path": str(data_path),
+                "quick": args.quick,
+                "budget": budget,
+                "seed": args.seed,
+                "overrides": list(args.set),
+                "eval_every": args.eval_every,
+                "max_views": max_views,
+                "curve_views": args.curve_views,
+                "eval_growth": args.eval_growth,
+                "threads": torch.get_num_threads(),
             }
+            run = _run_isolated(job) if args.isolate else _measure(job)
+            run["noise_ceiling_db"] = ceiling
+            seconds = max(run["train_seconds"], 1e-9)
             report["runs"].append(run)
             # After every run, so that an interrupted benchmark keeps what it measured.
             atomic_write_text(args.out / "bench.json", json.dumps(report, indent=2) + "\n")
             print(
-                f"{run['dataset']} {name}: {result['final_psnr']:.2f} dB after "
-                f"{result['steps']} steps / {seconds:.1f} s; time to {result['time_to']}",
+                f"{run['dataset']} {name}: {run['final_psnr']:.2f} dB after "
+                f"{run['steps']} steps / {seconds:.1f} s; time to {run['time_to']}",
                 file=sys.stderr,
             )
     atomic_write_text(args.out / "bench.json", json.dumps(report, indent=2) + "\n")

@@ -123,9 +123,7 @@ class NeRFField(nn.Module):
         return self._sigma(self._trunk(positions))
 
     def _use_fused(self, positions: torch.Tensor, directions: torch.Tensor | None = None) -> bool:
-        return (
-            self.options.fused and positions.numel() > 0 and fused_available(positions, directions)
-        )
+        return self.options.fused and fused_available(self, positions, directions)
 
     def forward(
         self, positions: torch.Tensor, directions: torch.Tensor

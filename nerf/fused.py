@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 if TYPE_CHECKING:
     from .fields import NeRFField
@@ -39,10 +40,15 @@ _HAS_LINEAR_POINTWISE = torch.backends.mkldnn.is_available() and hasattr(
 )
 
 
-def fused_available(positions: torch.Tensor, directions: torch.Tensor | None = None) -> bool:
-    """Whether :func:`fused_forward` applies: CPU tensors that need no gradient."""
+def fused_available(
+    field: NeRFField, positions: torch.Tensor, directions: torch.Tensor | None = None
+) -> bool:
+    """Whether :func:`fused_forward` applies: a float32 field on the CPU, inputs that need no
+    gradient (the fused backward gives none), and at least one point."""
     tensors = [positions] if directions is None else [positions, directions]
-    return all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+    if positions.numel() == 0 or any(t.device.type != "cpu" or t.requires_grad for t in tensors):
+        return False
+    return all(p.dtype == torch.float32 and p.device.type == "cpu" for p in field.parameters())
 
 
 def compute_dtype() -> torch.dtype:
@@ -175,16 +181,19 @@ class _FusedNeRF(torch.autograd.Function):
                 head_input = h
             w_o, b_o = weights.color_out
             rgb = torch.sigmoid(torch.addmm(b_o, head_input, w_o.t()).float())
-        ctx.field, ctx.weights = field, weights
-        ctx.save_for_backward(encoded, *hidden)
-        ctx.extra = (raw, feature, dir_encoded, head_input, rgb)
+        # Unused outputs get None, not zeros: a head nobody reads is not back-propagated.
+        ctx.set_materialize_grads(False)
+        ctx.field, ctx.weights, ctx.n_hidden = field, weights, len(hidden)
+        # Through save_for_backward (not ctx attributes): no output -> node -> output cycle, and
+        # in-place edits of the outputs are caught.
+        ctx.save_for_backward(raw, feature, dir_encoded, head_input, rgb, encoded, *hidden)
         return rgb, sigma
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_rgb, grad_sigma):
         field, weights = ctx.field, ctx.weights
-        encoded, *hidden = ctx.saved_tensors
-        raw, feature, dir_encoded, head_input, rgb = ctx.extra
+        raw, feature, dir_encoded, head_input, rgb, encoded, *hidden = ctx.saved_tensors
         dtype = encoded.dtype
         h = hidden[-1]
         grads: list[torch.Tensor | None] = []  # in reverse parameter order, then reversed

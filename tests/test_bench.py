@@ -78,6 +78,7 @@ def _run(dataset, config, time_to, time_after, seconds=100.0):
         "time_to": {"25": time_to},
         "time_after": {"25": time_after},
         "train_seconds": seconds,
+        "curve": [[seconds - 5.0, 1, 20.0]],  # the last evaluation before the final one
     }
 
 
@@ -91,16 +92,24 @@ def test_lever_speedups_bound_the_ratio_from_both_evaluations():
         _run("solids", "vanilla", 50.0, 40.0),
         _run("solids", "vanilla-no-levers", None, None, seconds=600.0),
         _run("solids", "fast", 5.0, 4.0),  # no fast-no-levers baseline: no row
+        _run("solids", "x-y", 5.0, 4.0),  # the longest family first: x-y-no-levers
+        _run("solids", "x-y-no-levers", 20.0, 15.0),
+        _run("solids", "x-no-levers", 90.0, 80.0),
     ]
     rows = {(r["dataset"], r["config"]): r for r in lever_speedups(runs)}
-    assert set(rows) == {("blob", "vanilla"), ("blob", "vanilla-occupancy"), ("solids", "vanilla")}
+    assert set(rows) == {
+        ("blob", "vanilla"),
+        ("blob", "vanilla-occupancy"),
+        ("solids", "vanilla"),
+        ("solids", "x-y"),
+    }
+    assert rows["solids", "x-y"]["baseline"] == "x-y-no-levers"
     assert rows["blob", "vanilla"]["low"] == 80.0 / 12.0
     assert rows["blob", "vanilla"]["high"] == 96.0 / 10.0
     assert rows["blob", "vanilla-occupancy"]["high"] is None  # reached at the first evaluation
-    assert (
-        rows["solids", "vanilla"]["low"] == 600.0 / 50.0
-        and rows["solids", "vanilla"]["high"] is None
-    )
+    # The baseline never reached it: bounded below by its last evaluation, not its budget.
+    assert rows["solids", "vanilla"]["low"] == 595.0 / 50.0
+    assert rows["solids", "vanilla"]["high"] is None
 
 
 def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():

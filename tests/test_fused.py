@@ -14,6 +14,17 @@ def _inputs(n: int, seed: int = 0):
     return positions, directions, torch.randn(n, 3, generator=g), torch.randn(n, generator=g)
 
 
+def _ran_fused(output: torch.Tensor) -> bool:
+    """Whether ``output`` came out of the fused autograd node (through reshape / view nodes)."""
+    node, seen = output.grad_fn, 0
+    while node is not None and seen < 4:
+        if type(node).__name__ == "_FusedNeRFBackward":
+            return True
+        node = node.next_functions[0][0] if node.next_functions else None
+        seen += 1
+    return False
+
+
 def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
     """Outputs and parameter gradients of a random linear functional of (rgb, sigma)."""
     positions, directions, w_rgb, w_sigma = _inputs(n)
@@ -21,6 +32,7 @@ def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
     field.zero_grad(set_to_none=True)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         rgb, sigma = field(positions, directions)
+    assert _ran_fused(rgb) == fused
     ((rgb.float() * w_rgb).sum() + (sigma.float() * w_sigma).sum()).backward()
     grads = [p.grad.clone() for p in field.parameters()]
     return rgb.detach().float(), sigma.detach().float(), grads
@@ -92,3 +104,34 @@ def test_inputs_that_need_gradients_take_the_module_path():
     assert positions.grad is not None and positions.grad.abs().sum() > 0
     empty = field(torch.zeros(0, 3), torch.zeros(0, 3))
     assert empty[0].shape == (0, 3) and empty[1].shape == (0,)
+
+
+@pytest.mark.parametrize("used", ["rgb", "sigma"])
+def test_an_unused_output_leaves_its_head_without_gradient(used):
+    """As in the module code: parameters that only feed an unused output get no gradient."""
+    torch.manual_seed(4)
+    field = NeRFField(NeRFFieldOptions(depth=3, width=16, skips=[1], head_width=8))
+    positions, directions, *_ = _inputs(64)
+    results = {}
+    for fused in (False, True):
+        field.options.fused = fused
+        field.zero_grad(set_to_none=True)
+        rgb, sigma = field(positions, directions)
+        assert _ran_fused(rgb) == fused
+        (rgb.sum() if used == "rgb" else sigma.sum()).backward()
+        results[fused] = {n: p.grad for n, p in field.named_parameters()}
+    for name, reference in results[False].items():
+        fused = results[True][name]
+        assert (fused is None) == (reference is None), name
+        if reference is not None:
+            torch.testing.assert_close(fused, reference, rtol=1e-5, atol=1e-7)
+    unused_head = "density_head.weight" if used == "rgb" else "color_out.weight"
+    assert results[True][unused_head] is None
+
+
+def test_non_float32_fields_take_the_module_path():
+    torch.manual_seed(5)
+    field = NeRFField(NeRFFieldOptions(depth=2, width=8, skips=[])).double()
+    positions, directions, *_ = _inputs(10)
+    rgb, sigma = field(positions.double(), directions.double())
+    assert rgb.dtype == sigma.dtype == torch.float64 and not _ran_fused(rgb)
