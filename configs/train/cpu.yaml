@@ -7,7 +7,7 @@
 # 18 dB after 240 steps, this config 22.7 dB after 160 steps.
 # Speed levers, all on by default: bf16 autocast (train.bf16), the fused MLP kernels
 # (field.mlp.fused), fused Adam (optimiser.fused) and memory retention (train.retain_memory):
-# 3.1x the steps per second of the same config in fp32 without them (README, Performance).
+# 3.9x the steps per second of the same config in fp32 without them (README, Performance).
 #
 #   nerf-train configs/train/cpu.yaml data.path=data/blob train.max_seconds=240
 seed: 0
