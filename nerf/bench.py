@@ -682,14 +682,14 @@ def _micro(quick: bool) -> tuple[list, list]:
     }
     if quick:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
-    shapes: set[tuple[int, int, int]] = set()
+    products: dict[str, list[tuple[int, int, int]]] = {}
     fields = []
     # (bf16, fused): fp32 module code, bf16 autocast module code, bf16 fused kernels.
     variants = ((False, False), (True, False), (True, True))
     for name, opts in candidates.items():
         torch.manual_seed(0)
         module = NeRFField(dataclasses.replace(opts))
-        shapes.update(training_matmuls(module, n))
+        products[name] = training_matmuls(module, n)
         for bf16, fused in variants:
             module.options.fused = fused
             record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 7)
@@ -698,13 +698,16 @@ def _micro(quick: bool) -> tuple[list, list]:
     grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
     for bf16 in (False, True):
         fields.append({"name": f"grid {res}^3", **field_throughput(grid, n, bf16=bf16, reps=3)})
+    shapes = {shape for shapes_ in products.values() for shape in shapes_}
     roofline = matmul_roofline(sorted(shapes), reps=3 if quick else 10)
     best = {tuple(r["shape"]): r["bf16_gflops"] for r in roofline}
     for record in fields:
-        if record["name"] in candidates:
-            products = training_matmuls(NeRFField(candidates[record["name"]]), n)
+        if record["name"] in products:
             # The roofline time of the pass: every product at the best bf16 rate of its shape.
-            seconds = sum(2.0 * m * k * nn_ / (best[(m, k, nn_)] * 1e9) for m, k, nn_ in products)
+            seconds = sum(
+                2.0 * m * k * nn_ / (best[(m, k, nn_)] * 1e9)
+                for m, k, nn_ in products[record["name"]]
+            )
             record["roofline_seconds"] = seconds
             record["roofline_fraction"] = seconds / record["seconds"]
             record["roofline_fraction_best"] = seconds / record["seconds_min"]

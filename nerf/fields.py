@@ -113,7 +113,11 @@ class NeRFField(nn.Module):
         return h
 
     def _sigma(self, h: torch.Tensor) -> torch.Tensor:
-        raw = self.density_head(h)[..., 0] + self.options.density_bias
+        return self.activate_density(self.density_head(h)[..., 0])
+
+    def activate_density(self, raw: torch.Tensor) -> torch.Tensor:
+        """``sigma = act(raw + density_bias)`` from the density head's output ``raw``."""
+        raw = raw + self.options.density_bias
         return F.relu(raw) if self.options.density_activation == "relu" else F.softplus(raw)
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:

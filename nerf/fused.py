@@ -27,7 +27,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import torch
-import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 if TYPE_CHECKING:
@@ -145,9 +144,10 @@ def _trunk(field: NeRFField, weights: _Weights, encoded: torch.Tensor) -> list[t
     return hidden
 
 
-def _sigma(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
-    raw = raw + field.options.density_bias
-    return F.relu(raw) if field.options.density_activation == "relu" else F.softplus(raw)
+def _raw_density(weights: _Weights, h: torch.Tensor) -> torch.Tensor:
+    """The density head's output (before bias and activation), in float32."""
+    w_d, b_d = weights.density
+    return torch.addmm(b_d, h, w_d.t())[:, 0].float()
 
 
 def _sigma_derivative(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
@@ -165,9 +165,8 @@ class _FusedNeRF(torch.autograd.Function):
             encoded = field.position_encoding(positions).to(dtype)
             hidden = _trunk(field, weights, encoded)
             h = hidden[-1]
-            w_d, b_d = weights.density
-            raw = torch.addmm(b_d, h, w_d.t())[:, 0].float()
-            sigma = _sigma(field, raw)
+            raw = _raw_density(weights, h)
+            sigma = field.activate_density(raw)
             if weights.view_dependent:
                 w_f, b_f = weights.feature
                 feature = _linear(h, w_f, b_f, relu=False)
@@ -280,7 +279,5 @@ def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
     with torch.no_grad(), torch.autocast("cpu", enabled=False):
         weights = _Weights(field, dtype)
         encoded = field.position_encoding(positions.reshape(-1, 3).float()).to(dtype)
-        h = _trunk(field, weights, encoded)[-1]
-        w_d, b_d = weights.density
-        raw = torch.addmm(b_d, h, w_d.t())[:, 0].float()
-        return _sigma(field, raw).reshape(positions.shape[:-1])
+        raw = _raw_density(weights, _trunk(field, weights, encoded)[-1])
+        return field.activate_density(raw).reshape(positions.shape[:-1])
