@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import native
 from .fields import NeRFField
 from .grid_fields import GridField, GridFieldOptions
 from .io import atomic_write_text
@@ -84,6 +85,7 @@ def machine_info() -> dict[str, Any]:
         "torch": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "mkldnn": torch.backends.mkldnn.is_available(),
+        "native_kernels": native.available(),
         "threads": torch.get_num_threads(),
         "python": platform.python_version(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
@@ -467,9 +469,9 @@ def _markdown(report: dict[str, Any]) -> str:
             " gradients); the roofline is the time of those products at the best bf16 rate of"
             " each shape (table above). Times are medians (best in brackets).",
             "",
-            "| field | bf16 | fused | points | ms | Mpoints/s | matmul GFLOP/s "
+            "| field | bf16 | fused | native | points | ms | Mpoints/s | matmul GFLOP/s "
             "| % of bf16 roofline |",
-            "|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in report["fields"]:
             gf = r["linear_gflops"]
@@ -479,7 +481,8 @@ def _markdown(report: dict[str, Any]) -> str:
                     f"{100 * r['roofline_fraction']:.0f} ({100 * r['roofline_fraction_best']:.0f})"
                 )
             lines.append(
-                f"| {r['name']} | {r['bf16']} | {r.get('fused', False)} | {r['n_points']} "
+                f"| {r['name']} | {r['bf16']} | {r.get('fused', False)} "
+                f"| {r.get('native', False)} | {r['n_points']} "
                 f"| {1e3 * r['seconds']:.0f} ({1e3 * r['seconds_min']:.0f}) "
                 f"| {r['points_per_second'] / 1e6:.2f} | {f'{gf:.0f}' if gf else '-'} | {frac} |"
             )
@@ -684,16 +687,20 @@ def _micro(quick: bool) -> tuple[list, list]:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
     products: dict[str, list[tuple[int, int, int]]] = {}
     fields = []
-    # (bf16, fused): fp32 module code, bf16 autocast module code, bf16 fused kernels.
-    variants = ((False, False), (True, False), (True, True))
+    # (bf16, fused, native): fp32 module code, bf16 autocast module code, bf16 fused kernels with
+    # PyTorch's elementwise ops, and with the native kernels (where they build).
+    variants = [(False, False, False), (True, False, False), (True, True, False)]
+    if native.available():
+        variants.append((True, True, True))
     for name, opts in candidates.items():
         torch.manual_seed(0)
         module = NeRFField(dataclasses.replace(opts))
         products[name] = training_matmuls(module, n)
-        for bf16, fused in variants:
+        for bf16, fused, use_native in variants:
             module.options.fused = fused
-            record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 7)
-            fields.append({"name": name, **record})
+            with native.enabled(use_native):
+                record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 7)
+            fields.append({"name": name, **record, "native": use_native})
     res = 24 if quick else 128
     grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
     for bf16 in (False, True):

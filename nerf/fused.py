@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch.autograd.function import once_differentiable
 
+from . import native
+
 if TYPE_CHECKING:
     from .fields import NeRFField
 
@@ -67,8 +69,34 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: boo
     return out.relu_() if relu else out
 
 
-def _relu_backward(grad: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
-    return torch.ops.aten.threshold_backward(grad, output, 0)
+def _pre_activation_grad(
+    grad: torch.Tensor,
+    output: torch.Tensor | None,
+    head: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The gradient before a layer's ReLU (``output`` is the ReLU's output; ``None``: no ReLU),
+    its column sums (the bias gradient) and, with ``head = (r, w)`` -- a one-output head reading
+    ``output`` with weight ``w`` and receiving gradient ``r`` -- that head's share ``r w`` of
+    ``grad`` and its weight gradient ``r^T output``. One native pass where available (``grad`` is
+    overwritten), else PyTorch ops."""
+    fused = native.relu_grad_colsum(grad, output, head)
+    if fused is not None:
+        return fused
+    head_grad = None
+    if head is not None:
+        r, w = head
+        r = r.to(grad.dtype).reshape(-1, 1)
+        head_grad = r.t().mm(output).float().reshape(-1)
+        grad = grad.addmm_(r, w.to(grad.dtype).reshape(1, -1))
+    if output is not None:
+        grad = torch.ops.aten.threshold_backward(grad, output, 0)
+    return grad, _column_sum(grad), head_grad
+
+
+def _encode(encoding, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``encoding(x)`` in ``dtype``: one native pass where available."""
+    encoded = native.frequency_encode(x, encoding.frequencies, encoding.include_input, dtype)
+    return encoded if encoded is not None else encoding(x).to(dtype)
 
 
 _SUM_BLOCKS = 256
@@ -84,6 +112,32 @@ def _column_sum(grad: torch.Tensor) -> torch.Tensor:
         return grad.sum(0)
     total = grad[:whole].view(_SUM_BLOCKS, whole // _SUM_BLOCKS, -1).sum(1).sum(0)
     return total + grad[whole:].sum(0) if whole < rows else total
+
+
+_SPLIT_BLOCKS = 8
+_SPLIT_MIN_ROWS = 2048
+
+
+def _weight_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``grad^T x`` (the weight gradient of a layer fed ``x``), as a sum over blocks of rows.
+
+    A single ``mm`` of the transposed gradient runs well below oneDNN's rate at that shape when
+    the gradient was just written (measured on 65,536 x 128 bf16, interleaved: 6.5 ms after the
+    ReLU backward against 5.0 ms as 8 batched blocks); one batched product over blocks of rows
+    reads each block where it was written. The blocks' products are added in float32."""
+    rows = grad.shape[0]
+    block = rows // _SPLIT_BLOCKS
+    if block < _SPLIT_MIN_ROWS or not (grad.is_contiguous() and x.is_contiguous()):
+        return grad.t().mm(x)
+    whole = block * _SPLIT_BLOCKS
+    parts = torch.bmm(
+        grad[:whole].view(_SPLIT_BLOCKS, block, -1).transpose(1, 2),
+        x[:whole].view(_SPLIT_BLOCKS, block, -1),
+    )
+    total = parts.sum(0, dtype=torch.float32)
+    if whole < rows:
+        total += grad[whole:].t().mm(x[whole:]).float()
+    return total
 
 
 class _Weights:
@@ -139,15 +193,16 @@ def _trunk(field: NeRFField, weights: _Weights, encoded: torch.Tensor) -> list[t
         elif w_e is None:
             h = _linear(hidden[-1], w_h, b, relu=True)
         else:
-            h = _linear(encoded, w_e, b, relu=False).addmm_(hidden[-1], w_h.t()).relu_()
+            h = native.relu_(_linear(encoded, w_e, b, relu=False).addmm_(hidden[-1], w_h.t()))
         hidden.append(h)
     return hidden
 
 
 def _raw_density(weights: _Weights, h: torch.Tensor) -> torch.Tensor:
-    """The density head's output (before bias and activation), in float32."""
+    """The density head's output (before the density bias and activation), in float32."""
     w_d, b_d = weights.density
-    return torch.addmm(b_d, h, w_d.t())[:, 0].float()
+    raw = native.row_dot(h, w_d, b_d)
+    return raw if raw is not None else torch.addmm(b_d, h, w_d.t())[:, 0].float()
 
 
 def _sigma_derivative(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
@@ -162,7 +217,7 @@ class _FusedNeRF(torch.autograd.Function):
     def forward(ctx, positions, directions, field, dtype, *params):
         with torch.autocast("cpu", enabled=False):
             weights = _Weights(field, dtype)
-            encoded = field.position_encoding(positions).to(dtype)
+            encoded = _encode(field.position_encoding, positions, dtype)
             hidden = _trunk(field, weights, encoded)
             h = hidden[-1]
             raw = _raw_density(weights, h)
@@ -171,9 +226,9 @@ class _FusedNeRF(torch.autograd.Function):
                 w_f, b_f = weights.feature
                 feature = _linear(h, w_f, b_f, relu=False)
                 w_cf, w_cd, b_c = weights.color_hidden
-                dir_encoded = field.direction_encoding(directions).to(dtype)
+                dir_encoded = _encode(field.direction_encoding, directions, dtype)
                 color = _linear(feature, w_cf, b_c, relu=False)
-                color.addmm_(dir_encoded, w_cd.t()).relu_()
+                native.relu_(color.addmm_(dir_encoded, w_cd.t()))
                 head_input = color
             else:
                 feature = dir_encoded = None
@@ -197,25 +252,25 @@ class _FusedNeRF(torch.autograd.Function):
         h = hidden[-1]
         grads: list[torch.Tensor | None] = []  # in reverse parameter order, then reversed
 
-        def linear_grads(grad_out: torch.Tensor, *inputs: torch.Tensor) -> None:
+        def linear_grads(grad_out: torch.Tensor, bias: torch.Tensor, *inputs: torch.Tensor) -> None:
             """Append ``(dL/db, dL/dW)`` (reverse order) of a layer fed ``cat(inputs)``."""
-            parts = [grad_out.t().mm(x) for x in inputs]
-            grads.append(_column_sum(grad_out))
+            parts = [_weight_grad(grad_out, x) for x in inputs]
+            grads.append(bias)
             grads.append(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
 
         grad_h = None
         if grad_rgb is not None:
             grad_logits = (grad_rgb * rgb * (1.0 - rgb)).to(dtype)
             w_o, _ = weights.color_out
-            linear_grads(grad_logits, head_input)
+            linear_grads(grad_logits, _pre_activation_grad(grad_logits, None)[1], head_input)
             grad_head = grad_logits.mm(w_o)
             if weights.view_dependent:
-                grad_color = _relu_backward(grad_head, head_input)
+                grad_color, bias_color, _ = _pre_activation_grad(grad_head, head_input)
                 w_cf, _, _ = weights.color_hidden
-                linear_grads(grad_color, feature, dir_encoded)
+                linear_grads(grad_color, bias_color, feature, dir_encoded)
                 grad_feature = grad_color.mm(w_cf)
                 w_f, _ = weights.feature
-                linear_grads(grad_feature, h)
+                linear_grads(grad_feature, _pre_activation_grad(grad_feature, None)[1], h)
                 grad_h = grad_feature.mm(w_f)
             else:
                 grad_h = grad_head
@@ -223,25 +278,38 @@ class _FusedNeRF(torch.autograd.Function):
             grads += [None] * 6
         else:
             grads += [None] * 2
+        density_head = None  # (gradient, weight), folded into the last trunk layer's pass
+        density_slot = -1
         if grad_sigma is not None:
-            grad_raw = (grad_sigma * _sigma_derivative(field, raw)).to(dtype)[:, None]
+            grad_raw = grad_sigma * _sigma_derivative(field, raw)
             w_d, _ = weights.density
-            linear_grads(grad_raw, h)
-            grad_h = grad_raw.mm(w_d) if grad_h is None else grad_h.addmm_(grad_raw, w_d)
+            if grad_h is not None:
+                density_head = (grad_raw, field.density_head.weight)
+                grads += [grad_raw.sum().reshape(1), None]  # the weight gradient comes below
+                density_slot = len(grads) - 1
+            else:
+                grad_raw = grad_raw.to(dtype)[:, None]
+                linear_grads(grad_raw, _column_sum(grad_raw), h)
+                grad_h = grad_raw.mm(w_d)
         else:
             grads += [None, None]
         for i in reversed(range(len(hidden))):
             if grad_h is None:
                 grads += [None, None]
                 continue
-            grad_pre = _relu_backward(grad_h, hidden[i])
+            last = i == len(hidden) - 1
+            grad_pre, bias, head_grad = _pre_activation_grad(
+                grad_h, hidden[i], density_head if last else None
+            )
+            if last and density_head is not None:
+                grads[density_slot] = head_grad
             w_h, _, _ = weights.trunk[i]
             if i == 0:
-                linear_grads(grad_pre, encoded)
+                linear_grads(grad_pre, bias, encoded)
             elif i in field.skips:
-                linear_grads(grad_pre, hidden[i - 1], encoded)
+                linear_grads(grad_pre, bias, hidden[i - 1], encoded)
             else:
-                linear_grads(grad_pre, hidden[i - 1])
+                linear_grads(grad_pre, bias, hidden[i - 1])
             grad_h = grad_pre.mm(w_h) if i > 0 else None
         grads.reverse()
         params = [g if g is None else g.float() for g in grads]
@@ -278,6 +346,6 @@ def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
     dtype = compute_dtype()
     with torch.no_grad(), torch.autocast("cpu", enabled=False):
         weights = _Weights(field, dtype)
-        encoded = field.position_encoding(positions.reshape(-1, 3).float()).to(dtype)
+        encoded = _encode(field.position_encoding, positions.reshape(-1, 3).float(), dtype)
         raw = _raw_density(weights, _trunk(field, weights, encoded)[-1])
         return field.activate_density(raw).reshape(positions.shape[:-1])

@@ -4,7 +4,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nerf import NeRFField, NeRFFieldOptions
+from nerf import NeRFField, NeRFFieldOptions, native
+
+
+@pytest.fixture(params=["native", "torch-ops"])
+def kernels(request):
+    """Run a test with the native kernels (where they build) and with PyTorch ops only."""
+    if request.param == "native" and not native.available():
+        pytest.skip("native kernels unavailable")
+    with native.enabled(request.param == "native"):
+        yield request.param
 
 
 def _inputs(n: int, seed: int = 0):
@@ -47,11 +56,13 @@ def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
     ],
     ids=["skip-softplus", "two-skips-relu-no-view", "no-skip-no-encoding"],
 )
-def test_fused_float32_equals_module_code(options):
+# 20,000 points: the weight gradients are summed over blocks of rows (nerf.fused._weight_grad).
+@pytest.mark.parametrize("n", [700, 20_000])
+def test_fused_float32_equals_module_code(options, n, kernels):
     torch.manual_seed(0)
     field = NeRFField(NeRFFieldOptions(**options))
-    rgb_ref, sigma_ref, grads_ref = _run(field, fused=False, bf16=False)
-    rgb, sigma, grads = _run(field, fused=True, bf16=False)
+    rgb_ref, sigma_ref, grads_ref = _run(field, fused=False, bf16=False, n=n)
+    rgb, sigma, grads = _run(field, fused=True, bf16=False, n=n)
     torch.testing.assert_close(rgb, rgb_ref, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(sigma, sigma_ref, rtol=1e-5, atol=1e-6)
     names = [name for name, _ in field.named_parameters()]
@@ -60,15 +71,20 @@ def test_fused_float32_equals_module_code(options):
         assert (g - g_ref).abs().max() / scale < 1e-5, name
 
 
-def test_fused_bf16_is_as_accurate_as_autocast():
+@pytest.mark.parametrize("n", [2000, 20_000])
+def test_fused_bf16_is_as_accurate_as_autocast(n, kernels):
     """Against the float32 gradient, the fused bf16 pass errs no more than autocast does (both
     round the same operands to bf16; measured: 0.2-7 % relative error per parameter for both,
-    the deep trunk layers worst, where ReLU masks flip)."""
+    the deep trunk layers worst, where ReLU masks flip). Softplus density, as in the configs: a
+    ReLU density's derivative is a step at 0 that any rounding of the density flips, which makes
+    its bias gradient a count of flips for both paths."""
     torch.manual_seed(1)
-    field = NeRFField(NeRFFieldOptions(depth=4, width=64, skips=[2], head_width=32))
-    rgb_ref, sigma_ref, exact = _run(field, fused=False, bf16=False, n=2000)
-    _, _, autocast = _run(field, fused=False, bf16=True, n=2000)
-    rgb, sigma, fused = _run(field, fused=True, bf16=True, n=2000)
+    field = NeRFField(
+        NeRFFieldOptions(depth=4, width=64, skips=[2], head_width=32, density_activation="softplus")
+    )
+    rgb_ref, sigma_ref, exact = _run(field, fused=False, bf16=False, n=n)
+    _, _, autocast = _run(field, fused=False, bf16=True, n=n)
+    rgb, sigma, fused = _run(field, fused=True, bf16=True, n=n)
     assert (rgb - rgb_ref).abs().max() < 2e-2
     assert ((sigma - sigma_ref).abs() / (1 + sigma_ref.abs())).max() < 3e-2
     for g_exact, g_auto, g_fused in zip(exact, autocast, fused, strict=True):
@@ -79,7 +95,7 @@ def test_fused_bf16_is_as_accurate_as_autocast():
         assert err_fused < 1.5 * err_auto + 5e-3
 
 
-def test_fused_density_equals_module_density():
+def test_fused_density_equals_module_density(kernels):
     torch.manual_seed(2)
     field = NeRFField(NeRFFieldOptions(depth=3, width=32, skips=[1], density_bias=-0.2))
     positions, *_ = _inputs(300)
@@ -107,7 +123,7 @@ def test_inputs_that_need_gradients_take_the_module_path():
 
 
 @pytest.mark.parametrize("used", ["rgb", "sigma"])
-def test_an_unused_output_leaves_its_head_without_gradient(used):
+def test_an_unused_output_leaves_its_head_without_gradient(used, kernels):
     """As in the module code: parameters that only feed an unused output get no gradient."""
     torch.manual_seed(4)
     field = NeRFField(NeRFFieldOptions(depth=3, width=16, skips=[1], head_width=8))

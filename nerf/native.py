@@ -1,0 +1,289 @@
+"""Native CPU kernels for the fused MLP, compiled from C on first use.
+
+The fused NeRF MLP (:mod:`nerf.fused`) spends its time outside the matrix products in a few
+elementwise passes that PyTorch runs slowly in bfloat16 (measured on 65,536 x 128, 2 cores: 2.6 ms
+for ``threshold_backward`` in isolation, 4-8 ms inside a training step, against 0.75 ms to copy
+the same tensor). ``csrc/mlp_kernels.c`` does that work in one pass each:
+
+* :func:`relu_grad_colsum`: the ReLU backward, in place, and the bias gradient (column sums);
+* :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix.
+
+The C file is compiled once per machine (C compiler, flags, CPU and source hash) into a cache
+folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
+``-O3 -march=native`` (AVX-512 where the CPU has it) and OpenMP linked against the runtime that
+PyTorch already loaded, so both share one thread pool. Where there is no C compiler, no OpenMP
+PyTorch, or ``NERF_NATIVE=0`` is set, :func:`available` is false and callers use PyTorch ops,
+which compute the same values (``tests/test_native.py``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+__all__ = ["available", "enabled", "frequency_encode", "relu_", "relu_grad_colsum", "row_dot"]
+
+_SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
+_MAX_COLS = 4096  # MAX_COLS in the C file
+_lock = threading.Lock()
+_library: ctypes.CDLL | None = None
+_tried = False
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("NERF_CACHE_DIR"):
+        return Path(os.environ["NERF_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "nerf"
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _openmp_pytorch() -> bool:
+    return "OpenMP" in torch.__config__.parallel_info().split("ATen parallel backend:")[-1]
+
+
+def _compile(compiler: str, target: Path) -> None:
+    """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
+    the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
+        arch = ["-march=native"] if platform.machine() in ("x86_64", "AMD64") else []
+        base = [compiler, "-O3", *arch, "-fopenmp", "-fPIC"]
+        subprocess.run(
+            [*base, "-ffast-math", "-c", str(_SOURCE), "-o", str(obj)],
+            check=True,
+            capture_output=True,
+        )
+        subprocess.run(
+            [compiler, "-shared", "-fopenmp", str(obj), "-o", str(lib), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        os.replace(lib, target)  # atomic: concurrent processes never load a half-written file
+
+
+def _load() -> ctypes.CDLL | None:
+    if os.environ.get("NERF_NATIVE", "1") == "0" or not _openmp_pytorch():
+        return None
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None or not _SOURCE.exists():
+        return None
+    try:
+        version = subprocess.run(
+            [compiler, "--version"], capture_output=True, text=True, check=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    key = hashlib.sha256(
+        "\0".join(
+            [_SOURCE.read_text(), compiler, version, _cpu_flags(), platform.machine()]
+        ).encode()
+    ).hexdigest()[:16]
+    target = _cache_dir() / f"mlp_kernels-{key}.so"
+    try:
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _compile(compiler, target)
+        library = ctypes.CDLL(str(target))
+    except (OSError, subprocess.CalledProcessError) as error:
+        detail = getattr(error, "stderr", b"") or b""
+        detail = detail.decode(errors="replace").strip().splitlines()
+        warnings.warn(
+            f"native MLP kernels unavailable ({detail[-1] if detail else error}); "
+            "using PyTorch ops",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    i64, i32, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_void_p
+    for name in ("nerf_relu_grad_colsum_bf16", "nerf_relu_grad_colsum_f32"):
+        getattr(library, name).argtypes = [ptr, ptr, ptr, i64, i64, i32, ptr, ptr, ptr]
+        getattr(library, name).restype = i32
+    library.nerf_relu_bf16.argtypes = [ptr, i64, i32]
+    library.nerf_row_dot_bf16.argtypes = [ptr, ptr, ctypes.c_float, ptr, i64, i64, i32]
+    library.nerf_frequency_encode.argtypes = [ptr, ptr, ptr, i64, i64, i64, i32, i32, i32]
+    library.nerf_frequency_encode.restype = i32
+    return library
+
+
+def _get() -> ctypes.CDLL | None:
+    global _library, _tried
+    if _switched_off:
+        return None
+    if not _tried:
+        with _lock:
+            if not _tried:
+                _library = _load()
+                _tried = True
+    return _library
+
+
+_switched_off = False
+
+
+@contextlib.contextmanager
+def enabled(flag: bool):
+    """Use the native kernels (where available) inside the block, or PyTorch ops only."""
+    global _switched_off
+    before, _switched_off = _switched_off, not flag
+    try:
+        yield
+    finally:
+        _switched_off = before
+
+
+def available() -> bool:
+    """Whether the native kernels are compiled and loaded (compiling them on the first call)."""
+    return _get() is not None
+
+
+def _plain(t: torch.Tensor) -> bool:
+    return t.device.type == "cpu" and t.is_contiguous() and not t.requires_grad
+
+
+def relu_grad_colsum(
+    grad: torch.Tensor,
+    output: torch.Tensor | None,
+    head: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None:
+    """The ReLU backward and the bias gradient of a linear layer in one pass.
+
+    Args:
+        grad: ``(n, c)`` contiguous gradient of the layer's output (after the ReLU), bfloat16 or
+            float32. Overwritten with the gradient before the ReLU.
+        output: ``(n, c)`` the ReLU's output (same dtype), or ``None`` for a layer without ReLU.
+        head: ``(r, w)``, float32 ``(n,)`` and ``(c,)``: a one-output linear head reads this
+            layer's output with weight ``w`` and receives the gradient ``r``. Its share
+            ``r w^T`` is added to ``grad`` before the ReLU, and its weight gradient
+            ``r^T output`` is computed in the same pass. Needs ``output``.
+
+    Returns:
+        ``(grad_pre, bias_grad, head_weight_grad)``: ``grad`` itself, now the gradient before the
+        ReLU; its column sums in float32; ``r^T output`` in float32 (``None`` without ``head``).
+        ``None`` (and ``grad`` untouched) where the native kernel does not apply.
+    """
+    library = _get()
+    dtype = grad.dtype
+    if not (
+        library is not None
+        and grad.dim() == 2
+        and dtype in (torch.bfloat16, torch.float32)
+        and 0 < grad.shape[1] <= _MAX_COLS
+        and _plain(grad)
+        and (
+            output is None
+            or (output.shape == grad.shape and output.dtype == dtype and _plain(output))
+        )
+        and (head is None or output is not None)
+    ):
+        return None
+    n, c = grad.shape
+    threads = torch.get_num_threads()
+    partial = torch.zeros(threads, c)
+    r = w = head_partial = None
+    if head is not None:
+        r = head[0].detach().float().reshape(n).contiguous()
+        w = head[1].detach().float().reshape(c).contiguous()
+        head_partial = torch.zeros(threads, c)
+    kernel = (
+        library.nerf_relu_grad_colsum_bf16
+        if dtype == torch.bfloat16
+        else library.nerf_relu_grad_colsum_f32
+    )
+    status = kernel(
+        grad.data_ptr(),
+        None if output is None else output.data_ptr(),
+        partial.data_ptr(),
+        n,
+        c,
+        threads,
+        *(None, None, None)
+        if head is None
+        else (r.data_ptr(), w.data_ptr(), head_partial.data_ptr()),
+    )
+    if status != 0:
+        raise RuntimeError(f"nerf_relu_grad_colsum failed ({status})")
+    return grad, partial.sum(0), None if head_partial is None else head_partial.sum(0)
+
+
+def relu_(x: torch.Tensor) -> torch.Tensor:
+    """In-place ReLU; one native pass for contiguous bfloat16 tensors."""
+    library = _get()
+    if library is None or x.dtype != torch.bfloat16 or not _plain(x):
+        return x.relu_()
+    library.nerf_relu_bf16(x.data_ptr(), x.numel(), torch.get_num_threads())
+    return x
+
+
+def row_dot(h: torch.Tensor, w: torch.Tensor, bias: torch.Tensor) -> torch.Tensor | None:
+    """``h @ w + bias`` in float32 for a bfloat16 ``(n, c)`` ``h``, a ``(c,)`` ``w`` and a
+    one-element ``bias`` (a one-output linear layer), or ``None`` where the kernel does not
+    apply."""
+    library = _get()
+    if library is None or h.dtype != torch.bfloat16 or h.dim() != 2 or not _plain(h):
+        return None
+    n, c = h.shape
+    w = w.detach().float().reshape(c).contiguous()
+    out = torch.empty(n)
+    library.nerf_row_dot_bf16(
+        h.data_ptr(),
+        w.data_ptr(),
+        float(bias.reshape(())),
+        out.data_ptr(),
+        n,
+        c,
+        torch.get_num_threads(),
+    )
+    return out
+
+
+def frequency_encode(
+    x: torch.Tensor, frequencies: torch.Tensor, include_input: bool, dtype: torch.dtype
+) -> torch.Tensor | None:
+    """NeRF's positional encoding of ``(n, d)`` float32 points as an ``(n, d (1 + 2 L))`` matrix
+    of ``dtype`` (layout of :class:`~nerf.encoding.PositionalEncoding`), or ``None`` where the
+    native kernel does not apply."""
+    library = _get()
+    if (
+        library is None
+        or x.dim() != 2
+        or x.dtype != torch.float32
+        or dtype not in (torch.bfloat16, torch.float32)
+        or not _plain(x)
+    ):
+        return None
+    freqs = frequencies.detach().float().contiguous()
+    n, d = x.shape
+    out = torch.empty(n, d * (int(include_input) + 2 * freqs.numel()), dtype=dtype)
+    library.nerf_frequency_encode(
+        x.data_ptr(),
+        out.data_ptr(),
+        freqs.data_ptr(),
+        n,
+        d,
+        freqs.numel(),
+        int(include_input),
+        int(dtype == torch.bfloat16),
+        torch.get_num_threads(),
+    )
+    return out
