@@ -62,15 +62,21 @@ def _openmp_pytorch() -> bool:
     return "OpenMP" in torch.__config__.parallel_info().split("ATen parallel backend:")[-1]
 
 
+def _compile_flags() -> list[str]:
+    # On x86, -march=native brings AVX-512 where the CPU has it; GCC then still prefers 256-bit
+    # vectors unless told otherwise.
+    x86 = platform.machine() in ("x86_64", "AMD64")
+    arch = ["-march=native", "-mprefer-vector-width=512"] if x86 else []
+    return ["-O3", *arch, "-fopenmp", "-fPIC", "-ffast-math"]
+
+
 def _compile(compiler: str, target: Path) -> None:
     """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
     the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
-        arch = ["-march=native"] if platform.machine() in ("x86_64", "AMD64") else []
-        base = [compiler, "-O3", *arch, "-fopenmp", "-fPIC"]
         subprocess.run(
-            [*base, "-ffast-math", "-c", str(_SOURCE), "-o", str(obj)],
+            [compiler, *_compile_flags(), "-c", str(_SOURCE), "-o", str(obj)],
             check=True,
             capture_output=True,
         )
@@ -96,7 +102,7 @@ def _load() -> ctypes.CDLL | None:
         return None
     key = hashlib.sha256(
         "\0".join(
-            [_SOURCE.read_text(), compiler, version, _cpu_flags(), platform.machine()]
+            [_SOURCE.read_text(), compiler, version, *_compile_flags(), _cpu_flags()]
         ).encode()
     ).hexdigest()[:16]
     target = _cache_dir() / f"mlp_kernels-{key}.so"
@@ -275,7 +281,7 @@ def frequency_encode(
     freqs = frequencies.detach().float().contiguous()
     n, d = x.shape
     out = torch.empty(n, d * (int(include_input) + 2 * freqs.numel()), dtype=dtype)
-    library.nerf_frequency_encode(
+    status = library.nerf_frequency_encode(
         x.data_ptr(),
         out.data_ptr(),
         freqs.data_ptr(),
@@ -286,4 +292,4 @@ def frequency_encode(
         int(dtype == torch.bfloat16),
         torch.get_num_threads(),
     )
-    return out
+    return out if status == 0 else None  # wider than the kernel's tile: PyTorch ops instead

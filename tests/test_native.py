@@ -123,6 +123,13 @@ def test_frequency_encode_matches_positional_encoding(n_frequencies, include_inp
     assert (error <= BF16_ULP * reference.double().abs() + 2e-6).all()
 
 
+def test_frequency_encode_declines_encodings_wider_than_its_tile():
+    x = torch.rand(100, 3)
+    wide = 2.0 ** torch.arange(200, dtype=torch.float32)  # 3 (1 + 400) = 1203 columns
+    assert native.frequency_encode(x, wide, True, torch.bfloat16) is None
+    assert native.frequency_encode(x.double(), wide[:4], True, torch.float32) is None
+
+
 def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):
     code = "from nerf import native; print(native.available())"
     env = {**os.environ, "NERF_CACHE_DIR": str(tmp_path)}

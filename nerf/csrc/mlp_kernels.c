@@ -87,7 +87,7 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
             thread_rows(rows, &lo, &hi, &t);                                                   \
             float *total = partial + (int64_t)t * cols;                                        \
             float *wtotal = wpartial ? wpartial + (int64_t)t * cols : NULL;                    \
-            float block[MAX_COLS], wblock[MAX_COLS];                                           \
+            float block[MAX_COLS], wblock[MAX_COLS], row[MAX_COLS];                            \
             for (int64_t r0 = lo; r0 < hi; r0 += ROW_BLOCK) {                                  \
                 int64_t r1 = r0 + ROW_BLOCK < hi ? r0 + ROW_BLOCK : hi;                        \
                 memset(block, 0, (size_t)cols * sizeof(float));                                \
@@ -97,15 +97,19 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
                     T *g = grad + i * cols;                                                    \
                     const T *o = out ? out + i * cols : NULL;                                  \
                     if (r) {                                                                   \
+                        /* Two sweeps over the row (in L1), each of which vectorises. */      \
                         float ri = r[i];                                                       \
                         _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
                         {                                                                      \
                             float oc = LOAD(o[c]);                                             \
-                            float v = POSITIVE(o[c]) ? LOAD(g[c]) + ri * w[c] : 0.0f;          \
-                            T stored = STORE(v);                                               \
+                            row[c] = POSITIVE(o[c]) ? LOAD(g[c]) + ri * w[c] : 0.0f;           \
+                            wblock[c] += ri * oc;                                              \
+                        }                                                                      \
+                        _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
+                        {                                                                      \
+                            T stored = STORE(row[c]);                                          \
                             g[c] = stored;                                                     \
                             block[c] += LOAD(stored);                                          \
-                            wblock[c] += ri * oc;                                              \
                         }                                                                      \
                     } else if (o) {                                                            \
                         _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
@@ -181,53 +185,58 @@ int nerf_row_dot_bf16(const uint16_t *h, const float *w, float bias, float *out,
  * [x, sin(f_0 x), cos(f_0 x), sin(f_1 x), cos(f_1 x), ...], each block dim wide. The argument
  * f_k * x is one float32 product, as in PyTorch.
  */
-#define ENC_BLOCK 64
+#define ENC_BLOCK 32
+#define ENC_MAX_WIDTH 1024
+
 int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t rows,
                           int64_t dim, int64_t n_freq, int include_input, int as_bf16,
                           int threads)
 {
     int64_t width = dim * ((include_input ? 1 : 0) + 2 * n_freq);
+    if (width > ENC_MAX_WIDTH)
+        return -1;
     PARALLEL(threads)
     {
         int64_t lo, hi;
         int t;
         thread_rows(rows, &lo, &hi, &t);
-        float s[ENC_BLOCK], c[ENC_BLOCK];
+        /* A tile of ENC_BLOCK rows is filled column by column in L1 (sin and cos vectorised over
+           its rows), then converted and stored row-major in one contiguous, vectorised sweep. */
+        float tile[ENC_BLOCK * ENC_MAX_WIDTH];
+        float xs[ENC_BLOCK], s[ENC_BLOCK], c[ENC_BLOCK];
         for (int64_t r0 = lo; r0 < hi; r0 += ENC_BLOCK) {
             int64_t n = r0 + ENC_BLOCK < hi ? ENC_BLOCK : hi - r0;
             for (int64_t d = 0; d < dim; ++d) {
-                const float *xd = x + r0 * dim + d;
-                if (include_input) {
-                    for (int64_t i = 0; i < n; ++i) {
-                        int64_t at = (r0 + i) * width + d;
-                        if (as_bf16)
-                            ((uint16_t *)out)[at] = float_to_bf16(xd[i * dim]);
-                        else
-                            ((float *)out)[at] = xd[i * dim];
-                    }
-                }
+                for (int64_t i = 0; i < ENC_BLOCK; ++i)
+                    xs[i] = i < n ? x[(r0 + i) * dim + d] : 0.0f;
+                if (include_input)
+                    for (int64_t i = 0; i < n; ++i)
+                        tile[i * width + d] = xs[i];
                 for (int64_t k = 0; k < n_freq; ++k) {
                     float f = freqs[k];
                     /* Two loops, so that each vectorises (one sincosf call per element does
                        not). */
 #pragma omp simd
-                    for (int64_t i = 0; i < n; ++i)
-                        s[i] = sinf(f * xd[i * dim]);
+                    for (int64_t i = 0; i < ENC_BLOCK; ++i)
+                        s[i] = sinf(f * xs[i]);
 #pragma omp simd
-                    for (int64_t i = 0; i < n; ++i)
-                        c[i] = cosf(f * xd[i * dim]);
+                    for (int64_t i = 0; i < ENC_BLOCK; ++i)
+                        c[i] = cosf(f * xs[i]);
                     int64_t off = (include_input ? dim : 0) + 2 * k * dim + d;
                     for (int64_t i = 0; i < n; ++i) {
-                        int64_t at = (r0 + i) * width + off;
-                        if (as_bf16) {
-                            ((uint16_t *)out)[at] = float_to_bf16(s[i]);
-                            ((uint16_t *)out)[at + dim] = float_to_bf16(c[i]);
-                        } else {
-                            ((float *)out)[at] = s[i];
-                            ((float *)out)[at + dim] = c[i];
-                        }
+                        tile[i * width + off] = s[i];
+                        tile[i * width + off + dim] = c[i];
                     }
                 }
+            }
+            int64_t count = n * width;
+            if (as_bf16) {
+                uint16_t *o = (uint16_t *)out + r0 * width;
+#pragma omp simd
+                for (int64_t j = 0; j < count; ++j)
+                    o[j] = float_to_bf16(tile[j]);
+            } else {
+                memcpy((float *)out + r0 * width, tile, (size_t)count * sizeof(float));
             }
         }
     }
