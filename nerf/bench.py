@@ -518,17 +518,26 @@ def _markdown(report: dict[str, Any]) -> str:
             "",
             f"## Speed-up to {THRESHOLDS_DB[0]:g} dB over the same network with its levers off",
             "",
-            "| dataset | config | baseline | speed-up |",
-            "|---|---|---|---|",
+            "| dataset | config | baseline | speed-up | at equal time: s | PSNR | baseline PSNR |",
+            "|---|---|---|---|---|---|---|",
         ]
         for row in speedups:
             low, high = row["low"], row["high"]
-            value = f"> {low:.1f}x" if high is None else f"{low:.1f}x - {high:.1f}x"
-            lines.append(f"| {row['dataset']} | {row['config']} | {row['baseline']} | {value} |")
+            if low is None:
+                value = "- (never reached)"
+            else:
+                value = f"> {low:.1f}x" if high is None else f"{low:.1f}x - {high:.1f}x"
+            equal = row["equal_time"]
+            lines.append(
+                f"| {row['dataset']} | {row['config']} | {row['baseline']} | {value} "
+                f"| {equal['seconds']:.0f} | {_db(equal['psnr'])} | {_db(equal['baseline_psnr'])} |"
+            )
         lines += [
             "",
             "Bounds from the evaluation times on both sides; '> x' when the baseline never reached",
-            "the threshold (its whole budget over the config's upper bound).",
+            "the threshold (its whole budget over the config's upper bound). At equal time: the",
+            "PSNR curves (same test views) of the config and its baseline at the config's last",
+            "evaluation.",
         ]
     return "\n".join(lines) + "\n"
 
@@ -562,7 +571,26 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
             (baselines[run["dataset"], f] for f in families if (run["dataset"], f) in baselines),
             None,
         )
-        if base is None or base is run or run["time_to"].get(key) is None:
+        if base is None or base is run:
+            continue
+        # Quality at equal wall time: both curves (the same test views) at the run's budget.
+        seconds = run["curve"][-1][0] if run.get("curve") else run["train_seconds"]
+        equal = {
+            "seconds": seconds,
+            "psnr": psnr_at(run, seconds),
+            "baseline_psnr": psnr_at(base, seconds),
+        }
+        if run["time_to"].get(key) is None:
+            rows.append(
+                {
+                    "dataset": run["dataset"],
+                    "config": run["config"],
+                    "baseline": base["config"],
+                    "low": None,
+                    "high": None,
+                    "equal_time": equal,
+                }
+            )
             continue
         t, a = run["time_to"][key], run.get("time_after", {}).get(key, 0.0) or 0.0
         if base["time_to"].get(key) is None:
@@ -579,9 +607,17 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
                 "baseline": base["config"],
                 "low": low,
                 "high": high,
+                "equal_time": equal,
             }
         )
     return rows
+
+
+def psnr_at(run: dict[str, Any], seconds: float) -> float | None:
+    """The test PSNR of ``run``'s curve at ``seconds`` of training: its last evaluation at or
+    before then (``None`` before the first one)."""
+    done = [p for t, _, p in run.get("curve", []) if t <= seconds * (1 + 1e-9)]
+    return done[-1] if done else None
 
 
 def _db(value: float | None) -> str:
@@ -635,6 +671,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-seconds", type=float, default=60.0, help="budget of 'fast'")
     p.add_argument(
         "--vanilla-seconds", type=float, default=600.0, help="budget of every other config"
+    )
+    p.add_argument(
+        "--baseline-seconds",
+        type=float,
+        default=None,
+        help="budget of the '*-no-levers' baselines (default: --vanilla-seconds); longer turns a "
+        "'> x' speed-up bound into a measured ratio",
     )
     p.add_argument("--eval-every", type=float, default=None, help="training seconds per eval")
     p.add_argument(
@@ -783,11 +826,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         ceiling = noise_psnr_ceiling(data_path)
         max_views = 1 if args.quick else None
         for name in configs:
-            budget = (
-                (1.5 if args.quick else args.fast_seconds)
-                if name.startswith("fast")
-                else (1.5 if args.quick else args.vanilla_seconds)
-            )
+            if args.quick:
+                budget = 1.5
+            elif name.startswith("fast"):
+                budget = args.fast_seconds
+            elif name.endswith("-no-levers") and args.baseline_seconds is not None:
+                budget = args.baseline_seconds
+            else:
+                budget = args.vanilla_seconds
             job = {
                 "name": name,
                 "data_path": str(data_path),

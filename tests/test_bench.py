@@ -112,6 +112,29 @@ def test_lever_speedups_bound_the_ratio_from_both_evaluations():
     assert rows["solids", "vanilla"]["high"] is None
 
 
+def test_equal_time_quality_reads_both_curves_at_the_configs_last_evaluation():
+    from nerf.bench import lever_speedups, psnr_at
+
+    def run(config, curve):
+        crossing = next(i for i, (_, _, p) in enumerate(curve) if p >= 25.0)
+        return {
+            "dataset": "solids",
+            "config": config,
+            "curve": curve,
+            "time_to": {"25": curve[crossing][0]},
+            "time_after": {"25": curve[crossing - 1][0]},
+            "train_seconds": curve[-1][0],
+        }
+
+    levered = run("vanilla", [[10.0, 5, 24.0], [20.0, 10, 27.0]])
+    baseline = run("vanilla-no-levers", [[10.0, 2, 15.0], [20.0, 4, 19.0], [40.0, 8, 25.5]])
+    (row,) = lever_speedups([levered, baseline])
+    assert row["equal_time"] == {"seconds": 20.0, "psnr": 27.0, "baseline_psnr": 19.0}
+    assert (row["low"], row["high"]) == (20.0 / 20.0, 40.0 / 10.0)
+    assert psnr_at(baseline, 5.0) is None
+    assert psnr_at(baseline, 39.9) == 19.0
+
+
 def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():
     """A fake run whose PSNR is its step count: the crossing of 25 dB lies between the two
     evaluations around step 25, and evaluations thin out geometrically."""
