@@ -13,8 +13,11 @@ This module computes the same function with the same parameters, but:
 * the skip layer and the colour layer split their weight instead of concatenating their input
   (``W [h, e] = W_h h + W_e e``, accumulated in place);
 * activations are kept in the compute dtype (bfloat16 under CPU autocast, else float32) and the
-  backward pass is written out: ``threshold_backward`` on the stored ReLU outputs, weight
-  gradients ``G^T X`` and bias gradients ``sum(G)`` per layer, no gradient for the inputs;
+  backward pass is written out: ReLU masks from the stored outputs with the bias gradients
+  ``sum(G)`` in the same pass (and the density head's gradient folded into the last trunk
+  layer's), weight gradients ``G^T X`` per layer, no gradient for the inputs;
+* the elementwise passes -- that ReLU backward, the positional encoding, the density head --
+  run as native kernels (:mod:`nerf.native`) where they compiled, else as PyTorch ops;
 * ``sigma`` and ``rgb`` are returned in float32 (their activations run in float32).
 
 :class:`~nerf.fields.NeRFField` uses it when ``fused`` is set, the inputs need no gradient and
@@ -284,7 +287,7 @@ class _FusedNeRF(torch.autograd.Function):
             grad_raw = grad_sigma * _sigma_derivative(field, raw)
             w_d, _ = weights.density
             if grad_h is not None:
-                density_head = (grad_raw, field.density_head.weight)
+                density_head = (grad_raw, w_d)  # the rounded weight the forward pass used
                 grads += [grad_raw.sum().reshape(1), None]  # the weight gradient comes below
                 density_slot = len(grads) - 1
             else:

@@ -5,15 +5,18 @@ elementwise passes that PyTorch runs slowly in bfloat16 (measured on 65,536 x 12
 for ``threshold_backward`` in isolation, 4-8 ms inside a training step, against 0.75 ms to copy
 the same tensor). ``csrc/mlp_kernels.c`` does that work in one pass each:
 
-* :func:`relu_grad_colsum`: the ReLU backward, in place, and the bias gradient (column sums);
-* :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix.
+* :func:`relu_grad_colsum`: the ReLU backward, in place, and the bias gradient (column sums),
+  optionally with a one-output head's gradient folded in;
+* :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix;
+* :func:`relu_` and :func:`row_dot`: an in-place bfloat16 ReLU and a one-output linear layer.
 
 The C file is compiled once per machine (C compiler, flags, CPU and source hash) into a cache
 folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
-``-O3 -march=native`` (AVX-512 where the CPU has it) and OpenMP linked against the runtime that
-PyTorch already loaded, so both share one thread pool. Where there is no C compiler, no OpenMP
-PyTorch, or ``NERF_NATIVE=0`` is set, :func:`available` is false and callers use PyTorch ops,
-which compute the same values (``tests/test_native.py``).
+``-O3 -march=native`` (AVX-512 where the CPU has it) and GCC's OpenMP, whose runtime (libgomp)
+resolves to the one PyTorch already loaded, so both share one thread pool. Where there is no GCC
+(clang links a second OpenMP runtime, whose spinning workers would compete with PyTorch's), no
+OpenMP PyTorch, or ``NERF_NATIVE=0`` is set, :func:`available` is false and callers use PyTorch
+ops, which compute the same values (``tests/test_native.py``).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -35,7 +39,6 @@ import torch
 __all__ = ["available", "enabled", "frequency_encode", "relu_", "relu_grad_colsum", "row_dot"]
 
 _SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
-_MAX_COLS = 4096  # MAX_COLS in the C file
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _tried = False
@@ -44,7 +47,7 @@ _tried = False
 def _cache_dir() -> Path:
     if os.environ.get("NERF_CACHE_DIR"):
         return Path(os.environ["NERF_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"  # RuntimeError: no home
     return Path(base) / "nerf"
 
 
@@ -70,56 +73,87 @@ def _compile_flags() -> list[str]:
     return ["-O3", *arch, "-fopenmp", "-fPIC", "-ffast-math"]
 
 
-def _compile(compiler: str, target: Path) -> None:
+_LINK_FLAGS = ["-shared", "-fopenmp", "-lm"]
+
+
+def _compile(compiler: list[str], target: Path) -> None:
     """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
     the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
         subprocess.run(
-            [compiler, *_compile_flags(), "-c", str(_SOURCE), "-o", str(obj)],
+            [*compiler, *_compile_flags(), "-c", str(_SOURCE), "-o", str(obj)],
             check=True,
             capture_output=True,
         )
         subprocess.run(
-            [compiler, "-shared", "-fopenmp", str(obj), "-o", str(lib), "-lm"],
-            check=True,
-            capture_output=True,
+            [*compiler, str(obj), "-o", str(lib), *_LINK_FLAGS], check=True, capture_output=True
         )
         os.replace(lib, target)  # atomic: concurrent processes never load a half-written file
+
+
+def _warn(reason: str) -> None:
+    warnings.warn(
+        f"native MLP kernels unavailable ({reason}); using PyTorch ops",
+        RuntimeWarning,
+        stacklevel=4,
+    )
+
+
+def _compiler() -> tuple[list[str], str] | None:
+    """The C compiler's command (``$CC`` may carry arguments, e.g. ``ccache gcc``) and its
+    ``--version`` text; ``None`` where there is none that works."""
+    command = shlex.split(os.environ.get("CC", ""))
+    if not command:
+        found = shutil.which("gcc") or shutil.which("cc")
+        if found is None:
+            return None
+        command = [found]
+    try:
+        version = subprocess.run(
+            [*command, "--version"], capture_output=True, text=True, check=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        _warn(f"C compiler {' '.join(command)!r} does not run: {error}")
+        return None
+    return command, version
 
 
 def _load() -> ctypes.CDLL | None:
     if os.environ.get("NERF_NATIVE", "1") == "0" or not _openmp_pytorch():
         return None
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if compiler is None or not _SOURCE.exists():
+    found = _compiler()
+    if found is None or not _SOURCE.exists():
         return None
-    try:
-        version = subprocess.run(
-            [compiler, "--version"], capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
+    compiler, version = found
+    if "clang" in version.lower():
+        _warn(f"{' '.join(compiler)} is clang, whose OpenMP runtime is not PyTorch's; set CC=gcc")
         return None
     key = hashlib.sha256(
         "\0".join(
-            [_SOURCE.read_text(), compiler, version, *_compile_flags(), _cpu_flags()]
+            [_SOURCE.read_text(), *compiler, version, *_compile_flags(), *_LINK_FLAGS, _cpu_flags()]
         ).encode()
     ).hexdigest()[:16]
-    target = _cache_dir() / f"mlp_kernels-{key}.so"
     try:
-        if not target.exists():
+        target = _cache_dir() / f"mlp_kernels-{key}.so"
+    except RuntimeError as error:  # no home directory and no cache variable
+        _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
+        return None
+    try:
+        if target.exists():
+            try:
+                library = ctypes.CDLL(str(target))
+            except OSError:  # a damaged cache entry: build it again
+                _compile(compiler, target)
+                library = ctypes.CDLL(str(target))
+        else:
             target.parent.mkdir(parents=True, exist_ok=True)
             _compile(compiler, target)
-        library = ctypes.CDLL(str(target))
+            library = ctypes.CDLL(str(target))
     except (OSError, subprocess.CalledProcessError) as error:
         detail = getattr(error, "stderr", b"") or b""
         detail = detail.decode(errors="replace").strip().splitlines()
-        warnings.warn(
-            f"native MLP kernels unavailable ({detail[-1] if detail else error}); "
-            "using PyTorch ops",
-            RuntimeWarning,
-            stacklevel=3,
-        )
+        _warn(detail[-1] if detail else str(error))
         return None
     i64, i32, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_void_p
     for name in ("nerf_relu_grad_colsum_bf16", "nerf_relu_grad_colsum_f32"):
@@ -194,13 +228,13 @@ def relu_grad_colsum(
         library is not None
         and grad.dim() == 2
         and dtype in (torch.bfloat16, torch.float32)
-        and 0 < grad.shape[1] <= _MAX_COLS
+        and grad.shape[1] > 0
         and _plain(grad)
         and (
             output is None
             or (output.shape == grad.shape and output.dtype == dtype and _plain(output))
         )
-        and (head is None or output is not None)
+        and (head is None or (output is not None and all(t.device.type == "cpu" for t in head)))
     ):
         return None
     n, c = grad.shape
@@ -227,8 +261,8 @@ def relu_grad_colsum(
         if head is None
         else (r.data_ptr(), w.data_ptr(), head_partial.data_ptr()),
     )
-    if status != 0:
-        raise RuntimeError(f"nerf_relu_grad_colsum failed ({status})")
+    if status != 0:  # out of memory for the scratch rows, before anything was written
+        return None
     return grad, partial.sum(0), None if head_partial is None else head_partial.sum(0)
 
 
@@ -266,9 +300,9 @@ def row_dot(h: torch.Tensor, w: torch.Tensor, bias: torch.Tensor) -> torch.Tenso
 def frequency_encode(
     x: torch.Tensor, frequencies: torch.Tensor, include_input: bool, dtype: torch.dtype
 ) -> torch.Tensor | None:
-    """NeRF's positional encoding of ``(n, d)`` float32 points as an ``(n, d (1 + 2 L))`` matrix
-    of ``dtype`` (layout of :class:`~nerf.encoding.PositionalEncoding`), or ``None`` where the
-    native kernel does not apply."""
+    """NeRF's positional encoding of ``(n, d)`` float32 points as an ``(n, d (i + 2 L))`` matrix
+    of ``dtype`` (``i = include_input``; layout of :class:`~nerf.encoding.PositionalEncoding`), or
+    ``None`` where the native kernel does not apply."""
     library = _get()
     if (
         library is None
@@ -292,4 +326,4 @@ def frequency_encode(
         int(dtype == torch.bfloat16),
         torch.get_num_threads(),
     )
-    return out if status == 0 else None  # wider than the kernel's tile: PyTorch ops instead
+    return out if status == 0 else None  # out of memory for the kernel's tiles

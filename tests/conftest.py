@@ -88,6 +88,16 @@ def _write_splits(root, views, poses, intrinsics, options, size, json_bounds) ->
         (root / f"transforms_{split}.json").write_text(json.dumps(meta, indent=1))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _warm_transcendentals():
+    """Call PyTorch's float32 sin / cos once, multi-threaded, before any test compares against
+    them: in one failing run their first call returned one thread's half of the values at
+    1.5e-4 accuracy (a second call was exact); never reproduced outside the test suite."""
+    x = torch.linspace(-800.0, 800.0, 1 << 17)
+    for _ in range(2):
+        torch.sin(x), torch.cos(x)
+
+
 @pytest.fixture(scope="session")
 def blob_dataset(tmp_path_factory) -> Path:
     """A read-only 24x24 blob dataset (24 train, 2 val, 4 test views); copy it to modify it."""

@@ -8,12 +8,27 @@ from nerf import NeRFField, NeRFFieldOptions, native
 
 
 @pytest.fixture(params=["native", "torch-ops"])
-def kernels(request):
-    """Run a test with the native kernels (where they build) and with PyTorch ops only."""
+def kernels(request, monkeypatch):
+    """Run a test with the native kernels (where they build) and with PyTorch ops only; with
+    the native kernels, check at the end that the fused pass really ran them."""
     if request.param == "native" and not native.available():
         pytest.skip("native kernels unavailable")
+    ran = []
+
+    def counted(kernel):
+        def run(*args, **kwargs):
+            result = kernel(*args, **kwargs)
+            ran.append(result is not None)
+            return result
+
+        return run
+
+    for name in ("relu_grad_colsum", "frequency_encode", "row_dot"):
+        monkeypatch.setattr(native, name, counted(getattr(native, name)))
     with native.enabled(request.param == "native"):
         yield request.param
+    # The native kernels ran (some decline float32 inputs), or none did with PyTorch ops only.
+    assert ran and any(ran) == (request.param == "native")
 
 
 def _inputs(n: int, seed: int = 0):

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -38,6 +39,27 @@ def test_relu_grad_colsum_matches_threshold_backward(dtype, shape):
     # float32 accumulation over blocks: far below one bfloat16 rounding of the sum.
     bound = 1e-6 * expected.double().abs().sum(0) + 1e-30
     assert ((bias.double() - reference).abs() <= bound).all()
+
+
+SPECIALS = [float("nan"), -float("nan"), float("inf"), -float("inf"), 0.0, -0.0, 1e-40, -1e-40]
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_relu_masks_keep_nan_and_inf_as_pytorch_does(dtype):
+    """NaN of either sign passes, +inf passes, -inf and both zeros mask (x <= 0 ? 0 : x), in
+    the ReLU backward (both dtypes) and the bfloat16 ReLU, although the kernels are built with
+    -ffast-math."""
+    values = torch.tensor(SPECIALS * 40).reshape(-1, 8).to(dtype)  # 40 rows of every special
+    assert values.isnan().any(1).all() and torch.signbit(values[:, 1]).all()
+    grad = torch.arange(1.0, values.numel() + 1).reshape(values.shape).to(dtype)
+    expected = torch.ops.aten.threshold_backward(grad, values, 0)
+    grad_pre, _, _ = native.relu_grad_colsum(grad.clone(), values.contiguous())
+    assert torch.equal(grad_pre, expected)
+    if dtype == torch.bfloat16:
+        relu = native.relu_(values.clone())
+        expected_relu = values.relu()
+        same = (relu == expected_relu) | (relu.isnan() & expected_relu.isnan())
+        assert same.all()
 
 
 def test_relu_grad_colsum_without_relu_sums_only():
@@ -113,21 +135,55 @@ def test_row_dot_matches_float64():
 def test_frequency_encode_matches_positional_encoding(n_frequencies, include_input):
     encoding = PositionalEncoding(3, n_frequencies, include_input=include_input)
     x = 3.0 * torch.rand(5000, 3, generator=torch.Generator().manual_seed(4)) - 1.5
-    reference = encoding(x)
+    # The exact sin / cos (numpy, float64) of the float32 products f_k x the kernel also forms,
+    # in the module's layout. (Not torch's float32 sin: its first multi-threaded call in a
+    # process has been seen to return one thread's half at 1.5e-4 accuracy.)
+    scaled = (x[:, None, :] * encoding.frequencies[:, None]).double().numpy()
+    trig = torch.from_numpy(np.stack([np.sin(scaled), np.cos(scaled)], axis=-2)).flatten(1)
+    reference = torch.cat([x.double(), trig], -1) if include_input else trig
+    assert torch.allclose(encoding(x).double(), reference, atol=1e-3)  # the same layout
     as_float = native.frequency_encode(x, encoding.frequencies, include_input, torch.float32)
     # sin / cos of arguments up to 2^9 * 1.5: a few float32 ulps of the argument reduction.
-    torch.testing.assert_close(as_float, reference, rtol=0, atol=2e-6)
+    torch.testing.assert_close(as_float.double(), reference, rtol=0, atol=2e-6)
     as_bf16 = native.frequency_encode(x, encoding.frequencies, include_input, torch.bfloat16)
     assert as_bf16.dtype == torch.bfloat16
     error = (as_bf16.double() - reference.double()).abs()
     assert (error <= BF16_ULP * reference.double().abs() + 2e-6).all()
 
 
-def test_frequency_encode_declines_encodings_wider_than_its_tile():
-    x = torch.rand(100, 3)
-    wide = 2.0 ** torch.arange(200, dtype=torch.float32)  # 3 (1 + 400) = 1203 columns
-    assert native.frequency_encode(x, wide, True, torch.bfloat16) is None
-    assert native.frequency_encode(x.double(), wide[:4], True, torch.float32) is None
+def test_frequency_encode_takes_any_width_and_declines_other_inputs():
+    x = 2.0 * torch.rand(101, 3, generator=torch.Generator().manual_seed(5)) - 1.0
+    frequencies = torch.linspace(1.0, 8.0, 200)  # 3 (1 + 400) = 1203 columns
+    scaled = (x[:, None, :] * frequencies[:, None]).double().numpy()  # (n, L, 3)
+    trig = torch.from_numpy(np.stack([np.sin(scaled), np.cos(scaled)], axis=-2)).flatten(1)
+    wide = native.frequency_encode(x, frequencies, True, torch.float32)
+    torch.testing.assert_close(wide.double(), torch.cat([x.double(), trig], -1), rtol=0, atol=2e-6)
+    assert native.frequency_encode(x.double(), frequencies, True, torch.float32) is None
+    assert native.frequency_encode(x[:, None], frequencies, True, torch.float32) is None
+    empty = native.frequency_encode(x[:0], frequencies[:4], True, torch.bfloat16)
+    assert empty.shape == (0, 27)
+
+
+def test_frequency_encode_and_row_dot_do_not_depend_on_the_thread_count():
+    g = torch.Generator().manual_seed(6)
+    x = 3.0 * torch.rand(9999, 3, generator=g) - 1.5
+    frequencies = 2.0 ** torch.arange(6, dtype=torch.float32)
+    h, w = torch.randn(9999, 128, generator=g).bfloat16(), torch.randn(128, generator=g)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for count in (1, max(2, threads), 3):
+            torch.set_num_threads(count)
+            results.append(
+                (
+                    native.frequency_encode(x, frequencies, True, torch.bfloat16),
+                    native.row_dot(h, w, torch.zeros(1)),
+                )
+            )
+    finally:
+        torch.set_num_threads(threads)
+    for encoded, dot in results[1:]:
+        assert torch.equal(encoded, results[0][0]) and torch.equal(dot, results[0][1])
 
 
 def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):

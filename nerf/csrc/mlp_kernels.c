@@ -10,7 +10,11 @@
  *   straight into a bfloat16 or float32 matrix (PyTorch: a broadcast multiply, sin, cos, a stack,
  *   a concatenation and a cast).
  *
- * bfloat16 is stored as uint16_t (the upper half of an IEEE float32). Column sums accumulate in
+ * bfloat16 is stored as uint16_t (the upper half of an IEEE float32). The ReLU keeps what
+ * PyTorch's keeps -- x > 0 and NaN of either sign (x <= 0 ? 0 : x) -- tested on the bits, since
+ * the file is compiled with -ffast-math. Per-thread scratch rows live on the heap, allocated per
+ * call before the parallel region (a failed allocation returns -1 with nothing written), so no
+ * kernel needs more than a few hundred bytes of an OpenMP worker's stack. Column sums accumulate in
  * float32 over blocks of rows, then across blocks, then across threads (the caller adds the
  * per-thread partials), so the rounding error grows with the block count, not the row count.
  * Threads come from the OpenMP runtime PyTorch itself uses (libgomp, loaded by torch before this
@@ -18,13 +22,17 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
 #endif
+#if defined(__AVX512BF16__) && defined(__AVX512F__)
+#include <immintrin.h>
+#define HAVE_AVX512_BF16 1
+#endif
 
 #define ROW_BLOCK 256
-#define MAX_COLS 4096
 
 static inline float bf16_to_float(uint16_t h)
 {
@@ -43,6 +51,23 @@ static inline uint16_t float_to_bf16(float f)
         return (uint16_t)((u >> 16) | 0x40u);
     u += 0x7fffu + ((u >> 16) & 1u);
     return (uint16_t)(u >> 16);
+}
+
+/* dst[j] = bf16(src[j]) for n values. With AVX512-BF16, 16 at a time in one instruction
+   (vcvtneps2bf16: round to nearest even like float_to_bf16, NaN stays NaN; it flushes
+   float32 subnormals, below 1.2e-38, to zero). */
+static inline void store_bf16(uint16_t *dst, const float *src, int64_t n)
+{
+    int64_t j = 0;
+#ifdef HAVE_AVX512_BF16
+    for (; j + 16 <= n; j += 16) {
+        __m256bh v = _mm512_cvtneps_pbh(_mm512_loadu_ps(src + j));
+        _mm256_storeu_si256((__m256i *)(dst + j), (__m256i)v);
+    }
+#endif
+#pragma omp simd
+    for (int64_t k = j; k < n; ++k)
+        dst[k] = float_to_bf16(src[k]);
 }
 
 #ifdef _OPENMP
@@ -68,17 +93,21 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
  *
  *     grad[i, c] = out[i, c] > 0 ? grad[i, c] + r[i] w[c] : 0,   partial[t, c] += grad[i, c]
  *
+ * (out > 0 here includes NaN: see KEEP below.)
  * grad, out: (rows, cols) row-major; partial: (threads, cols) float32, zeroed. out == NULL: no
  * ReLU (only the column sums). r, w (optional, float32, rows and cols long): a rank-one term
  * added first -- the gradient that a one-output head (NeRF's density) sends back into this
  * layer's output -- and then wpartial[t, c] += r[i] out[i, c], that head's weight gradient, read
  * from the same pass over out.
  */
-#define RELU_GRAD_COLSUM(NAME, T, LOAD, POSITIVE, ZERO, STORE)                                   \
+#define RELU_GRAD_COLSUM(NAME, T, LOAD, KEEP, ZERO, STORE_ROW)                                   \
     int NAME(T *grad, const T *out, float *partial, int64_t rows, int64_t cols, int threads,     \
              const float *r, const float *w, float *wpartial)                                  \
     {                                                                                          \
-        if (cols > MAX_COLS || (r && (!out || !w || !wpartial)))                               \
+        if (cols < 1 || threads < 1 || (r && (!out || !w || !wpartial)))                       \
+            return -1;                                                                         \
+        float *scratch = (float *)malloc((size_t)threads * 3 * (size_t)cols * sizeof(float));  \
+        if (!scratch)                                                                          \
             return -1;                                                                         \
         PARALLEL(threads)                                                                      \
         {                                                                                      \
@@ -87,7 +116,8 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
             thread_rows(rows, &lo, &hi, &t);                                                   \
             float *total = partial + (int64_t)t * cols;                                        \
             float *wtotal = wpartial ? wpartial + (int64_t)t * cols : NULL;                    \
-            float block[MAX_COLS], wblock[MAX_COLS], row[MAX_COLS];                            \
+            float *block = scratch + (int64_t)t * 3 * cols, *wblock = block + cols;            \
+            float *row = wblock + cols;                                                        \
             for (int64_t r0 = lo; r0 < hi; r0 += ROW_BLOCK) {                                  \
                 int64_t r1 = r0 + ROW_BLOCK < hi ? r0 + ROW_BLOCK : hi;                        \
                 memset(block, 0, (size_t)cols * sizeof(float));                                \
@@ -102,19 +132,16 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
                         _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
                         {                                                                      \
                             float oc = LOAD(o[c]);                                             \
-                            row[c] = POSITIVE(o[c]) ? LOAD(g[c]) + ri * w[c] : 0.0f;           \
+                            row[c] = KEEP(o[c]) ? LOAD(g[c]) + ri * w[c] : 0.0f;               \
                             wblock[c] += ri * oc;                                              \
                         }                                                                      \
-                        _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
-                        {                                                                      \
-                            T stored = STORE(row[c]);                                          \
-                            g[c] = stored;                                                     \
-                            block[c] += LOAD(stored);                                          \
-                        }                                                                      \
+                        STORE_ROW(g, row, cols);                                               \
+                        _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c) block[c] +=     \
+                            LOAD(g[c]);                                                        \
                     } else if (o) {                                                            \
                         _Pragma("omp simd") for (int64_t c = 0; c < cols; ++c)                 \
                         {                                                                      \
-                            T v = POSITIVE(o[c]) ? g[c] : ZERO;                                \
+                            T v = KEEP(o[c]) ? g[c] : ZERO;                                    \
                             g[c] = v;                                                          \
                             block[c] += LOAD(v);                                               \
                         }                                                                      \
@@ -130,19 +157,28 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
                 }                                                                              \
             }                                                                                  \
         }                                                                                      \
+        free(scratch);                                                                         \
         return 0;                                                                              \
     }
 
-/* A bfloat16 is > 0 when its sign bit is clear and it is not zero: -0 and +0 both mask; a NaN
-   passes the gradient, as PyTorch's threshold_backward does. */
-#define BF16_POSITIVE(x) ((int16_t)(x) > 0)
-#define F32_POSITIVE(x) ((x) > 0.0f)
-#define F32_LOAD(x) (x)
-#define F32_STORE(x) (x)
+/* Whether the ReLU keeps x (x > 0, or NaN of either sign: PyTorch's x <= 0 ? 0 : x), on the
+   bits: a bfloat16 or float32 is > 0 when its sign bit is clear and it is not +0 (-0 masks);
+   it is NaN when its exponent is all ones and its mantissa is not zero. */
+#define BF16_KEEP(x) ((int16_t)(x) > 0 || ((x) & 0x7fffu) > 0x7f80u)
 
-RELU_GRAD_COLSUM(nerf_relu_grad_colsum_bf16, uint16_t, bf16_to_float, BF16_POSITIVE, (uint16_t)0,
-                 float_to_bf16)
-RELU_GRAD_COLSUM(nerf_relu_grad_colsum_f32, float, F32_LOAD, F32_POSITIVE, 0.0f, F32_STORE)
+static inline int f32_keep(float x)
+{
+    uint32_t u;
+    memcpy(&u, &x, sizeof u);
+    return (int32_t)u > 0 || (u & 0x7fffffffu) > 0x7f800000u;
+}
+#define F32_KEEP(x) f32_keep(x)
+#define F32_LOAD(x) (x)
+#define F32_STORE_ROW(dst, src, n) memcpy(dst, src, (size_t)(n) * sizeof(float))
+
+RELU_GRAD_COLSUM(nerf_relu_grad_colsum_bf16, uint16_t, bf16_to_float, BF16_KEEP, (uint16_t)0,
+                 store_bf16)
+RELU_GRAD_COLSUM(nerf_relu_grad_colsum_f32, float, F32_LOAD, F32_KEEP, 0.0f, F32_STORE_ROW)
 
 /* In-place ReLU of n values. */
 int nerf_relu_bf16(uint16_t *x, int64_t n, int threads)
@@ -153,7 +189,7 @@ int nerf_relu_bf16(uint16_t *x, int64_t n, int threads)
         int t;
         thread_rows(n, &lo, &hi, &t);
         _Pragma("omp simd") for (int64_t i = lo; i < hi; ++i) x[i] =
-            BF16_POSITIVE(x[i]) ? x[i] : (uint16_t)0;
+            BF16_KEEP(x[i]) ? x[i] : (uint16_t)0;
     }
     return 0;
 }
@@ -186,14 +222,16 @@ int nerf_row_dot_bf16(const uint16_t *h, const float *w, float bias, float *out,
  * f_k * x is one float32 product, as in PyTorch.
  */
 #define ENC_BLOCK 32
-#define ENC_MAX_WIDTH 1024
 
 int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t rows,
                           int64_t dim, int64_t n_freq, int include_input, int as_bf16,
                           int threads)
 {
     int64_t width = dim * ((include_input ? 1 : 0) + 2 * n_freq);
-    if (width > ENC_MAX_WIDTH)
+    if (width < 1 || threads < 1)
+        return -1;
+    float *tiles = (float *)malloc((size_t)threads * ENC_BLOCK * (size_t)width * sizeof(float));
+    if (!tiles)
         return -1;
     PARALLEL(threads)
     {
@@ -202,7 +240,7 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
         thread_rows(rows, &lo, &hi, &t);
         /* A tile of ENC_BLOCK rows is filled column by column in L1 (sin and cos vectorised over
            its rows), then converted and stored row-major in one contiguous, vectorised sweep. */
-        float tile[ENC_BLOCK * ENC_MAX_WIDTH];
+        float *tile = tiles + (int64_t)t * ENC_BLOCK * width;
         float xs[ENC_BLOCK], s[ENC_BLOCK], c[ENC_BLOCK];
         for (int64_t r0 = lo; r0 < hi; r0 += ENC_BLOCK) {
             int64_t n = r0 + ENC_BLOCK < hi ? ENC_BLOCK : hi - r0;
@@ -231,14 +269,12 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
             }
             int64_t count = n * width;
             if (as_bf16) {
-                uint16_t *o = (uint16_t *)out + r0 * width;
-#pragma omp simd
-                for (int64_t j = 0; j < count; ++j)
-                    o[j] = float_to_bf16(tile[j]);
+                store_bf16((uint16_t *)out + r0 * width, tile, count);
             } else {
                 memcpy((float *)out + r0 * width, tile, (size_t)count * sizeof(float));
             }
         }
     }
+    free(tiles);
     return 0;
 }
