@@ -728,7 +728,14 @@ def _micro(quick: bool) -> tuple[list, list]:
     }
     if quick:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
-    products: dict[str, list[tuple[int, int, int]]] = {}
+    products = {
+        name: training_matmuls(NeRFField(dataclasses.replace(opts)), n)
+        for name, opts in candidates.items()
+    }
+    roofline_before = matmul_roofline(
+        sorted({shape for shapes_ in products.values() for shape in shapes_}),
+        reps=3 if quick else 10,
+    )
     fields = []
     # (bf16, fused, native): fp32 module code, bf16 autocast module code, bf16 fused kernels with
     # PyTorch's elementwise ops, and with the native kernels (where they build).
@@ -738,7 +745,6 @@ def _micro(quick: bool) -> tuple[list, list]:
     for name, opts in candidates.items():
         torch.manual_seed(0)
         module = NeRFField(dataclasses.replace(opts))
-        products[name] = training_matmuls(module, n)
         for bf16, fused, use_native in variants:
             module.options.fused = fused
             with native.enabled(use_native):
@@ -749,7 +755,13 @@ def _micro(quick: bool) -> tuple[list, list]:
     for bf16 in (False, True):
         fields.append({"name": f"grid {res}^3", **field_throughput(grid, n, bf16=bf16, reps=3)})
     shapes = {shape for shapes_ in products.values() for shape in shapes_}
+    # The roofline is measured twice, around the field timings, and each shape keeps its best
+    # rate: on a shared machine one window can run a third slower than the next, which would
+    # flatter the fractions below.
     roofline = matmul_roofline(sorted(shapes), reps=3 if quick else 10)
+    for record, again in zip(roofline, roofline_before, strict=True):
+        for key in ("fp32_gflops", "bf16_gflops", "fp32_gflops_median", "bf16_gflops_median"):
+            record[key] = max(record[key], again[key])
     best = {tuple(r["shape"]): r["bf16_gflops"] for r in roofline}
     for record in fields:
         if record["name"] in products:
