@@ -580,20 +580,11 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
             "psnr": psnr_at(run, seconds),
             "baseline_psnr": psnr_at(base, seconds),
         }
-        if run["time_to"].get(key) is None:
-            rows.append(
-                {
-                    "dataset": run["dataset"],
-                    "config": run["config"],
-                    "baseline": base["config"],
-                    "low": None,
-                    "high": None,
-                    "equal_time": equal,
-                }
-            )
-            continue
-        t, a = run["time_to"][key], run.get("time_after", {}).get(key, 0.0) or 0.0
-        if base["time_to"].get(key) is None:
+        t = run["time_to"].get(key)
+        a = run.get("time_after", {}).get(key, 0.0) or 0.0
+        if t is None:  # the config itself never got there: no speed-up, only the equal time
+            low = high = None
+        elif base["time_to"].get(key) is None:
             last = base["curve"][-1][0] if base.get("curve") else base["train_seconds"]
             low, high = last / t, None
         else:
@@ -728,23 +719,18 @@ def _micro(quick: bool) -> tuple[list, list]:
     }
     if quick:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
-    products = {
-        name: training_matmuls(NeRFField(dataclasses.replace(opts)), n)
-        for name, opts in candidates.items()
-    }
-    roofline_before = matmul_roofline(
-        sorted({shape for shapes_ in products.values() for shape in shapes_}),
-        reps=3 if quick else 10,
-    )
+    torch.manual_seed(0)
+    modules = {name: NeRFField(dataclasses.replace(opts)) for name, opts in candidates.items()}
+    products = {name: training_matmuls(module, n) for name, module in modules.items()}
+    shapes = sorted({shape for shapes_ in products.values() for shape in shapes_})
+    roofline_before = matmul_roofline(shapes, reps=3 if quick else 10)
     fields = []
     # (bf16, fused, native): fp32 module code, bf16 autocast module code, bf16 fused kernels with
     # PyTorch's elementwise ops, and with the native kernels (where they build).
     variants = [(False, False, False), (True, False, False), (True, True, False)]
     if native.available():
         variants.append((True, True, True))
-    for name, opts in candidates.items():
-        torch.manual_seed(0)
-        module = NeRFField(dataclasses.replace(opts))
+    for name, module in modules.items():
         for bf16, fused, use_native in variants:
             module.options.fused = fused
             with native.enabled(use_native):
@@ -754,11 +740,10 @@ def _micro(quick: bool) -> tuple[list, list]:
     grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
     for bf16 in (False, True):
         fields.append({"name": f"grid {res}^3", **field_throughput(grid, n, bf16=bf16, reps=3)})
-    shapes = {shape for shapes_ in products.values() for shape in shapes_}
     # The roofline is measured twice, around the field timings, and each shape keeps its best
     # rate: on a shared machine one window can run a third slower than the next, which would
     # flatter the fractions below.
-    roofline = matmul_roofline(sorted(shapes), reps=3 if quick else 10)
+    roofline = matmul_roofline(shapes, reps=3 if quick else 10)
     for record, again in zip(roofline, roofline_before, strict=True):
         for key in ("fp32_gflops", "bf16_gflops", "fp32_gflops_median", "bf16_gflops_median"):
             record[key] = max(record[key], again[key])

@@ -140,14 +140,12 @@ def _load() -> ctypes.CDLL | None:
         _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
         return None
     try:
-        if target.exists():
-            try:
-                library = ctypes.CDLL(str(target))
-            except OSError:  # a damaged cache entry: build it again
-                _compile(compiler, target)
-                library = ctypes.CDLL(str(target))
-        else:
-            target.parent.mkdir(parents=True, exist_ok=True)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not target.exists():
+            _compile(compiler, target)
+        try:
+            library = ctypes.CDLL(str(target))
+        except OSError:  # a damaged cache entry: build it once more
             _compile(compiler, target)
             library = ctypes.CDLL(str(target))
     except (OSError, subprocess.CalledProcessError) as error:

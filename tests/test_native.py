@@ -203,3 +203,7 @@ def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):
         text=True,
     )
     assert off.stdout.strip() == "False"
+    built[0].write_bytes(b"not a shared library")  # a damaged cache entry is built again
+    rebuilt = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert rebuilt.stdout.strip() == "True", rebuilt.stderr
+    assert built[0].read_bytes()[:4] == b"\x7fELF"
