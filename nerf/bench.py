@@ -86,6 +86,7 @@ def machine_info() -> dict[str, Any]:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "mkldnn": torch.backends.mkldnn.is_available(),
         "native_kernels": native.available(),
+        "amx_tiles": native.amx_available(),
         "threads": torch.get_num_threads(),
         "python": platform.python_version(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
@@ -469,7 +470,7 @@ def _markdown(report: dict[str, Any]) -> str:
             " gradients); the roofline is the time of those products at the best bf16 rate of"
             " each shape (table above). Times are medians (best in brackets).",
             "",
-            "| field | bf16 | fused | native | points | ms | Mpoints/s | matmul GFLOP/s "
+            "| field | bf16 | fused | kernels | points | ms | Mpoints/s | matmul GFLOP/s "
             "| % of bf16 roofline |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
@@ -482,7 +483,7 @@ def _markdown(report: dict[str, Any]) -> str:
                 )
             lines.append(
                 f"| {r['name']} | {r['bf16']} | {r.get('fused', False)} "
-                f"| {r.get('native', False)} | {r['n_points']} "
+                f"| {r.get('kernels', '-')} | {r['n_points']} "
                 f"| {1e3 * r['seconds']:.0f} ({1e3 * r['seconds_min']:.0f}) "
                 f"| {r['points_per_second'] / 1e6:.2f} | {f'{gf:.0f}' if gf else '-'} | {frac} |"
             )
@@ -725,17 +726,23 @@ def _micro(quick: bool) -> tuple[list, list]:
     shapes = sorted({shape for shapes_ in products.values() for shape in shapes_})
     roofline_before = matmul_roofline(shapes, reps=3 if quick else 10)
     fields = []
-    # (bf16, fused, native): fp32 module code, bf16 autocast module code, bf16 fused kernels with
-    # PyTorch's elementwise ops, and with the native kernels (where they build).
-    variants = [(False, False, False), (True, False, False), (True, True, False)]
+    # (bf16, fused, kernels): fp32 module code, bf16 autocast module code, the bf16 fused pass
+    # layer by layer with PyTorch's elementwise ops and with the native kernels (where they
+    # build), and tile by tile on AMX (where the CPU has it).
+    variants = [(False, False, "-"), (True, False, "-"), (True, True, "torch ops")]
     if native.available():
-        variants.append((True, True, True))
+        variants.append((True, True, "native"))
+        if native.amx_available():
+            variants.append((True, True, "AMX tiles"))
     for name, module in modules.items():
-        for bf16, fused, use_native in variants:
+        for bf16, fused, kernels in variants:
             module.options.fused = fused
-            with native.enabled(use_native):
+            with (
+                native.enabled(kernels in ("native", "AMX tiles")),
+                native.amx_enabled(kernels == "AMX tiles"),
+            ):
                 record = field_throughput(module, n, bf16=bf16, reps=2 if quick else 7)
-            fields.append({"name": name, **record, "native": use_native})
+            fields.append({"name": name, **record, "kernels": kernels})
     res = 24 if quick else 128
     grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
     for bf16 in (False, True):

@@ -20,6 +20,8 @@ This module computes the same function with the same parameters, but:
   run as native kernels (:mod:`nerf.native`) where they compiled, else as PyTorch ops;
 * ``sigma`` and ``rgb`` are returned in float32 (their activations run in float32).
 
+In bf16 on a CPU with AMX the whole pass runs tile by tile instead (:mod:`nerf.tiled`).
+
 :class:`~nerf.fields.NeRFField` uses it when ``fused`` is set, the inputs need no gradient and
 the tensors live on the CPU; otherwise it runs its module code. In float32 the two agree to
 rounding (``tests/test_fused.py``).
@@ -32,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch.autograd.function import once_differentiable
 
-from . import native
+from . import native, tiled
 
 if TYPE_CHECKING:
     from .fields import NeRFField
@@ -333,12 +335,15 @@ def fused_forward(
         positions: ``(..., 3)`` points (no gradient).
         directions: ``(..., 3)`` unit view directions (no gradient).
     """
+    dtype = compute_dtype()
+    if dtype == torch.bfloat16 and tiled.tiled_available():
+        return tiled.tiled_forward(field, positions, directions)
     shape = positions.shape[:-1]
     rgb, sigma = _FusedNeRF.apply(
         positions.reshape(-1, 3).float(),
         directions.reshape(-1, 3).float(),
         field,
-        compute_dtype(),
+        dtype,
         *_parameters(field),
     )
     return rgb.reshape(*shape, 3), sigma.reshape(shape)
@@ -347,6 +352,10 @@ def fused_forward(
 def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
     """``field.density(positions)`` through the fused kernels, without gradients."""
     dtype = compute_dtype()
+    if dtype == torch.bfloat16 and tiled.tiled_available():
+        sigma = tiled.tiled_density(field, positions)
+        if sigma is not None:
+            return sigma
     with torch.no_grad(), torch.autocast("cpu", enabled=False):
         weights = _Weights(field, dtype)
         encoded = _encode(field.position_encoding, positions.reshape(-1, 3).float(), dtype)

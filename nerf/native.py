@@ -8,7 +8,9 @@ the same tensor). ``csrc/mlp_kernels.c`` does that work in one pass each:
 * :func:`relu_grad_colsum`: the ReLU backward, in place, and the bias gradient (column sums),
   optionally with a one-output head's gradient folded in;
 * :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix;
-* :func:`relu_` and :func:`row_dot`: an in-place bfloat16 ReLU and a one-output linear layer.
+* :func:`relu_` and :func:`row_dot`: an in-place bfloat16 ReLU and a one-output linear layer;
+* :func:`amx_run`: a whole MLP, forward or backward, tile by tile on AMX (:mod:`nerf.tiled`),
+  where the CPU has AMX-BF16 (``NERF_AMX=0`` switches it off).
 
 The C file is compiled once per machine (C compiler, flags, CPU and source hash) into a cache
 folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
@@ -36,7 +38,19 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "enabled", "frequency_encode", "relu_", "relu_grad_colsum", "row_dot"]
+__all__ = [
+    "AmxBuffer",
+    "AmxLayer",
+    "amx_available",
+    "amx_enabled",
+    "amx_run",
+    "available",
+    "enabled",
+    "frequency_encode",
+    "relu_",
+    "relu_grad_colsum",
+    "row_dot",
+]
 
 _SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
 _lock = threading.Lock()
@@ -159,8 +173,12 @@ def _load() -> ctypes.CDLL | None:
         getattr(library, name).restype = i32
     library.nerf_relu_bf16.argtypes = [ptr, i64, i32]
     library.nerf_row_dot_bf16.argtypes = [ptr, ptr, ctypes.c_float, ptr, i64, i64, i32]
-    library.nerf_frequency_encode.argtypes = [ptr, ptr, ptr, i64, i64, i64, i32, i32, i32]
+    library.nerf_frequency_encode.argtypes = [ptr, ptr, ptr, i64, i64, i64, i32, i32, i64, i32]
     library.nerf_frequency_encode.restype = i32
+    library.nerf_amx_init.restype = i32
+    for name in ("nerf_amx_forward", "nerf_amx_backward"):
+        getattr(library, name).argtypes = [ptr, i32, ptr, i32, i64, i64, i32]
+        getattr(library, name).restype = i32
     return library
 
 
@@ -296,11 +314,16 @@ def row_dot(h: torch.Tensor, w: torch.Tensor, bias: torch.Tensor) -> torch.Tenso
 
 
 def frequency_encode(
-    x: torch.Tensor, frequencies: torch.Tensor, include_input: bool, dtype: torch.dtype
+    x: torch.Tensor,
+    frequencies: torch.Tensor,
+    include_input: bool,
+    dtype: torch.dtype,
+    columns: int | None = None,
 ) -> torch.Tensor | None:
     """NeRF's positional encoding of ``(n, d)`` float32 points as an ``(n, d (i + 2 L))`` matrix
-    of ``dtype`` (``i = include_input``; layout of :class:`~nerf.encoding.PositionalEncoding`), or
-    ``None`` where the native kernel does not apply."""
+    of ``dtype`` (``i = include_input``; layout of :class:`~nerf.encoding.PositionalEncoding`),
+    followed by zero columns up to ``columns`` where given, or ``None`` where the native kernel
+    does not apply."""
     library = _get()
     if (
         library is None
@@ -312,7 +335,10 @@ def frequency_encode(
         return None
     freqs = frequencies.detach().float().contiguous()
     n, d = x.shape
-    out = torch.empty(n, d * (int(include_input) + 2 * freqs.numel()), dtype=dtype)
+    width = d * (int(include_input) + 2 * freqs.numel())
+    if columns is not None and columns < width:
+        return None
+    out = torch.empty(n, columns or width, dtype=dtype)
     status = library.nerf_frequency_encode(
         x.data_ptr(),
         out.data_ptr(),
@@ -322,6 +348,86 @@ def frequency_encode(
         freqs.numel(),
         int(include_input),
         int(dtype == torch.bfloat16),
+        columns or width,
         torch.get_num_threads(),
     )
     return out if status == 0 else None  # out of memory for the kernel's tiles
+
+
+class AmxBuffer(ctypes.Structure):
+    """One matrix of a tiled network (``nerf_amx_buffer`` in ``csrc/mlp_kernels.c``)."""
+
+    _fields_ = [
+        ("width", ctypes.c_int32),
+        ("is_f32", ctypes.c_int32),
+        ("data", ctypes.c_void_p),
+        ("grad", ctypes.c_void_p),
+    ]
+
+
+class AmxLayer(ctypes.Structure):
+    """One linear layer of a tiled network (``nerf_amx_layer`` in ``csrc/mlp_kernels.c``)."""
+
+    _fields_ = [
+        ("out", ctypes.c_int32),
+        ("n_out", ctypes.c_int32),
+        ("relu", ctypes.c_int32),
+        ("n_in", ctypes.c_int32),
+        ("inputs", ctypes.c_int32 * 2),
+        ("wf", ctypes.c_void_p * 2),
+        ("wb", ctypes.c_void_p * 2),
+        ("bias", ctypes.c_void_p),
+        ("grad_w", ctypes.c_void_p * 2),
+        ("grad_b", ctypes.c_void_p),
+    ]
+
+
+_amx_ready: bool | None = None
+_amx_off = False
+
+
+@contextlib.contextmanager
+def amx_enabled(flag: bool):
+    """Use the tiled AMX pass (where available) inside the block, or the layer-at-a-time one."""
+    global _amx_off
+    before, _amx_off = _amx_off, not flag
+    try:
+        yield
+    finally:
+        _amx_off = before
+
+
+def amx_available() -> bool:
+    """Whether the tiled AMX network pass (:mod:`nerf.tiled`) can run: the kernels are loaded,
+    were compiled for a CPU with AMX-BF16, the Linux kernel grants the tile state, and
+    ``NERF_AMX`` is not ``0``."""
+    global _amx_ready
+    library = _get()
+    if library is None or _amx_off or os.environ.get("NERF_AMX", "1") == "0":
+        return False
+    if _amx_ready is None:
+        with _lock:
+            if _amx_ready is None:
+                _amx_ready = library.nerf_amx_init() == 0
+    return _amx_ready
+
+
+def amx_run(
+    backward: bool, buffers, layers, rows: int, tile_rows: int, threads: int | None = None
+) -> bool:
+    """Run ``nerf_amx_forward`` / ``nerf_amx_backward`` on ctypes arrays of :class:`AmxBuffer`
+    and :class:`AmxLayer`; whether it ran (``False``: declined or out of memory, nothing done)."""
+    library = _get()
+    if library is None or not amx_available():
+        return False
+    kernel = library.nerf_amx_backward if backward else library.nerf_amx_forward
+    status = kernel(
+        ctypes.addressof(buffers),
+        len(buffers),
+        ctypes.addressof(layers),
+        len(layers),
+        rows,
+        tile_rows,
+        threads or torch.get_num_threads(),
+    )
+    return status == 0

@@ -7,12 +7,15 @@ import torch.nn.functional as F
 from nerf import NeRFField, NeRFFieldOptions, native
 
 
-@pytest.fixture(params=["native", "torch-ops"])
+@pytest.fixture(params=["amx", "native", "torch-ops"])
 def kernels(request, monkeypatch):
-    """Run a test with the native kernels (where they build) and with PyTorch ops only; with
-    the native kernels, check at the end that the fused pass really ran them."""
-    if request.param == "native" and not native.available():
+    """Run a test with the tiled AMX pass for bf16 (where the CPU has it), with the native
+    kernels around oneDNN's products, and with PyTorch ops only; with native kernels, check at
+    the end that the fused pass really ran them."""
+    if request.param != "torch-ops" and not native.available():
         pytest.skip("native kernels unavailable")
+    if request.param == "amx" and not native.amx_available():
+        pytest.skip("no AMX-BF16 on this CPU (or NERF_AMX=0)")
     ran = []
 
     def counted(kernel):
@@ -25,10 +28,10 @@ def kernels(request, monkeypatch):
 
     for name in ("relu_grad_colsum", "frequency_encode", "row_dot"):
         monkeypatch.setattr(native, name, counted(getattr(native, name)))
-    with native.enabled(request.param == "native"):
+    with native.enabled(request.param != "torch-ops"), native.amx_enabled(request.param == "amx"):
         yield request.param
     # The native kernels ran (some decline float32 inputs), or none did with PyTorch ops only.
-    assert ran and any(ran) == (request.param == "native")
+    assert ran and any(ran) == (request.param != "torch-ops")
 
 
 def _inputs(n: int, seed: int = 0):
@@ -38,15 +41,17 @@ def _inputs(n: int, seed: int = 0):
     return positions, directions, torch.randn(n, 3, generator=g), torch.randn(n, generator=g)
 
 
-def _ran_fused(output: torch.Tensor) -> bool:
-    """Whether ``output`` came out of the fused autograd node (through reshape / view nodes)."""
+def _fused_node(output: torch.Tensor) -> str | None:
+    """The fused autograd node ``output`` came out of (through reshape / view nodes):
+    ``"layers"`` (nerf.fused), ``"tiles"`` (nerf.tiled) or ``None``."""
     node, seen = output.grad_fn, 0
+    names = {"_FusedNeRFBackward": "layers", "_TiledNeRFBackward": "tiles"}
     while node is not None and seen < 4:
-        if type(node).__name__ == "_FusedNeRFBackward":
-            return True
+        if type(node).__name__ in names:
+            return names[type(node).__name__]
         node = node.next_functions[0][0] if node.next_functions else None
         seen += 1
-    return False
+    return None
 
 
 def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
@@ -56,7 +61,10 @@ def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
     field.zero_grad(set_to_none=True)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         rgb, sigma = field(positions, directions)
-    assert _ran_fused(rgb) == fused
+    expected = None
+    if fused:
+        expected = "tiles" if bf16 and native.amx_available() else "layers"
+    assert _fused_node(rgb) == expected
     ((rgb.float() * w_rgb).sum() + (sigma.float() * w_sigma).sum()).backward()
     grads = [p.grad.clone() for p in field.parameters()]
     return rgb.detach().float(), sigma.detach().float(), grads
@@ -148,7 +156,7 @@ def test_an_unused_output_leaves_its_head_without_gradient(used, kernels):
         field.options.fused = fused
         field.zero_grad(set_to_none=True)
         rgb, sigma = field(positions, directions)
-        assert _ran_fused(rgb) == fused
+        assert (_fused_node(rgb) is not None) == fused
         (rgb.sum() if used == "rgb" else sigma.sum()).backward()
         results[fused] = {n: p.grad for n, p in field.named_parameters()}
     for name, reference in results[False].items():
@@ -165,4 +173,4 @@ def test_non_float32_fields_take_the_module_path():
     field = NeRFField(NeRFFieldOptions(depth=2, width=8, skips=[])).double()
     positions, directions, *_ = _inputs(10)
     rgb, sigma = field(positions.double(), directions.double())
-    assert rgb.dtype == sigma.dtype == torch.float64 and not _ran_fused(rgb)
+    assert rgb.dtype == sigma.dtype == torch.float64 and _fused_node(rgb) is None

@@ -217,7 +217,8 @@ int nerf_row_dot_bf16(const uint16_t *h, const float *w, float bias, float *out,
 
 /*
  * x: (rows, dim) float32; out: (rows, width) with width = dim * (include_input + 2 * n_freq),
- * bfloat16 (as_bf16 != 0) or float32; freqs: n_freq float32 factors. Per row the layout is
+ * bfloat16 (as_bf16 != 0) or float32, rows `stride` elements apart (0: width; columns past width
+ * are set to zero); freqs: n_freq float32 factors. Per row the layout is
  * [x, sin(f_0 x), cos(f_0 x), sin(f_1 x), cos(f_1 x), ...], each block dim wide. The argument
  * f_k * x is one float32 product, as in PyTorch.
  */
@@ -225,12 +226,15 @@ int nerf_row_dot_bf16(const uint16_t *h, const float *w, float bias, float *out,
 
 int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t rows,
                           int64_t dim, int64_t n_freq, int include_input, int as_bf16,
-                          int threads)
+                          int64_t stride, int threads)
 {
     int64_t width = dim * ((include_input ? 1 : 0) + 2 * n_freq);
-    if (width < 1 || threads < 1)
+    if (stride == 0)
+        stride = width;
+    if (width < 1 || threads < 1 || stride < width)
         return -1;
-    float *tiles = (float *)malloc((size_t)threads * ENC_BLOCK * (size_t)width * sizeof(float));
+    /* Zeroed once: the columns past width are never written. */
+    float *tiles = (float *)calloc((size_t)threads * ENC_BLOCK * (size_t)stride, sizeof(float));
     if (!tiles)
         return -1;
     PARALLEL(threads)
@@ -240,7 +244,7 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
         thread_rows(rows, &lo, &hi, &t);
         /* A tile of ENC_BLOCK rows is filled column by column in L1 (sin and cos vectorised over
            its rows), then converted and stored row-major in one contiguous, vectorised sweep. */
-        float *tile = tiles + (int64_t)t * ENC_BLOCK * width;
+        float *tile = tiles + (int64_t)t * ENC_BLOCK * stride;
         float xs[ENC_BLOCK], s[ENC_BLOCK], c[ENC_BLOCK];
         for (int64_t r0 = lo; r0 < hi; r0 += ENC_BLOCK) {
             int64_t n = r0 + ENC_BLOCK < hi ? ENC_BLOCK : hi - r0;
@@ -249,7 +253,7 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
                     xs[i] = i < n ? x[(r0 + i) * dim + d] : 0.0f;
                 if (include_input)
                     for (int64_t i = 0; i < n; ++i)
-                        tile[i * width + d] = xs[i];
+                        tile[i * stride + d] = xs[i];
                 for (int64_t k = 0; k < n_freq; ++k) {
                     float f = freqs[k];
                     /* Two loops, so that each vectorises (one sincosf call per element does
@@ -262,19 +266,605 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
                         c[i] = cosf(f * xs[i]);
                     int64_t off = (include_input ? dim : 0) + 2 * k * dim + d;
                     for (int64_t i = 0; i < n; ++i) {
-                        tile[i * width + off] = s[i];
-                        tile[i * width + off + dim] = c[i];
+                        tile[i * stride + off] = s[i];
+                        tile[i * stride + off + dim] = c[i];
                     }
                 }
             }
-            int64_t count = n * width;
-            if (as_bf16) {
-                store_bf16((uint16_t *)out + r0 * width, tile, count);
-            } else {
-                memcpy((float *)out + r0 * width, tile, (size_t)count * sizeof(float));
-            }
+            int64_t count = n * stride;
+            if (as_bf16)
+                store_bf16((uint16_t *)out + r0 * stride, tile, count);
+            else
+                memcpy((float *)out + r0 * stride, tile, (size_t)count * sizeof(float));
         }
     }
     free(tiles);
     return 0;
 }
+
+/*
+ * A whole MLP, forward and backward, tile by tile on AMX (Intel's bf16 matrix units).
+ *
+ * The layer-at-a-time pass (nerf/fused.py) streams every activation through memory between
+ * products; at NeRF's widths (128) that traffic, not the arithmetic, sets its speed. Here a tile
+ * of `tile_rows` rows goes through every layer while it sits in L2: each product reads the
+ * previous layer's output where it was just written. The forward pass stores every activation
+ * (the backward pass needs them) but reads none back from memory; the backward pass reads each
+ * once, and keeps the gradients of a tile in L2 from the network's outputs down to its inputs.
+ *
+ * A network is a list of buffers and a list of layers in forward (topological) order:
+ *
+ *     buffer b: a (rows, width) matrix -- bf16 (an input encoding or a hidden activation, width a
+ *               multiple of 32) or float32 (a network output, no activation, width <= the
+ *               layer's n_out: the first columns of its product);
+ *               data == NULL: per-thread scratch for one tile (forward passes that need no
+ *               backward).
+ *     layer l:  out = act(sum_s in_s W_s^T + bias), act = ReLU or identity; n_out a multiple of
+ *               32; each input s a bf16 buffer whose width is the block of W_s it multiplies.
+ *
+ * Weights come packed by the caller in AMX's B layout (pairs of reduction indices interleaved):
+ *     wf[s]: [n_out/16][width/32][16][16][2], wf[nb][kb][p][n][j] = W_s[16 nb + n][32 kb + 2p + j]
+ *     wb[s]: [width/16][n_out/32][16][16][2], wb[nb][kb][p][n][j] = W_s[32 kb + 2p + j][16 nb + n]
+ * (wb == NULL: the gradient of that input is not needed). Products accumulate in float32;
+ * activations are rounded to bf16 once (round to nearest even), as oneDNN's bf16 layers do.
+ *
+ * Backward: float32 buffers carry their incoming gradient in `grad` (rows, width). Per layer the
+ * gradient before the activation, G (ReLU mask from the stored output: kept where out > 0 or NaN,
+ * as PyTorch's threshold_backward), is rounded to bf16, like the layer-at-a-time pass;
+ *     grad_b += sum over rows of G;  grad_w[s] += G^T in_s  (float32, (n_out, width_s));
+ *     d in_s += G W_s  (float32, in L2, for the layers below).
+ * Weight gradients accumulate per thread over its tiles (float32), then across threads.
+ *
+ * AMX needs the kernel's permission (arch_prctl) and a tile configuration per thread; each
+ * parallel region saves the caller's configuration (oneDNN's) and puts it back at the end.
+ */
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512F__) && \
+    defined(__AVX512BF16__) && defined(__linux__)
+#define HAVE_AMX 1
+#include <sys/syscall.h>
+#include <unistd.h>
+#endif
+
+#define AMX_MAX_INPUTS 2
+
+typedef struct {
+    int32_t width;   /* columns */
+    int32_t is_f32;  /* 1: float32 network output, 0: bf16 */
+    void *data;      /* (rows, width), or NULL: per-thread tile scratch */
+    const float *grad; /* float32 outputs: (rows, width) gradient, for the backward pass */
+} nerf_amx_buffer;
+
+typedef struct {
+    int32_t out, n_out, relu, n_in;
+    int32_t in[AMX_MAX_INPUTS];
+    const uint16_t *wf[AMX_MAX_INPUTS];
+    const uint16_t *wb[AMX_MAX_INPUTS];
+    const float *bias;
+    float *grad_w[AMX_MAX_INPUTS];
+    float *grad_b;
+} nerf_amx_layer;
+
+#ifdef HAVE_AMX
+#define ARCH_REQ_XCOMP_PERM 0x1023
+#define XFEATURE_XTILEDATA 18
+
+typedef struct {
+    uint8_t palette, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} tile_config;
+
+int nerf_amx_init(void)
+{
+    return syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 ? 0 : -1;
+}
+
+/* Every tile 16 rows x 64 bytes; returns the caller's configuration for amx_end. */
+static inline void amx_begin(tile_config *saved)
+{
+    _tile_storeconfig(saved);
+    tile_config c;
+    memset(&c, 0, sizeof c);
+    c.palette = 1;
+    for (int i = 0; i < 8; ++i) {
+        c.rows[i] = 16;
+        c.colsb[i] = 64;
+    }
+    _tile_loadconfig(&c);
+}
+
+static inline void amx_end(const tile_config *saved)
+{
+    if (saved->palette)
+        _tile_loadconfig(saved);
+    else
+        _tile_release();
+}
+
+typedef struct {
+    const nerf_amx_buffer *bufs;
+    int64_t tile_rows;
+    int64_t r0;        /* first row of the current tile */
+    char **scratch;    /* per buffer: this thread's tile scratch, or NULL */
+} amx_view;
+
+static inline char *buffer_rows(const amx_view *v, int b)
+{
+    const nerf_amx_buffer *buf = &v->bufs[b];
+    size_t elem = buf->is_f32 ? 4 : 2;
+    if (!buf->data)
+        return v->scratch[b];
+    return (char *)buf->data + (size_t)v->r0 * buf->width * elem;
+}
+
+static inline __m512 bf16x16_to_f32(const uint16_t *p)
+{
+    __m512i w = _mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i *)p));
+    return _mm512_castsi512_ps(_mm512_slli_epi32(w, 16));
+}
+
+static inline void store_bf16x16(uint16_t *p, __m512 v)
+{
+    _mm256_storeu_si256((__m256i *)p, (__m256i)_mm512_cvtneps_pbh(v));
+}
+
+/* Lanes of v the ReLU keeps: not (v <= 0), i.e. v > 0 or NaN (an unordered compare). */
+static inline __mmask16 relu_keep(__m512 v)
+{
+    return _mm512_cmp_ps_mask(v, _mm512_setzero_ps(), _CMP_NLE_UQ);
+}
+
+/* Forward of one layer over `rows` (a multiple of 32) rows; acc: (32, n_out) float32 scratch. */
+static void amx_layer_forward(const amx_view *v, const nerf_amx_layer *L, int64_t rows, float *acc)
+{
+    const nerf_amx_buffer *ob = &v->bufs[L->out];
+    char *out = buffer_rows(v, L->out);
+    int n = L->n_out, nb_count = n / 16;
+    const uint16_t *in[AMX_MAX_INPUTS];
+    int64_t in_width[AMX_MAX_INPUTS];
+    for (int s = 0; s < L->n_in; ++s) {
+        in[s] = (const uint16_t *)buffer_rows(v, L->in[s]);
+        in_width[s] = v->bufs[L->in[s]].width;
+    }
+    for (int64_t r = 0; r < rows; r += 32) {
+        for (int nb = 0; nb < nb_count; nb += 2) {
+            _tile_zero(0);
+            _tile_zero(1);
+            _tile_zero(2);
+            _tile_zero(3);
+            for (int s = 0; s < L->n_in; ++s) {
+                int64_t k_blocks = in_width[s] / 32, stride = in_width[s] * 2;
+                const uint16_t *a = in[s] + r * in_width[s];
+                const uint16_t *b0 = L->wf[s] + (int64_t)nb * k_blocks * 512;
+                const uint16_t *b1 = b0 + k_blocks * 512;
+                for (int64_t kb = 0; kb < k_blocks; ++kb) {
+                    _tile_loadd(4, a + kb * 32, stride);
+                    _tile_loadd(5, a + 16 * in_width[s] + kb * 32, stride);
+                    _tile_loadd(6, b0 + kb * 512, 64);
+                    _tile_loadd(7, b1 + kb * 512, 64);
+                    _tile_dpbf16ps(0, 4, 6);
+                    _tile_dpbf16ps(1, 4, 7);
+                    _tile_dpbf16ps(2, 5, 6);
+                    _tile_dpbf16ps(3, 5, 7);
+                }
+            }
+            _tile_stored(0, acc + nb * 16, n * 4);
+            _tile_stored(1, acc + nb * 16 + 16, n * 4);
+            _tile_stored(2, acc + 16 * n + nb * 16, n * 4);
+            _tile_stored(3, acc + 16 * n + nb * 16 + 16, n * 4);
+        }
+        /* Epilogue: bias, activation, conversion, for these 32 rows. */
+        for (int64_t i = 0; i < 32; ++i) {
+            const float *a = acc + i * n;
+            if (ob->is_f32) { /* a network output: no activation here */
+                float *o = (float *)out + (r + i) * ob->width;
+                for (int c = 0; c < ob->width; ++c)
+                    o[c] = a[c] + L->bias[c];
+                continue;
+            }
+            uint16_t *o = (uint16_t *)out + (r + i) * ob->width;
+            for (int c = 0; c < n; c += 16) {
+                __m512 x = _mm512_add_ps(_mm512_loadu_ps(a + c), _mm512_loadu_ps(L->bias + c));
+                if (L->relu)
+                    x = _mm512_maskz_mov_ps(relu_keep(x), x);
+                store_bf16x16(o + c, x);
+            }
+        }
+    }
+}
+
+/* 16 x 16 transpose of 32-bit lanes: r[i] lane j -> r[j] lane i. */
+static inline void transpose16x16(__m512i r[16])
+{
+    __m512i t[16], u[16];
+    for (int i = 0; i < 8; ++i) {
+        t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+    }
+    for (int g = 0; g < 4; ++g) {
+        u[4 * g] = _mm512_unpacklo_epi64(t[4 * g], t[4 * g + 2]);
+        u[4 * g + 1] = _mm512_unpackhi_epi64(t[4 * g], t[4 * g + 2]);
+        u[4 * g + 2] = _mm512_unpacklo_epi64(t[4 * g + 1], t[4 * g + 3]);
+        u[4 * g + 3] = _mm512_unpackhi_epi64(t[4 * g + 1], t[4 * g + 3]);
+    }
+    /* u[4 g + c], 128-bit lane L: rows 4g..4g+3 of column 4L + c. */
+    for (int c = 0; c < 4; ++c) {
+        __m512i v0 = _mm512_shuffle_i32x4(u[c], u[4 + c], 0x44);
+        __m512i v1 = _mm512_shuffle_i32x4(u[c], u[4 + c], 0xEE);
+        __m512i w0 = _mm512_shuffle_i32x4(u[8 + c], u[12 + c], 0x44);
+        __m512i w1 = _mm512_shuffle_i32x4(u[8 + c], u[12 + c], 0xEE);
+        r[c] = _mm512_shuffle_i32x4(v0, w0, 0x88);
+        r[4 + c] = _mm512_shuffle_i32x4(v0, w0, 0xDD);
+        r[8 + c] = _mm512_shuffle_i32x4(v1, w1, 0x88);
+        r[12 + c] = _mm512_shuffle_i32x4(v1, w1, 0xDD);
+    }
+}
+
+/* Rows 2p and 2p + 1 of a bf16 matrix, 16 columns from col, as 16 pairs (AMX's B layout). */
+static inline __m512i pair_rows(const uint16_t *x, int64_t stride, int64_t p, int64_t col)
+{
+    __m512i lo = _mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i *)(x + 2 * p * stride + col)));
+    __m512i hi =
+        _mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i *)(x + (2 * p + 1) * stride + col)));
+    return _mm512_or_si512(lo, _mm512_slli_epi32(hi, 16));
+}
+
+typedef struct {
+    float *grad_acc;   /* per buffer: (tile_rows, width) float32 gradient, or NULL */
+    int has_grad;      /* whether anything was added for the current tile */
+} amx_grad_slot;
+
+/* Backward of one layer over the current tile (`rows` rows, a multiple of 32). */
+static void amx_layer_backward(const amx_view *v, const nerf_amx_layer *L, int64_t rows,
+                               amx_grad_slot *slots, uint16_t *g, uint16_t *gt, uint16_t *xp,
+                               float **grad_w, float *grad_b)
+{
+    const nerf_amx_buffer *ob = &v->bufs[L->out];
+    int n = L->n_out;
+    int64_t T = v->tile_rows;
+    const float *g_out;
+    int64_t g_stride;
+    if (ob->is_f32) {
+        g_out = ob->grad + v->r0 * ob->width;
+        g_stride = ob->width;
+    } else {
+        if (!slots[L->out].has_grad)
+            return; /* nothing reads this layer's output: all of its gradients are zero */
+        g_out = slots[L->out].grad_acc;
+        g_stride = ob->width;
+    }
+    const uint16_t *out = (const uint16_t *)buffer_rows(v, L->out);
+    /* G = mask * g_out, rounded to bf16, row-major (rows, n); bias gradient from the same
+       values. */
+    for (int64_t i = 0; i < rows; ++i) {
+        const float *gi = g_out + i * g_stride;
+        uint16_t *gr = g + i * n;
+        for (int c = 0; c < n; c += 16) {
+            __m512 x;
+            if (ob->is_f32) {
+                int left = ob->width - c;
+                __mmask16 m = left >= 16 ? 0xffff : left > 0 ? (__mmask16)((1u << left) - 1) : 0;
+                x = _mm512_maskz_loadu_ps(m, gi + c);
+            } else {
+                x = _mm512_loadu_ps(gi + c);
+                if (L->relu)
+                    x = _mm512_maskz_mov_ps(relu_keep(bf16x16_to_f32(out + i * ob->width + c)), x);
+            }
+            store_bf16x16(gr + c, x);
+            _mm512_storeu_ps(grad_b + c,
+                             _mm512_add_ps(_mm512_loadu_ps(grad_b + c), bf16x16_to_f32(gr + c)));
+        }
+    }
+    /* G^T in AMX's A layout: gt[c][r] = G[r][c], (n, T). */
+    for (int64_t kb = 0; kb < rows / 32; ++kb) {
+        for (int c = 0; c < n; c += 16) {
+            __m512i r[16];
+            for (int p = 0; p < 16; ++p)
+                r[p] = pair_rows(g + kb * 32 * n, n, p, c);
+            transpose16x16(r);
+            for (int m = 0; m < 16; ++m)
+                _mm512_storeu_si512((void *)(gt + (int64_t)(c + m) * T + kb * 32), r[m]);
+        }
+    }
+    for (int s = 0; s < L->n_in; ++s) {
+        const nerf_amx_buffer *ib = &v->bufs[L->in[s]];
+        int64_t k = ib->width;
+        const uint16_t *x = (const uint16_t *)buffer_rows(v, L->in[s]);
+        /* The input in B layout: xp[p][col][j] = x[2p + j][col], (rows / 2, k, 2). */
+        for (int64_t p = 0; p < rows / 2; ++p)
+            for (int64_t col = 0; col < k; col += 16)
+                _mm512_storeu_si512((void *)(xp + (p * k + col) * 2), pair_rows(x, k, p, col));
+        /* grad_w (n, k) += G^T x. */
+        float *dw = grad_w[s];
+        for (int mb = 0; mb < n; mb += 32) {
+            for (int64_t nb = 0; nb < k; nb += 32) {
+                float *c00 = dw + (int64_t)mb * k + nb;
+                _tile_loadd(0, c00, k * 4);
+                _tile_loadd(1, c00 + 16, k * 4);
+                _tile_loadd(2, c00 + 16 * k, k * 4);
+                _tile_loadd(3, c00 + 16 * k + 16, k * 4);
+                for (int64_t kb = 0; kb < rows / 32; ++kb) {
+                    _tile_loadd(4, gt + (int64_t)mb * T + kb * 32, T * 2);
+                    _tile_loadd(5, gt + (int64_t)(mb + 16) * T + kb * 32, T * 2);
+                    _tile_loadd(6, xp + (kb * 16 * k + nb) * 2, k * 4);
+                    _tile_loadd(7, xp + (kb * 16 * k + nb + 16) * 2, k * 4);
+                    _tile_dpbf16ps(0, 4, 6);
+                    _tile_dpbf16ps(1, 4, 7);
+                    _tile_dpbf16ps(2, 5, 6);
+                    _tile_dpbf16ps(3, 5, 7);
+                }
+                _tile_stored(0, c00, k * 4);
+                _tile_stored(1, c00 + 16, k * 4);
+                _tile_stored(2, c00 + 16 * k, k * 4);
+                _tile_stored(3, c00 + 16 * k + 16, k * 4);
+            }
+        }
+        /* d x (rows, k) += G W_s, into the input's gradient slot. */
+        if (!L->wb[s] || !slots[L->in[s]].grad_acc)
+            continue;
+        amx_grad_slot *slot = &slots[L->in[s]];
+        int k_blocks = n / 32;
+        for (int64_t r = 0; r < rows; r += 32) {
+            for (int64_t nb = 0; nb < k; nb += 32) {
+                float *c00 = slot->grad_acc + r * k + nb;
+                if (slot->has_grad) {
+                    _tile_loadd(0, c00, k * 4);
+                    _tile_loadd(1, c00 + 16, k * 4);
+                    _tile_loadd(2, c00 + 16 * k, k * 4);
+                    _tile_loadd(3, c00 + 16 * k + 16, k * 4);
+                } else {
+                    _tile_zero(0);
+                    _tile_zero(1);
+                    _tile_zero(2);
+                    _tile_zero(3);
+                }
+                const uint16_t *b0 = L->wb[s] + (nb / 16) * k_blocks * 512;
+                const uint16_t *b1 = b0 + k_blocks * 512;
+                for (int kb = 0; kb < k_blocks; ++kb) {
+                    _tile_loadd(4, g + r * n + kb * 32, n * 2);
+                    _tile_loadd(5, g + (r + 16) * n + kb * 32, n * 2);
+                    _tile_loadd(6, b0 + kb * 512, 64);
+                    _tile_loadd(7, b1 + kb * 512, 64);
+                    _tile_dpbf16ps(0, 4, 6);
+                    _tile_dpbf16ps(1, 4, 7);
+                    _tile_dpbf16ps(2, 5, 6);
+                    _tile_dpbf16ps(3, 5, 7);
+                }
+                _tile_stored(0, c00, k * 4);
+                _tile_stored(1, c00 + 16, k * 4);
+                _tile_stored(2, c00 + 16 * k, k * 4);
+                _tile_stored(3, c00 + 16 * k + 16, k * 4);
+            }
+        }
+        slot->has_grad = 1;
+    }
+}
+
+static int amx_check(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
+                     int n_layers, int64_t rows, int64_t tile_rows, int threads, int backward)
+{
+    if (rows < 0 || rows % 32 || tile_rows < 32 || tile_rows % 32 || threads < 1)
+        return -1;
+    for (int b = 0; b < n_bufs; ++b) {
+        if (bufs[b].width < 1 || (!bufs[b].is_f32 && bufs[b].width % 32))
+            return -1;
+        if (backward && bufs[b].is_f32 && !bufs[b].grad)
+            return -1;
+        /* Scratch (no data) only for a layer's output: an input must come from the caller. */
+        int produced = 0;
+        for (int l = 0; l < n_layers; ++l)
+            produced |= layers[l].out == b;
+        if (!bufs[b].data && !produced)
+            return -1;
+    }
+    for (int l = 0; l < n_layers; ++l) {
+        const nerf_amx_layer *L = &layers[l];
+        if (L->out < 0 || L->out >= n_bufs || L->n_out < 32 || L->n_out % 32 || L->n_in < 1 ||
+            L->n_in > AMX_MAX_INPUTS || !L->bias)
+            return -1;
+        if (bufs[L->out].is_f32 ? bufs[L->out].width > L->n_out || L->relu
+                                : bufs[L->out].width != L->n_out)
+            return -1;
+        for (int s = 0; s < L->n_in; ++s) {
+            if (L->in[s] < 0 || L->in[s] >= n_bufs || bufs[L->in[s]].is_f32 || !L->wf[s])
+                return -1;
+            if (backward && !L->grad_w[s])
+                return -1;
+        }
+        if (backward && !L->grad_b)
+            return -1;
+    }
+    return 0;
+}
+
+int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
+                     int n_layers, int64_t rows, int64_t tile_rows, int threads)
+{
+    if (amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 0))
+        return -1;
+    int max_n = 32;
+    size_t scratch_bytes = 0;
+    for (int l = 0; l < n_layers; ++l)
+        max_n = layers[l].n_out > max_n ? layers[l].n_out : max_n;
+    for (int b = 0; b < n_bufs; ++b)
+        if (!bufs[b].data)
+            scratch_bytes += (size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2) + 64;
+    size_t per_thread = 32 * (size_t)max_n * 4 + scratch_bytes + 64;
+    char *memory = (char *)malloc((size_t)threads * per_thread + 64);
+    char **slots = (char **)calloc((size_t)threads * n_bufs, sizeof(char *));
+    if (!memory || !slots) {
+        free(memory);
+        free(slots);
+        return -1;
+    }
+    int64_t n_tiles = (rows + tile_rows - 1) / tile_rows;
+    PARALLEL(threads)
+    {
+#ifdef _OPENMP
+        int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+        int t = 0, nt = 1;
+#endif
+        char *base = (char *)(((uintptr_t)(memory + (size_t)t * per_thread) + 63) & ~(uintptr_t)63);
+        float *acc = (float *)base;
+        char *next = base + 32 * (size_t)max_n * 4;
+        amx_view view = {bufs, tile_rows, 0, slots + (size_t)t * n_bufs};
+        for (int b = 0; b < n_bufs; ++b) {
+            if (!bufs[b].data) {
+                view.scratch[b] = next;
+                next += ((size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2) + 63) & ~(size_t)63;
+            }
+        }
+        tile_config saved;
+        amx_begin(&saved);
+        for (int64_t tile = t; tile < n_tiles; tile += nt) {
+            view.r0 = tile * tile_rows;
+            int64_t count = rows - view.r0 < tile_rows ? rows - view.r0 : tile_rows;
+            for (int l = 0; l < n_layers; ++l)
+                amx_layer_forward(&view, &layers[l], count, acc);
+        }
+        amx_end(&saved);
+    }
+    free(memory);
+    free(slots);
+    return 0;
+}
+
+int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *layers,
+                      int n_layers, int64_t rows, int64_t tile_rows, int threads)
+{
+    if (amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 1))
+        return -1;
+    /* Which buffers need a gradient slot: those some layer back-propagates into. */
+    int *wants = (int *)calloc((size_t)n_bufs, sizeof(int));
+    if (!wants)
+        return -1;
+    int max_n = 32, max_k = 32;
+    size_t weights = 0, bias = 0, slot_floats = 0;
+    for (int l = 0; l < n_layers; ++l) {
+        const nerf_amx_layer *L = &layers[l];
+        max_n = L->n_out > max_n ? L->n_out : max_n;
+        bias += L->n_out;
+        for (int s = 0; s < L->n_in; ++s) {
+            int k = bufs[L->in[s]].width;
+            max_k = k > max_k ? k : max_k;
+            weights += (size_t)L->n_out * k;
+            if (L->wb[s])
+                wants[L->in[s]] = 1;
+        }
+    }
+    for (int b = 0; b < n_bufs; ++b)
+        if (wants[b] && !bufs[b].is_f32)
+            slot_floats += (size_t)tile_rows * bufs[b].width;
+    size_t recompute = 0; /* hidden activations in tile scratch: recomputed per tile */
+    for (int b = 0; b < n_bufs; ++b)
+        if (!bufs[b].data && !bufs[b].is_f32)
+            recompute += (size_t)tile_rows * bufs[b].width * 2 + 64;
+    /* Per thread: weight and bias gradients, gradient slots (float32); G, G^T, x pairs (bf16);
+       the recomputed activations and the forward's (32, n) accumulator. */
+    size_t per_thread = (weights + bias + slot_floats) * 4 + recompute + 32 * (size_t)max_n * 4 +
+                        (size_t)tile_rows * max_n * 2 * 2 + (size_t)tile_rows * max_k * 2 +
+                        ((size_t)n_layers * (AMX_MAX_INPUTS + 1) + n_bufs + 4) * 64; /* rounding */
+    char *memory = (char *)calloc(1, (size_t)threads * per_thread + 64);
+    char **scratch = (char **)calloc((size_t)threads * n_bufs, sizeof(char *));
+    amx_grad_slot *all_slots = (amx_grad_slot *)calloc((size_t)threads * n_bufs, sizeof(amx_grad_slot));
+    float **grad_w = (float **)calloc((size_t)threads * n_layers * AMX_MAX_INPUTS, sizeof(float *));
+    float **grad_b = (float **)calloc((size_t)threads * n_layers, sizeof(float *));
+    if (!memory || !scratch || !all_slots || !grad_w || !grad_b) {
+        free(wants);
+        free(memory);
+        free(scratch);
+        free(all_slots);
+        free(grad_w);
+        free(grad_b);
+        return -1;
+    }
+    int64_t n_tiles = (rows + tile_rows - 1) / tile_rows;
+    PARALLEL(threads)
+    {
+#ifdef _OPENMP
+        int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+        int t = 0, nt = 1;
+#endif
+        char *next = (char *)(((uintptr_t)(memory + (size_t)t * per_thread) + 63) & ~(uintptr_t)63);
+#define TAKE(bytes) (next += ((size_t)(bytes) + 63) & ~(size_t)63, next - (((size_t)(bytes) + 63) & ~(size_t)63))
+        float **my_w = grad_w + (size_t)t * n_layers * AMX_MAX_INPUTS;
+        float **my_b = grad_b + (size_t)t * n_layers;
+        for (int l = 0; l < n_layers; ++l) {
+            for (int s = 0; s < layers[l].n_in; ++s)
+                my_w[l * AMX_MAX_INPUTS + s] =
+                    (float *)TAKE((size_t)layers[l].n_out * bufs[layers[l].in[s]].width * 4);
+            my_b[l] = (float *)TAKE((size_t)layers[l].n_out * 4);
+        }
+        amx_grad_slot *slots = all_slots + (size_t)t * n_bufs;
+        for (int b = 0; b < n_bufs; ++b)
+            if (wants[b] && !bufs[b].is_f32)
+                slots[b].grad_acc = (float *)TAKE((size_t)tile_rows * bufs[b].width * 4);
+        uint16_t *g = (uint16_t *)TAKE((size_t)tile_rows * max_n * 2);
+        uint16_t *gt = (uint16_t *)TAKE((size_t)tile_rows * max_n * 2);
+        uint16_t *xp = (uint16_t *)TAKE((size_t)tile_rows * max_k * 2);
+        float *acc = (float *)TAKE(32 * (size_t)max_n * 4);
+        amx_view view = {bufs, tile_rows, 0, scratch + (size_t)t * n_bufs};
+        for (int b = 0; b < n_bufs; ++b)
+            if (!bufs[b].data && !bufs[b].is_f32)
+                view.scratch[b] = TAKE((size_t)tile_rows * bufs[b].width * 2);
+#undef TAKE
+        tile_config saved;
+        amx_begin(&saved);
+        for (int64_t tile = t; tile < n_tiles; tile += nt) {
+            view.r0 = tile * tile_rows;
+            int64_t count = rows - view.r0 < tile_rows ? rows - view.r0 : tile_rows;
+            for (int b = 0; b < n_bufs; ++b)
+                slots[b].has_grad = 0;
+            /* The activations not kept by the forward pass, recomputed while the tile is in L2
+               (a network output is not needed: no activation follows it). */
+            for (int l = 0; l < n_layers; ++l)
+                if (!bufs[layers[l].out].data && !bufs[layers[l].out].is_f32)
+                    amx_layer_forward(&view, &layers[l], count, acc);
+            for (int l = n_layers - 1; l >= 0; --l)
+                amx_layer_backward(&view, &layers[l], count, slots, g, gt, xp,
+                                   my_w + l * AMX_MAX_INPUTS, my_b[l]);
+        }
+        amx_end(&saved);
+    }
+    /* Across threads, into the caller's arrays (which it zeroed or wants added to). */
+    for (int l = 0; l < n_layers; ++l) {
+        const nerf_amx_layer *L = &layers[l];
+        for (int t = 0; t < threads; ++t) {
+            for (int s = 0; s < L->n_in; ++s) {
+                const float *src = grad_w[((size_t)t * n_layers + l) * AMX_MAX_INPUTS + s];
+                size_t count = (size_t)L->n_out * bufs[L->in[s]].width;
+                for (size_t i = 0; i < count; ++i)
+                    L->grad_w[s][i] += src[i];
+            }
+            const float *src = grad_b[(size_t)t * n_layers + l];
+            for (int c = 0; c < L->n_out; ++c)
+                L->grad_b[c] += src[c];
+        }
+    }
+    free(wants);
+    free(memory);
+    free(scratch);
+    free(all_slots);
+    free(grad_w);
+    free(grad_b);
+    return 0;
+}
+#else
+int nerf_amx_init(void) { return -1; }
+int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
+                     int n_layers, int64_t rows, int64_t tile_rows, int threads)
+{
+    (void)bufs, (void)n_bufs, (void)layers, (void)n_layers, (void)rows, (void)tile_rows,
+        (void)threads;
+    return -1;
+}
+int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *layers,
+                      int n_layers, int64_t rows, int64_t tile_rows, int threads)
+{
+    (void)bufs, (void)n_bufs, (void)layers, (void)n_layers, (void)rows, (void)tile_rows,
+        (void)threads;
+    return -1;
+}
+#endif

@@ -1,0 +1,299 @@
+"""The NeRF MLP tile by tile on AMX: the whole network, forward and backward, in two native calls.
+
+The layer-at-a-time pass (:mod:`nerf.fused`) runs each product at oneDNN's rate for its shape,
+but at NeRF's widths every product reads and writes a matrix far larger than the caches (the
+4 x 128 MLP's training pass on 65,536 points moves some 400 MiB through memory for 26 GFLOP), so
+memory, not the matrix units, sets its speed. ``nerf_amx_forward`` / ``nerf_amx_backward``
+(``csrc/mlp_kernels.c``) instead take 128 rows at a time through every layer while they sit in
+L2, on the CPU's AMX tiles. The forward pass writes only the network's outputs; the backward pass
+recomputes a tile's hidden activations where it needs them, then takes its gradients from the
+outputs down to the encoding without leaving L2. The matrix units have time to spare (measured:
+5.4 TFLOP/s peak on this machine's two cores), memory has not: recomputing the forward pass costs
+about 7 ms per 65,536 points, storing and re-reading the activations about 20.
+
+It computes what :mod:`nerf.fused` computes under bf16 autocast -- bf16 products accumulated in
+float32, activations and gradients rounded to bf16 between layers, the density head and the
+colour logits in float32 -- for any width, depth and skip layers (widths are zero-padded to
+multiples of 32 inside, rows to a multiple of 32). :func:`nerf.fused.fused_forward` hands its
+bf16 calls here where :func:`nerf.native.amx_available` (an AMX-BF16 CPU, the native kernels
+compiled, ``NERF_AMX`` not ``0``); ``tests/test_tiled.py`` checks it against float64 module code.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from . import native
+
+if TYPE_CHECKING:
+    from .fields import NeRFField
+
+__all__ = ["tiled_available", "tiled_density", "tiled_forward"]
+
+TILE_ROWS = 128
+"""Rows per tile (a multiple of 32). The activations, gradients and weight-gradient partials of
+one tile of the 4 x 128 network take about 1 MiB of a core's 2 MiB L2; measured on 65,536
+points, 128 to 512 rows run within 10 % of each other, 1,024 twice as slow."""
+
+_ALIGN = 32  # AMX tiles: 16 rows x 32 bf16; two tiles per block of output columns
+
+
+def _padded(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
+
+
+def _pack_forward(w: torch.Tensor) -> torch.Tensor:
+    """``w`` (N, K) as AMX's B operand of ``x w^T``: ``[N/16][K/32][16][16][2]`` bf16."""
+    n, k = w.shape
+    return w.view(n // 16, 16, k // 32, 16, 2).permute(0, 2, 3, 1, 4).contiguous()
+
+
+def _pack_backward(w: torch.Tensor) -> torch.Tensor:
+    """``w`` (N, K) as AMX's B operand of ``g w``: ``[K/16][N/32][16][16][2]`` bf16."""
+    n, k = w.shape
+    return w.view(n // 32, 16, 2, k // 16, 16).permute(3, 0, 1, 4, 2).contiguous()
+
+
+def _layers(field: NeRFField, density_only: bool = False):
+    """The network as ``(output buffer, module, relu, [(input buffer, weight columns)])`` in
+    forward order."""
+    o = field.options
+    enc = field.position_encoding.out_dim
+    layers = []
+    for i, module in enumerate(field.trunk):
+        if i == 0:
+            inputs = [("position", slice(0, enc))]
+        elif i in field.skips:
+            inputs = [(f"h{i - 1}", slice(0, o.width)), ("position", slice(o.width, None))]
+        else:
+            inputs = [(f"h{i - 1}", slice(None))]
+        layers.append((f"h{i}", module, True, inputs))
+    last = f"h{o.depth - 1}"
+    layers.append(("density", field.density_head, False, [(last, slice(None))]))
+    if density_only:
+        return layers
+    if o.view_dependent:
+        layers.append(("feature", field.feature, False, [(last, slice(None))]))
+        layers.append(
+            (
+                "color",
+                field.color_hidden,
+                True,
+                [("feature", slice(0, o.width)), ("direction", slice(o.width, None))],
+            )
+        )
+        layers.append(("logits", field.color_out, False, [("color", slice(None))]))
+    else:
+        layers.append(("logits", field.color_out, False, [(last, slice(None))]))
+    return layers
+
+
+_OUTPUTS = {"density": 1, "logits": 3}  # float32 network outputs and their columns
+
+
+class _Network:
+    """One call's buffers, packed weights and the ctypes tables that describe them to C."""
+
+    def __init__(self, field: NeRFField, rows: int, density_only: bool = False) -> None:
+        self.rows = rows
+        self.spec = _layers(field, density_only)
+        o = field.options
+        widths = {"position": _padded(field.position_encoding.out_dim)}
+        if o.view_dependent and not density_only:
+            widths["direction"] = _padded(field.direction_encoding.out_dim)
+        for name, module, _, _ in self.spec:
+            widths[name] = _OUTPUTS.get(name, _padded(module.out_features))
+        self.names = list(widths)
+        self.index = {name: i for i, name in enumerate(self.names)}
+        self.data: dict[str, torch.Tensor | None] = {}
+        self.grads: dict[str, torch.Tensor] = {}
+        self.buffers = (native.AmxBuffer * len(self.names))()
+        for i, name in enumerate(self.names):
+            is_f32 = name in _OUTPUTS
+            # Network outputs in memory; encodings filled by encode(); hidden activations in
+            # per-thread tile scratch, recomputed tile by tile in the backward pass.
+            tensor = torch.empty(rows, widths[name]) if is_f32 else None
+            self.data[name] = tensor
+            self.buffers[i].width = widths[name]
+            self.buffers[i].is_f32 = int(is_f32)
+            self.buffers[i].data = None if tensor is None else tensor.data_ptr()
+        self.widths = widths
+        self.keep: list[torch.Tensor] = []  # packed weights and biases, alive while C reads them
+        self.layers = (native.AmxLayer * len(self.spec))()
+        self.grad_w: list[list[torch.Tensor]] = []
+        self.grad_b: list[torch.Tensor] = []
+        for layer, (name, module, relu, inputs) in zip(self.layers, self.spec, strict=True):
+            n_out = _padded(module.out_features)
+            layer.out, layer.n_out, layer.relu, layer.n_in = (
+                self.index[name],
+                n_out,
+                relu,
+                len(inputs),
+            )
+            weight = module.weight.detach()
+            bias = torch.zeros(n_out)
+            bias[: module.out_features] = module.bias.detach()
+            self.keep.append(bias)
+            layer.bias = bias.data_ptr()
+            for s, (source, columns) in enumerate(inputs):
+                block = weight[:, columns]
+                padded = torch.zeros(n_out, widths[source], dtype=torch.bfloat16)
+                padded[: block.shape[0], : block.shape[1]] = block
+                wf = _pack_forward(padded)
+                self.keep.append(wf)
+                layer.inputs[s] = self.index[source]
+                layer.wf[s] = wf.data_ptr()
+                if source not in ("position", "direction"):
+                    wb = _pack_backward(padded)
+                    self.keep.append(wb)
+                    layer.wb[s] = wb.data_ptr()
+
+    def encode(
+        self, field: NeRFField, positions: torch.Tensor, directions: torch.Tensor | None
+    ) -> bool:
+        pairs = [("position", field.position_encoding, positions)]
+        if directions is not None and "direction" in self.index:
+            pairs.append(("direction", field.direction_encoding, directions))
+        for name, encoding, x in pairs:
+            encoded = native.frequency_encode(
+                x, encoding.frequencies, encoding.include_input, torch.bfloat16, self.widths[name]
+            )
+            if encoded is None:
+                return False
+            self.data[name] = encoded
+            self.buffers[self.index[name]].data = encoded.data_ptr()
+        return True
+
+    def forward(self) -> bool:
+        return native.amx_run(False, self.buffers, self.layers, self.rows, TILE_ROWS)
+
+    def backward(self, grads: dict[str, torch.Tensor]) -> bool:
+        """Weight and bias gradients (padded) from the outputs' gradients."""
+        for name, grad in grads.items():
+            self.buffers[self.index[name]].grad = grad.data_ptr()
+        self.grads = grads
+        for layer, (_, _, _, inputs) in zip(self.layers, self.spec, strict=True):
+            parts = [torch.zeros(layer.n_out, self.widths[source]) for source, _ in inputs]
+            for s, part in enumerate(parts):
+                layer.grad_w[s] = part.data_ptr()
+            bias = torch.zeros(layer.n_out)
+            layer.grad_b = bias.data_ptr()
+            self.grad_w.append(parts)
+            self.grad_b.append(bias)
+        return native.amx_run(True, self.buffers, self.layers, self.rows, TILE_ROWS)
+
+    def parameter_grads(self) -> dict[torch.nn.Module, tuple[torch.Tensor, torch.Tensor]]:
+        out = {}
+        for (_, module, _, inputs), parts, bias in zip(
+            self.spec, self.grad_w, self.grad_b, strict=True
+        ):
+            k_sizes = [
+                (c.stop if c.stop is not None else module.in_features) - (c.start or 0)
+                for _, c in inputs
+            ]
+            weight = torch.cat(
+                [p[: module.out_features, :k] for p, k in zip(parts, k_sizes, strict=True)], dim=1
+            )
+            out[module] = (weight, bias[: module.out_features])
+        return out
+
+
+def tiled_available() -> bool:
+    """Whether :func:`tiled_forward` can run (see :func:`nerf.native.amx_available`); it
+    applies where :func:`nerf.fused.fused_forward` would run in bf16."""
+    return native.amx_available()
+
+
+def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
+    x = x.reshape(-1, 3).float().contiguous()
+    if x.shape[0] == rows:
+        return x
+    return torch.cat([x, x.new_zeros(rows - x.shape[0], 3)])
+
+
+class _TiledNeRF(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, positions, directions, field, *params):
+        n = positions.shape[0]
+        rows = _padded(max(n, 1))
+        with torch.autocast("cpu", enabled=False):
+            net = _Network(field, rows)
+            if not (
+                net.encode(field, _pad_rows(positions, rows), _pad_rows(directions, rows))
+                and net.forward()
+            ):
+                raise MemoryError("the tiled AMX pass could not allocate its scratch memory")
+            raw = net.data["density"][:n, 0]
+            sigma = field.activate_density(raw)
+            rgb = torch.sigmoid(net.data["logits"][:n])
+        ctx.set_materialize_grads(False)
+        ctx.field, ctx.net = field, net
+        ctx.save_for_backward(raw, rgb)
+        return rgb, sigma
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_rgb, grad_sigma):
+        from .fused import _parameters, _sigma_derivative
+
+        field, net = ctx.field, ctx.net
+        raw, rgb = ctx.saved_tensors
+        n = raw.shape[0]
+        grads = {"density": torch.zeros(net.rows, 1), "logits": torch.zeros(net.rows, 3)}
+        if grad_sigma is not None:
+            grads["density"][:n, 0] = grad_sigma * _sigma_derivative(field, raw)
+        if grad_rgb is not None:
+            grads["logits"][:n] = grad_rgb * rgb * (1.0 - rgb)
+        if grad_rgb is None and grad_sigma is None:
+            return (None, None, None, *[None] * len(_parameters(field)))
+        if not net.backward(grads):
+            raise MemoryError("the tiled AMX pass could not allocate its scratch memory")
+        by_module = net.parameter_grads()
+        color_modules = {field.color_out}
+        if field.options.view_dependent:
+            color_modules |= {field.feature, field.color_hidden}
+        params = []
+        for module in [*field.trunk, field.density_head, *_color_modules(field)]:
+            unused = (module is field.density_head and grad_sigma is None) or (
+                module in color_modules and grad_rgb is None
+            )
+            weight, bias = by_module[module]
+            params += [None, None] if unused else [weight, bias]
+        return (None, None, None, *params)
+
+
+def _color_modules(field: NeRFField) -> list[torch.nn.Module]:
+    if field.options.view_dependent:
+        return [field.feature, field.color_hidden, field.color_out]
+    return [field.color_out]
+
+
+def tiled_forward(
+    field: NeRFField, positions: torch.Tensor, directions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``field(positions, directions)`` in bf16 on AMX: ``(rgb, sigma)`` in float32."""
+    from .fused import _parameters
+
+    shape = positions.shape[:-1]
+    rgb, sigma = _TiledNeRF.apply(
+        positions.reshape(-1, 3), directions.reshape(-1, 3), field, *_parameters(field)
+    )
+    return rgb.reshape(*shape, 3), sigma.reshape(shape)
+
+
+def tiled_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor | None:
+    """``field.density(positions)`` in bf16 on AMX, without gradients (hidden layers in per-tile
+    scratch: memory grows with the points only through the encoding and the output), or
+    ``None`` where the pass could not run."""
+    x = positions.reshape(-1, 3)
+    n = x.shape[0]
+    rows = _padded(max(n, 1))
+    with torch.no_grad(), torch.autocast("cpu", enabled=False):
+        net = _Network(field, rows, density_only=True)
+        if not (net.encode(field, _pad_rows(x, rows), None) and net.forward()):
+            return None
+        raw = net.data["density"][:n, 0]
+        return field.activate_density(raw).reshape(positions.shape[:-1])
