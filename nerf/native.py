@@ -43,6 +43,7 @@ __all__ = [
     "AmxLayer",
     "amx_available",
     "amx_enabled",
+    "amx_library",
     "amx_run",
     "available",
     "enabled",
@@ -412,16 +413,29 @@ def amx_available() -> bool:
     return _amx_ready
 
 
+def amx_library() -> ctypes.CDLL | None:
+    """The loaded kernels where the tiled AMX pass can run (:func:`amx_available`), else
+    ``None``. A pass holds on to it, so that its backward runs what its forward ran."""
+    return _get() if amx_available() else None
+
+
+AMX_OUT_OF_MEMORY, AMX_BAD_TABLE = -1, -2
+
+
 def amx_run(
-    backward: bool, buffers, layers, rows: int, tile_rows: int, threads: int | None = None
-) -> bool:
-    """Run ``nerf_amx_forward`` / ``nerf_amx_backward`` on ctypes arrays of :class:`AmxBuffer`
-    and :class:`AmxLayer`; whether it ran (``False``: declined or out of memory, nothing done)."""
-    library = _get()
-    if library is None or not amx_available():
-        return False
+    library: ctypes.CDLL,
+    backward: bool,
+    buffers,
+    layers,
+    rows: int,
+    tile_rows: int,
+    threads: int | None = None,
+) -> int:
+    """Run ``nerf_amx_forward`` / ``nerf_amx_backward`` of ``library`` (:func:`amx_library`) on
+    ctypes arrays of :class:`AmxBuffer` and :class:`AmxLayer`. Returns 0,
+    :data:`AMX_OUT_OF_MEMORY` (nothing written) or :data:`AMX_BAD_TABLE` (declined)."""
     kernel = library.nerf_amx_backward if backward else library.nerf_amx_forward
-    status = kernel(
+    return kernel(
         ctypes.addressof(buffers),
         len(buffers),
         ctypes.addressof(layers),
@@ -430,4 +444,3 @@ def amx_run(
         tile_rows,
         threads or torch.get_num_threads(),
     )
-    return status == 0

@@ -98,6 +98,9 @@ class _Network:
     """One call's buffers, packed weights and the ctypes tables that describe them to C."""
 
     def __init__(self, field: NeRFField, rows: int, density_only: bool = False) -> None:
+        self.library = native.amx_library()  # the backward runs what the forward ran
+        if self.library is None:
+            raise RuntimeError("the tiled AMX pass is not available here")
         self.rows = rows
         self.spec = _layers(field, density_only)
         o = field.options
@@ -109,7 +112,6 @@ class _Network:
         self.names = list(widths)
         self.index = {name: i for i, name in enumerate(self.names)}
         self.data: dict[str, torch.Tensor | None] = {}
-        self.grads: dict[str, torch.Tensor] = {}
         self.buffers = (native.AmxBuffer * len(self.names))()
         for i, name in enumerate(self.names):
             is_f32 = name in _OUTPUTS
@@ -123,8 +125,6 @@ class _Network:
         self.widths = widths
         self.keep: list[torch.Tensor] = []  # packed weights and biases, alive while C reads them
         self.layers = (native.AmxLayer * len(self.spec))()
-        self.grad_w: list[list[torch.Tensor]] = []
-        self.grad_b: list[torch.Tensor] = []
         for layer, (name, module, relu, inputs) in zip(self.layers, self.spec, strict=True):
             n_out = _padded(module.out_features)
             layer.out, layer.n_out, layer.relu, layer.n_in = (
@@ -167,35 +167,39 @@ class _Network:
             self.buffers[self.index[name]].data = encoded.data_ptr()
         return True
 
-    def forward(self) -> bool:
-        return native.amx_run(False, self.buffers, self.layers, self.rows, TILE_ROWS)
+    def _run(self, backward: bool) -> None:
+        status = native.amx_run(
+            self.library, backward, self.buffers, self.layers, self.rows, TILE_ROWS
+        )
+        if status == native.AMX_OUT_OF_MEMORY:
+            raise MemoryError("the tiled AMX pass could not allocate its scratch memory")
+        if status != 0:
+            raise RuntimeError(f"the tiled AMX kernel declined its layer table (status {status})")
 
-    def backward(self, grads: dict[str, torch.Tensor]) -> bool:
-        """Weight and bias gradients (padded) from the outputs' gradients."""
+    def forward(self) -> None:
+        self._run(backward=False)
+
+    def backward(self, grads: dict[str, torch.Tensor]) -> dict[torch.nn.Module, tuple]:
+        """``{module: (weight gradient, bias gradient)}`` from the outputs' gradients
+        ``{"density": (rows, 1), "logits": (rows, 3)}`` (float32, contiguous)."""
         for name, grad in grads.items():
             self.buffers[self.index[name]].grad = grad.data_ptr()
-        self.grads = grads
+        grad_w, grad_b = [], []  # per call: a graph can be back-propagated more than once
         for layer, (_, _, _, inputs) in zip(self.layers, self.spec, strict=True):
             parts = [torch.zeros(layer.n_out, self.widths[source]) for source, _ in inputs]
             for s, part in enumerate(parts):
                 layer.grad_w[s] = part.data_ptr()
             bias = torch.zeros(layer.n_out)
             layer.grad_b = bias.data_ptr()
-            self.grad_w.append(parts)
-            self.grad_b.append(bias)
-        return native.amx_run(True, self.buffers, self.layers, self.rows, TILE_ROWS)
-
-    def parameter_grads(self) -> dict[torch.nn.Module, tuple[torch.Tensor, torch.Tensor]]:
+            grad_w.append(parts)
+            grad_b.append(bias)
+        self._run(backward=True)
         out = {}
-        for (_, module, _, inputs), parts, bias in zip(
-            self.spec, self.grad_w, self.grad_b, strict=True
-        ):
-            k_sizes = [
-                (c.stop if c.stop is not None else module.in_features) - (c.start or 0)
-                for _, c in inputs
-            ]
+        for (_, module, _, inputs), parts, bias in zip(self.spec, grad_w, grad_b, strict=True):
+            columns = [range(module.in_features)[c] for _, c in inputs]
             weight = torch.cat(
-                [p[: module.out_features, :k] for p, k in zip(parts, k_sizes, strict=True)], dim=1
+                [p[: module.out_features, : len(c)] for p, c in zip(parts, columns, strict=True)],
+                dim=1,
             )
             out[module] = (weight, bias[: module.out_features])
         return out
@@ -221,11 +225,9 @@ class _TiledNeRF(torch.autograd.Function):
         rows = _padded(max(n, 1))
         with torch.autocast("cpu", enabled=False):
             net = _Network(field, rows)
-            if not (
-                net.encode(field, _pad_rows(positions, rows), _pad_rows(directions, rows))
-                and net.forward()
-            ):
-                raise MemoryError("the tiled AMX pass could not allocate its scratch memory")
+            if not net.encode(field, _pad_rows(positions, rows), _pad_rows(directions, rows)):
+                raise MemoryError("the positional encoding could not allocate its tiles")
+            net.forward()
             raw = net.data["density"][:n, 0]
             sigma = field.activate_density(raw)
             rgb = torch.sigmoid(net.data["logits"][:n])
@@ -249,9 +251,7 @@ class _TiledNeRF(torch.autograd.Function):
             grads["logits"][:n] = grad_rgb * rgb * (1.0 - rgb)
         if grad_rgb is None and grad_sigma is None:
             return (None, None, None, *[None] * len(_parameters(field)))
-        if not net.backward(grads):
-            raise MemoryError("the tiled AMX pass could not allocate its scratch memory")
-        by_module = net.parameter_grads()
+        by_module = net.backward(grads)
         color_modules = {field.color_out}
         if field.options.view_dependent:
             color_modules |= {field.feature, field.color_hidden}
@@ -274,9 +274,23 @@ def _color_modules(field: NeRFField) -> list[torch.nn.Module]:
 def tiled_forward(
     field: NeRFField, positions: torch.Tensor, directions: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``field(positions, directions)`` in bf16 on AMX: ``(rgb, sigma)`` in float32."""
+    """``field(positions, directions)`` in bf16 on AMX: ``(rgb, sigma)`` in float32, with
+    gradients for the field's parameters (none for the inputs, which must not need them).
+
+    Args:
+        field: a float32 :class:`~nerf.fields.NeRFField` on the CPU.
+        positions: ``(..., 3)`` points.
+        directions: ``(..., 3)`` unit view directions, one per point.
+    """
     from .fused import _parameters
 
+    if positions.shape[-1:] != (3,) or directions.shape != positions.shape:
+        raise ValueError(
+            f"positions and directions must both be (..., 3) of one shape, got "
+            f"{tuple(positions.shape)} and {tuple(directions.shape)}"
+        )
+    if positions.requires_grad or directions.requires_grad:
+        raise ValueError("the tiled pass gives no gradient for its inputs; use the module code")
     shape = positions.shape[:-1]
     rgb, sigma = _TiledNeRF.apply(
         positions.reshape(-1, 3), directions.reshape(-1, 3), field, *_parameters(field)
@@ -288,12 +302,18 @@ def tiled_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor | N
     """``field.density(positions)`` in bf16 on AMX, without gradients (hidden layers in per-tile
     scratch: memory grows with the points only through the encoding and the output), or
     ``None`` where the pass could not run."""
+    if positions.shape[-1:] != (3,):
+        raise ValueError(f"positions must be (..., 3), got {tuple(positions.shape)}")
     x = positions.reshape(-1, 3)
     n = x.shape[0]
     rows = _padded(max(n, 1))
     with torch.no_grad(), torch.autocast("cpu", enabled=False):
         net = _Network(field, rows, density_only=True)
-        if not (net.encode(field, _pad_rows(x, rows), None) and net.forward()):
+        if not net.encode(field, _pad_rows(x, rows), None):
+            return None
+        try:
+            net.forward()
+        except MemoryError:
             return None
         raw = net.data["density"][:n, 0]
         return field.activate_density(raw).reshape(positions.shape[:-1])

@@ -1,5 +1,6 @@
 """The tiled AMX pass of the NeRF MLP (nerf.tiled) against float64 module code."""
 
+import ctypes
 import os
 import subprocess
 import sys
@@ -140,14 +141,50 @@ def test_the_kernel_declines_bad_tables():
     net = tiled._Network(field, 64)
     positions, directions, *_ = _inputs(64)
     assert net.encode(field, positions, directions)
-    assert net.forward()
-    assert not native.amx_run(False, net.buffers, net.layers, 48, tiled.TILE_ROWS)  # rows % 32
-    assert not native.amx_run(False, net.buffers, net.layers, 64, 40)  # tile rows % 32
-    net.buffers[net.index["h0"]].width = 48  # not the layer's padded width
-    assert not native.amx_run(False, net.buffers, net.layers, 64, tiled.TILE_ROWS)
-    net.buffers[net.index["h0"]].width = 32
+
+    def run(rows=64, tile_rows=tiled.TILE_ROWS):
+        return native.amx_run(net.library, False, net.buffers, net.layers, rows, tile_rows)
+
+    assert run() == 0
+    assert run(rows=48) == native.AMX_BAD_TABLE  # rows % 32
+    assert run(tile_rows=40) == native.AMX_BAD_TABLE  # tile rows % 32
+    h0 = net.buffers[net.index["h0"]]
+    h0.width = 48  # not the layer's padded width
+    assert run() == native.AMX_BAD_TABLE
+    h0.width = 32
+    # A layer reading a buffer no earlier layer wrote: the first two layers swapped.
+    first, second = native.AmxLayer(), native.AmxLayer()
+    ctypes.pointer(first)[0], ctypes.pointer(second)[0] = net.layers[0], net.layers[1]
+    net.layers[0], net.layers[1] = second, first
+    assert run() == native.AMX_BAD_TABLE
+    net.layers[0], net.layers[1] = first, second
+    assert run() == 0
     net.buffers[net.index["position"]].data = None  # an input with no data
-    assert not native.amx_run(False, net.buffers, net.layers, 64, tiled.TILE_ROWS)
+    assert run() == native.AMX_BAD_TABLE
+
+
+def test_bad_inputs_are_refused():
+    field = NeRFField(NeRFFieldOptions(depth=2, width=32, skips=[]))
+    positions, directions, *_ = _inputs(10)
+    with pytest.raises(ValueError, match="one shape"):
+        tiled.tiled_forward(field, positions, directions[:9])
+    with pytest.raises(ValueError, match="one shape"):
+        tiled.tiled_forward(field, positions.view(5, 6), directions.view(5, 6))
+    with pytest.raises(ValueError, match="no gradient for its inputs"):
+        tiled.tiled_forward(field, positions.requires_grad_(), directions)
+
+
+def test_a_graph_can_be_back_propagated_twice_and_switches_do_not_strand_it():
+    torch.manual_seed(6)
+    field = NeRFField(NeRFFieldOptions(depth=3, width=32, skips=[1], head_width=32))
+    positions, directions, w_rgb, w_sigma = _inputs(100)
+    rgb, sigma = tiled.tiled_forward(field, positions, directions)
+    loss = (rgb * w_rgb).sum() + (sigma * w_sigma).sum()
+    first = torch.autograd.grad(loss, list(field.parameters()), retain_graph=True)
+    with native.amx_enabled(False), native.enabled(False):  # the backward runs what ran forward
+        again = torch.autograd.grad(loss, list(field.parameters()))
+    for a, b in zip(first, again, strict=True):
+        assert torch.equal(a, b)
 
 
 def test_nerf_amx_0_switches_the_tiled_pass_off():

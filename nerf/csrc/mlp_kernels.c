@@ -288,17 +288,18 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
  * The layer-at-a-time pass (nerf/fused.py) streams every activation through memory between
  * products; at NeRF's widths (128) that traffic, not the arithmetic, sets its speed. Here a tile
  * of `tile_rows` rows goes through every layer while it sits in L2: each product reads the
- * previous layer's output where it was just written. The forward pass stores every activation
- * (the backward pass needs them) but reads none back from memory; the backward pass reads each
- * once, and keeps the gradients of a tile in L2 from the network's outputs down to its inputs.
+ * previous layer's output where it was just written. Hidden activations live in per-thread tile
+ * scratch: the forward pass writes only the network's outputs to memory, and the backward pass
+ * recomputes a tile's activations (AMX has the arithmetic to spare) before taking the tile's
+ * gradients from the outputs down to the inputs, all in L2.
  *
  * A network is a list of buffers and a list of layers in forward (topological) order:
  *
  *     buffer b: a (rows, width) matrix -- bf16 (an input encoding or a hidden activation, width a
  *               multiple of 32) or float32 (a network output, no activation, width <= the
  *               layer's n_out: the first columns of its product);
- *               data == NULL: per-thread scratch for one tile (forward passes that need no
- *               backward).
+ *               data == NULL: per-thread scratch for one tile (a layer's output only;
+ *               recomputed by the backward pass); else the caller's memory (inputs, outputs).
  *     layer l:  out = act(sum_s in_s W_s^T + bias), act = ReLU or identity; n_out a multiple of
  *               32; each input s a bf16 buffer whose width is the block of W_s it multiplies.
  *
@@ -309,11 +310,13 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
  * activations are rounded to bf16 once (round to nearest even), as oneDNN's bf16 layers do.
  *
  * Backward: float32 buffers carry their incoming gradient in `grad` (rows, width). Per layer the
- * gradient before the activation, G (ReLU mask from the stored output: kept where out > 0 or NaN,
- * as PyTorch's threshold_backward), is rounded to bf16, like the layer-at-a-time pass;
+ * gradient before the activation, G, is rounded to bf16, like the layer-at-a-time pass. The ReLU
+ * mask is PyTorch's (threshold_backward: kept where out > 0 or NaN); since this file's ReLU
+ * writes +0 wherever it masks, that is "out is not zero" on the bits;
  *     grad_b += sum over rows of G;  grad_w[s] += G^T in_s  (float32, (n_out, width_s));
  *     d in_s += G W_s  (float32, in L2, for the layers below).
  * Weight gradients accumulate per thread over its tiles (float32), then across threads.
+ * Returns 0; -1 when out of memory (nothing written); AMX_BAD_TABLE (-2) for an invalid table.
  *
  * AMX needs the kernel's permission (arch_prctl) and a tile configuration per thread; each
  * parallel region saves the caller's configuration (oneDNN's) and puts it back at the end.
@@ -534,37 +537,43 @@ static void amx_layer_backward(const amx_view *v, const nerf_amx_layer *L, int64
         g_stride = ob->width;
     }
     const uint16_t *out = (const uint16_t *)buffer_rows(v, L->out);
-    /* G = mask * g_out, rounded to bf16, row-major (rows, n); bias gradient from the same
-       values. */
-    for (int64_t i = 0; i < rows; ++i) {
-        const float *gi = g_out + i * g_stride;
-        uint16_t *gr = g + i * n;
-        for (int c = 0; c < n; c += 16) {
-            __m512 x;
-            if (ob->is_f32) {
-                int left = ob->width - c;
-                __mmask16 m = left >= 16 ? 0xffff : left > 0 ? (__mmask16)((1u << left) - 1) : 0;
-                x = _mm512_maskz_loadu_ps(m, gi + c);
-            } else {
-                x = _mm512_loadu_ps(gi + c);
-                if (L->relu)
-                    x = _mm512_maskz_mov_ps(relu_keep(bf16x16_to_f32(out + i * ob->width + c)), x);
+    /* One sweep per 16 columns and 32 rows: G = mask * g_out rounded to bf16, stored row-major
+       (rows, n) for the input gradient and, paired and transposed in registers, as G^T in AMX's
+       A layout (gt[c][r] = G[r][c], (n, T)) for the weight gradient; the bias gradient sums the
+       same rounded values. */
+    for (int c = 0; c < n; c += 16) {
+        __mmask16 cols = 0xffff;
+        if (ob->is_f32) {
+            int left = ob->width - c;
+            cols = left >= 16 ? 0xffff : left > 0 ? (__mmask16)((1u << left) - 1) : 0;
+        }
+        __m512 bias_sum = _mm512_setzero_ps();
+        for (int64_t kb = 0; kb < rows / 32; ++kb) {
+            __m512i pairs[16];
+            for (int p = 0; p < 16; ++p) {
+                __m512i half[2];
+                for (int j = 0; j < 2; ++j) {
+                    int64_t i = kb * 32 + 2 * p + j;
+                    __m512 x = _mm512_maskz_loadu_ps(cols, g_out + i * g_stride + c);
+                    if (L->relu) /* out came from relu_keep: +0 where masked, else kept */
+                        x = _mm512_maskz_mov_ps(
+                            _mm256_test_epi16_mask(
+                                _mm256_loadu_si256((const __m256i *)(out + i * n + c)),
+                                _mm256_set1_epi16(0x7fff)),
+                            x);
+                    __m256i rounded = (__m256i)_mm512_cvtneps_pbh(x);
+                    _mm256_storeu_si256((__m256i *)(g + i * n + c), rounded);
+                    half[j] = _mm512_cvtepu16_epi32(rounded);
+                    bias_sum = _mm512_add_ps(bias_sum,
+                                             _mm512_castsi512_ps(_mm512_slli_epi32(half[j], 16)));
+                }
+                pairs[p] = _mm512_or_si512(half[0], _mm512_slli_epi32(half[1], 16));
             }
-            store_bf16x16(gr + c, x);
-            _mm512_storeu_ps(grad_b + c,
-                             _mm512_add_ps(_mm512_loadu_ps(grad_b + c), bf16x16_to_f32(gr + c)));
-        }
-    }
-    /* G^T in AMX's A layout: gt[c][r] = G[r][c], (n, T). */
-    for (int64_t kb = 0; kb < rows / 32; ++kb) {
-        for (int c = 0; c < n; c += 16) {
-            __m512i r[16];
-            for (int p = 0; p < 16; ++p)
-                r[p] = pair_rows(g + kb * 32 * n, n, p, c);
-            transpose16x16(r);
+            transpose16x16(pairs);
             for (int m = 0; m < 16; ++m)
-                _mm512_storeu_si512((void *)(gt + (int64_t)(c + m) * T + kb * 32), r[m]);
+                _mm512_storeu_si512((void *)(gt + (int64_t)(c + m) * T + kb * 32), pairs[m]);
         }
+        _mm512_storeu_ps(grad_b + c, _mm512_add_ps(_mm512_loadu_ps(grad_b + c), bias_sum));
     }
     for (int s = 0; s < L->n_in; ++s) {
         const nerf_amx_buffer *ib = &v->bufs[L->in[s]];
@@ -640,48 +649,53 @@ static void amx_layer_backward(const amx_view *v, const nerf_amx_layer *L, int64
     }
 }
 
+/* 0 for a valid table, else AMX_BAD_TABLE. Walks the layers in order: every input must be
+   the caller's data or an earlier layer's output, and no buffer is written twice. */
+#define AMX_BAD_TABLE (-2)
 static int amx_check(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
                      int n_layers, int64_t rows, int64_t tile_rows, int threads, int backward)
 {
-    if (rows < 0 || rows % 32 || tile_rows < 32 || tile_rows % 32 || threads < 1)
-        return -1;
-    for (int b = 0; b < n_bufs; ++b) {
-        if (bufs[b].width < 1 || (!bufs[b].is_f32 && bufs[b].width % 32))
-            return -1;
-        if (backward && bufs[b].is_f32 && !bufs[b].grad)
-            return -1;
-        /* Scratch (no data) only for a layer's output: an input must come from the caller. */
-        int produced = 0;
-        for (int l = 0; l < n_layers; ++l)
-            produced |= layers[l].out == b;
-        if (!bufs[b].data && !produced)
-            return -1;
+    if (rows < 0 || rows % 32 || tile_rows < 32 || tile_rows % 32 || threads < 1 || n_bufs < 1 ||
+        n_layers < 1)
+        return AMX_BAD_TABLE;
+    char *defined = (char *)calloc((size_t)n_bufs, 1);
+    int status = defined ? 0 : -1;
+    for (int b = 0; !status && b < n_bufs; ++b) {
+        if (bufs[b].width < 1 || (!bufs[b].is_f32 && bufs[b].width % 32) ||
+            (backward && bufs[b].is_f32 && !bufs[b].grad))
+            status = AMX_BAD_TABLE;
+        defined[b] = bufs[b].data != NULL;
     }
-    for (int l = 0; l < n_layers; ++l) {
+    for (int l = 0; !status && l < n_layers; ++l) /* outputs are defined by their layer only */
+        if (layers[l].out >= 0 && layers[l].out < n_bufs)
+            defined[layers[l].out] = 0;
+    for (int l = 0; !status && l < n_layers; ++l) {
         const nerf_amx_layer *L = &layers[l];
-        if (L->out < 0 || L->out >= n_bufs || L->n_out < 32 || L->n_out % 32 || L->n_in < 1 ||
-            L->n_in > AMX_MAX_INPUTS || !L->bias)
-            return -1;
-        if (bufs[L->out].is_f32 ? bufs[L->out].width > L->n_out || L->relu
-                                : bufs[L->out].width != L->n_out)
-            return -1;
-        for (int s = 0; s < L->n_in; ++s) {
-            if (L->in[s] < 0 || L->in[s] >= n_bufs || bufs[L->in[s]].is_f32 || !L->wf[s])
-                return -1;
-            if (backward && !L->grad_w[s])
-                return -1;
+        if (L->out < 0 || L->out >= n_bufs || defined[L->out] || L->n_out < 32 ||
+            L->n_out % 32 || L->n_in < 1 || L->n_in > AMX_MAX_INPUTS || !L->bias ||
+            (backward && !L->grad_b)) {
+            status = AMX_BAD_TABLE;
+            break;
         }
-        if (backward && !L->grad_b)
-            return -1;
+        const nerf_amx_buffer *ob = &bufs[L->out];
+        if (ob->is_f32 ? ob->width > L->n_out || L->relu : ob->width != L->n_out)
+            status = AMX_BAD_TABLE;
+        for (int s = 0; !status && s < L->n_in; ++s)
+            if (L->in[s] < 0 || L->in[s] >= n_bufs || !defined[L->in[s]] || bufs[L->in[s]].is_f32 ||
+                !L->wf[s] || (backward && !L->grad_w[s]))
+                status = AMX_BAD_TABLE;
+        defined[L->out] = 1;
     }
-    return 0;
+    free(defined);
+    return status;
 }
 
 int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
                      int n_layers, int64_t rows, int64_t tile_rows, int threads)
 {
-    if (amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 0))
-        return -1;
+    int status = amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 0);
+    if (status)
+        return status;
     int max_n = 32;
     size_t scratch_bytes = 0;
     for (int l = 0; l < n_layers; ++l)
@@ -733,8 +747,9 @@ int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_lay
 int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *layers,
                       int n_layers, int64_t rows, int64_t tile_rows, int threads)
 {
-    if (amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 1))
-        return -1;
+    int status = amx_check(bufs, n_bufs, layers, n_layers, rows, tile_rows, threads, 1);
+    if (status)
+        return status;
     /* Which buffers need a gradient slot: those some layer back-propagates into. */
     int *wants = (int *)calloc((size_t)n_bufs, sizeof(int));
     if (!wants)
@@ -828,19 +843,28 @@ int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *l
         }
         amx_end(&saved);
     }
-    /* Across threads, into the caller's arrays (which it zeroed or wants added to). */
-    for (int l = 0; l < n_layers; ++l) {
-        const nerf_amx_layer *L = &layers[l];
-        for (int t = 0; t < threads; ++t) {
-            for (int s = 0; s < L->n_in; ++s) {
-                const float *src = grad_w[((size_t)t * n_layers + l) * AMX_MAX_INPUTS + s];
-                size_t count = (size_t)L->n_out * bufs[L->in[s]].width;
-                for (size_t i = 0; i < count; ++i)
-                    L->grad_w[s][i] += src[i];
+    /* Across threads, into the caller's arrays (which it zeroed or wants added to); each thread
+       sums its share of every array's elements. */
+    PARALLEL(threads)
+    {
+        for (int l = 0; l < n_layers; ++l) {
+            const nerf_amx_layer *L = &layers[l];
+            for (int s = 0; s <= L->n_in; ++s) {
+                int64_t count = s < L->n_in ? (int64_t)L->n_out * bufs[L->in[s]].width : L->n_out;
+                float *dst = s < L->n_in ? L->grad_w[s] : L->grad_b;
+                int64_t lo, hi;
+                int me;
+                thread_rows(count, &lo, &hi, &me);
+                for (int t = 0; t < threads; ++t) {
+                    const float *src = s < L->n_in
+                                           ? grad_w[((size_t)t * n_layers + l) * AMX_MAX_INPUTS + s]
+                                           : grad_b[(size_t)t * n_layers + l];
+                    if (!src) /* OpenMP gave the first region fewer threads */
+                        continue;
+                    for (int64_t i = lo; i < hi; ++i)
+                        dst[i] += src[i];
+                }
             }
-            const float *src = grad_b[(size_t)t * n_layers + l];
-            for (int c = 0; c < L->n_out; ++c)
-                L->grad_b[c] += src[c];
         }
     }
     free(wants);
