@@ -737,6 +737,7 @@ def _micro(quick: bool) -> tuple[list, list]:
     for name, module in modules.items():
         for bf16, fused, kernels in variants:
             module.options.fused = fused
+            module.options.tiled = "always" if kernels == "AMX tiles" else "never"
             with (
                 native.enabled(kernels in ("native", "AMX tiles")),
                 native.amx_enabled(kernels == "AMX tiles"),

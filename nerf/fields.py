@@ -50,6 +50,12 @@ class NeRFFieldOptions:
     """Run forward and backward through the hand-fused kernels of :mod:`nerf.fused` (oneDNN
     linear + ReLU, no concatenations, one autograd node): the same function, about twice as fast
     under bf16 autocast. Off: plain module code (also used whenever an input needs a gradient)."""
+    tiled: str = "auto"
+    """Where the CPU has AMX, run fused bf16 calls tile by tile through the whole network
+    (:mod:`nerf.tiled`), recomputing activations instead of storing them: ``auto`` does so for
+    networks at most 128 wide (measured at 65,536 points: 42 ms against 82 layer by layer for
+    4 x 128; but 263 against 217 for the paper's 8 x 256, whose recomputation costs more than the
+    memory traffic it saves), ``always``, ``never``."""
 
     @classmethod
     def paper(cls) -> NeRFFieldOptions:
@@ -74,6 +80,8 @@ class NeRFField(nn.Module):
         bad = [s for s in options.skips if not 0 < s < options.depth]
         if bad:
             raise ValueError(f"skip layers must be in 1..{options.depth - 1}, got {bad}")
+        if options.tiled not in ("auto", "always", "never"):
+            raise ValueError(f"tiled must be auto, always or never, got {options.tiled!r}")
         if options.density_activation not in ("relu", "softplus"):
             raise ValueError(
                 f"density_activation must be relu or softplus, got {options.density_activation!r}"

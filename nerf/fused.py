@@ -336,7 +336,7 @@ def fused_forward(
         directions: ``(..., 3)`` unit view directions (no gradient).
     """
     dtype = compute_dtype()
-    if dtype == torch.bfloat16 and tiled.tiled_available():
+    if dtype == torch.bfloat16 and tiled.tiled_available(field):
         return tiled.tiled_forward(field, positions, directions)
     shape = positions.shape[:-1]
     rgb, sigma = _FusedNeRF.apply(
@@ -352,7 +352,7 @@ def fused_forward(
 def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
     """``field.density(positions)`` through the fused kernels, without gradients."""
     dtype = compute_dtype()
-    if dtype == torch.bfloat16 and tiled.tiled_available():
+    if dtype == torch.bfloat16 and tiled.tiled_available(field):
         sigma = tiled.tiled_density(field, positions)
         if sigma is not None:
             return sigma

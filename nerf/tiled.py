@@ -205,9 +205,20 @@ class _Network:
         return out
 
 
-def tiled_available() -> bool:
-    """Whether :func:`tiled_forward` can run (see :func:`nerf.native.amx_available`); it
-    applies where :func:`nerf.fused.fused_forward` would run in bf16."""
+AUTO_MAX_WIDTH = 128
+"""``tiled: auto`` takes networks whose widest layer is at most this wide (see
+:attr:`~nerf.fields.NeRFFieldOptions.tiled`)."""
+
+
+def tiled_available(field: NeRFField) -> bool:
+    """Whether a fused bf16 call of ``field`` goes through :func:`tiled_forward`: its
+    ``tiled`` option asks for it and the pass can run here
+    (:func:`nerf.native.amx_available`)."""
+    mode = field.options.tiled
+    if mode == "never" or (
+        mode == "auto" and max(field.options.width, field.options.head_width) > AUTO_MAX_WIDTH
+    ):
+        return False
     return native.amx_available()
 
 

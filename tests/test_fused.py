@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nerf import NeRFField, NeRFFieldOptions, native
+from nerf import NeRFField, NeRFFieldOptions, native, tiled
 
 
 @pytest.fixture(params=["amx", "native", "torch-ops"])
@@ -63,7 +63,7 @@ def _run(field: NeRFField, fused: bool, bf16: bool, n: int = 700):
         rgb, sigma = field(positions, directions)
     expected = None
     if fused:
-        expected = "tiles" if bf16 and native.amx_available() else "layers"
+        expected = "tiles" if bf16 and tiled.tiled_available(field) else "layers"
     assert _fused_node(rgb) == expected
     ((rgb.float() * w_rgb).sum() + (sigma.float() * w_sigma).sum()).backward()
     grads = [p.grad.clone() for p in field.parameters()]

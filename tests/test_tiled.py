@@ -203,3 +203,29 @@ def test_nerf_amx_0_switches_the_tiled_pass_off():
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     )
     assert out.stdout.split() == ["False", "_FusedNeRFBackward"]
+
+
+def _node(output: torch.Tensor) -> str:
+    node = output.grad_fn
+    while node is not None and "NeRF" not in type(node).__name__:
+        node = node.next_functions[0][0]
+    return type(node).__name__
+
+
+@pytest.mark.parametrize(
+    ("width", "mode", "expected"),
+    [
+        (128, "auto", "_TiledNeRFBackward"),
+        (160, "auto", "_FusedNeRFBackward"),
+        (160, "always", "_TiledNeRFBackward"),
+        (64, "never", "_FusedNeRFBackward"),
+    ],
+)
+def test_the_tiled_option_picks_the_pass(width, mode, expected):
+    field = NeRFField(NeRFFieldOptions(depth=1, width=width, skips=[], head_width=32, tiled=mode))
+    positions, directions, *_ = _inputs(40)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        rgb, _ = field(positions, directions)
+    assert _node(rgb) == expected
+    with pytest.raises(ValueError, match="tiled must be"):
+        NeRFField(NeRFFieldOptions(depth=1, width=8, skips=[], tiled="sometimes"))
