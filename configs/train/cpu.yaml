@@ -7,9 +7,10 @@
 # 18 dB after 240 steps, this config 22.7 dB after 160 steps.
 # Speed levers, all on by default: bf16 autocast (train.bf16), the fused MLP kernels
 # (field.mlp.fused, with the native C kernels where GCC is present; NERF_NATIVE=0 turns those
-# off), fused Adam (optimiser.fused) and memory retention (train.retain_memory): 6.7x (blob) and
-# 8.2x (solids) the steps per second of the same config in fp32 without them (README,
-# Performance).
+# off), on CPUs with AMX the whole MLP run tile by tile on the matrix units (field.mlp.tiled:
+# auto; NERF_AMX=0 turns it off), fused Adam (optimiser.fused) and memory retention
+# (train.retain_memory): 8.6x (blob) and 11x (solids) the steps per second of the same config in
+# fp32 without them (README, Performance).
 #
 #   nerf-train configs/train/cpu.yaml data.path=data/blob train.max_seconds=240
 seed: 0
