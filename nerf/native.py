@@ -185,7 +185,7 @@ def _load() -> ctypes.CDLL | None:
 
 def _get() -> ctypes.CDLL | None:
     global _library, _tried
-    if _switched_off:
+    if _off["native"]:
         return None
     if not _tried:
         with _lock:
@@ -195,18 +195,21 @@ def _get() -> ctypes.CDLL | None:
     return _library
 
 
-_switched_off = False
+_off = {"native": False, "amx": False}  # switched off by enabled() / amx_enabled()
 
 
 @contextlib.contextmanager
-def enabled(flag: bool):
-    """Use the native kernels (where available) inside the block, or PyTorch ops only."""
-    global _switched_off
-    before, _switched_off = _switched_off, not flag
+def _switch(name: str, flag: bool):
+    before, _off[name] = _off[name], not flag
     try:
         yield
     finally:
-        _switched_off = before
+        _off[name] = before
+
+
+def enabled(flag: bool):
+    """Use the native kernels (where available) inside the block, or PyTorch ops only."""
+    return _switch("native", flag)
 
 
 def available() -> bool:
@@ -384,18 +387,11 @@ class AmxLayer(ctypes.Structure):
 
 
 _amx_ready: bool | None = None
-_amx_off = False
 
 
-@contextlib.contextmanager
 def amx_enabled(flag: bool):
     """Use the tiled AMX pass (where available) inside the block, or the layer-at-a-time one."""
-    global _amx_off
-    before, _amx_off = _amx_off, not flag
-    try:
-        yield
-    finally:
-        _amx_off = before
+    return _switch("amx", flag)
 
 
 def amx_available() -> bool:
@@ -404,7 +400,7 @@ def amx_available() -> bool:
     ``NERF_AMX`` is not ``0``."""
     global _amx_ready
     library = _get()
-    if library is None or _amx_off or os.environ.get("NERF_AMX", "1") == "0":
+    if library is None or _off["amx"] or os.environ.get("NERF_AMX", "1") == "0":
         return False
     if _amx_ready is None:
         with _lock:

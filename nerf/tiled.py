@@ -254,32 +254,26 @@ class _TiledNeRF(torch.autograd.Function):
 
         field, net = ctx.field, ctx.net
         raw, rgb = ctx.saved_tensors
-        n = raw.shape[0]
-        grads = {"density": torch.zeros(net.rows, 1), "logits": torch.zeros(net.rows, 3)}
-        if grad_sigma is not None:
-            grads["density"][:n, 0] = grad_sigma * _sigma_derivative(field, raw)
-        if grad_rgb is not None:
-            grads["logits"][:n] = grad_rgb * rgb * (1.0 - rgb)
         if grad_rgb is None and grad_sigma is None:
             return (None, None, None, *[None] * len(_parameters(field)))
+        n = raw.shape[0]
+        grads = {"density": torch.zeros(net.rows, 1), "logits": torch.zeros(net.rows, 3)}
+        unused = set()  # parameters that feed only an output nobody reads get no gradient
+        if grad_sigma is None:
+            unused.add(field.density_head)
+        else:
+            grads["density"][:n, 0] = grad_sigma * _sigma_derivative(field, raw)
+        color = [field.feature, field.color_hidden] if field.options.view_dependent else []
+        color.append(field.color_out)
+        if grad_rgb is None:
+            unused.update(color)
+        else:
+            grads["logits"][:n] = grad_rgb * rgb * (1.0 - rgb)
         by_module = net.backward(grads)
-        color_modules = {field.color_out}
-        if field.options.view_dependent:
-            color_modules |= {field.feature, field.color_hidden}
         params = []
-        for module in [*field.trunk, field.density_head, *_color_modules(field)]:
-            unused = (module is field.density_head and grad_sigma is None) or (
-                module in color_modules and grad_rgb is None
-            )
-            weight, bias = by_module[module]
-            params += [None, None] if unused else [weight, bias]
+        for module in [*field.trunk, field.density_head, *color]:  # _parameters' order
+            params += [None, None] if module in unused else list(by_module[module])
         return (None, None, None, *params)
-
-
-def _color_modules(field: NeRFField) -> list[torch.nn.Module]:
-    if field.options.view_dependent:
-        return [field.feature, field.color_hidden, field.color_out]
-    return [field.color_out]
 
 
 def tiled_forward(

@@ -76,13 +76,21 @@ static inline void store_bf16(uint16_t *dst, const float *src, int64_t n)
 #define PARALLEL(threads)
 #endif
 
-static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thread)
+static inline void thread_index(int *t, int *nt)
 {
 #ifdef _OPENMP
-    int t = omp_get_thread_num(), nt = omp_get_num_threads();
+    *t = omp_get_thread_num();
+    *nt = omp_get_num_threads();
 #else
-    int t = 0, nt = 1;
+    *t = 0;
+    *nt = 1;
 #endif
+}
+
+static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thread)
+{
+    int t, nt;
+    thread_index(&t, &nt);
     *lo = rows * t / nt;
     *hi = rows * (t + 1) / nt;
     *thread = t;
@@ -690,6 +698,33 @@ static int amx_check(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_lay
     return status;
 }
 
+/* A 64-byte aligned block of `bytes` from a thread's region, advancing *next. */
+static inline char *take(char **next, size_t bytes)
+{
+    char *block = *next;
+    *next += (bytes + 63) & ~(size_t)63;
+    return block;
+}
+
+/* Tile scratch of the buffers without data: its size (with alignment slack), and its placement
+   in a thread's region (scratch[b] for those buffers). */
+static size_t tile_scratch_bytes(const nerf_amx_buffer *bufs, int n_bufs, int64_t tile_rows)
+{
+    size_t bytes = 0;
+    for (int b = 0; b < n_bufs; ++b)
+        if (!bufs[b].data)
+            bytes += (size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2) + 64;
+    return bytes;
+}
+
+static void place_tile_scratch(const nerf_amx_buffer *bufs, int n_bufs, int64_t tile_rows,
+                               char **next, char **scratch)
+{
+    for (int b = 0; b < n_bufs; ++b)
+        if (!bufs[b].data)
+            scratch[b] = take(next, (size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2));
+}
+
 int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
                      int n_layers, int64_t rows, int64_t tile_rows, int threads)
 {
@@ -697,13 +732,9 @@ int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_lay
     if (status)
         return status;
     int max_n = 32;
-    size_t scratch_bytes = 0;
     for (int l = 0; l < n_layers; ++l)
         max_n = layers[l].n_out > max_n ? layers[l].n_out : max_n;
-    for (int b = 0; b < n_bufs; ++b)
-        if (!bufs[b].data)
-            scratch_bytes += (size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2) + 64;
-    size_t per_thread = 32 * (size_t)max_n * 4 + scratch_bytes + 64;
+    size_t per_thread = 32 * (size_t)max_n * 4 + tile_scratch_bytes(bufs, n_bufs, tile_rows) + 64;
     char *memory = (char *)malloc((size_t)threads * per_thread + 64);
     char **slots = (char **)calloc((size_t)threads * n_bufs, sizeof(char *));
     if (!memory || !slots) {
@@ -714,21 +745,12 @@ int nerf_amx_forward(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_lay
     int64_t n_tiles = (rows + tile_rows - 1) / tile_rows;
     PARALLEL(threads)
     {
-#ifdef _OPENMP
-        int t = omp_get_thread_num(), nt = omp_get_num_threads();
-#else
-        int t = 0, nt = 1;
-#endif
-        char *base = (char *)(((uintptr_t)(memory + (size_t)t * per_thread) + 63) & ~(uintptr_t)63);
-        float *acc = (float *)base;
-        char *next = base + 32 * (size_t)max_n * 4;
+        int t, nt;
+        thread_index(&t, &nt);
+        char *next = (char *)(((uintptr_t)(memory + (size_t)t * per_thread) + 63) & ~(uintptr_t)63);
+        float *acc = (float *)take(&next, 32 * (size_t)max_n * 4);
         amx_view view = {bufs, tile_rows, 0, slots + (size_t)t * n_bufs};
-        for (int b = 0; b < n_bufs; ++b) {
-            if (!bufs[b].data) {
-                view.scratch[b] = next;
-                next += ((size_t)tile_rows * bufs[b].width * (bufs[b].is_f32 ? 4 : 2) + 63) & ~(size_t)63;
-            }
-        }
+        place_tile_scratch(bufs, n_bufs, tile_rows, &next, view.scratch);
         tile_config saved;
         amx_begin(&saved);
         for (int64_t tile = t; tile < n_tiles; tile += nt) {
@@ -771,10 +793,7 @@ int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *l
     for (int b = 0; b < n_bufs; ++b)
         if (wants[b] && !bufs[b].is_f32)
             slot_floats += (size_t)tile_rows * bufs[b].width;
-    size_t recompute = 0; /* hidden activations in tile scratch: recomputed per tile */
-    for (int b = 0; b < n_bufs; ++b)
-        if (!bufs[b].data && !bufs[b].is_f32)
-            recompute += (size_t)tile_rows * bufs[b].width * 2 + 64;
+    size_t recompute = tile_scratch_bytes(bufs, n_bufs, tile_rows); /* recomputed per tile */
     /* Per thread: weight and bias gradients, gradient slots (float32); G, G^T, x pairs (bf16);
        the recomputed activations and the forward's (32, n) accumulator. */
     size_t per_thread = (weights + bias + slot_floats) * 4 + recompute + 32 * (size_t)max_n * 4 +
@@ -797,34 +816,27 @@ int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *l
     int64_t n_tiles = (rows + tile_rows - 1) / tile_rows;
     PARALLEL(threads)
     {
-#ifdef _OPENMP
-        int t = omp_get_thread_num(), nt = omp_get_num_threads();
-#else
-        int t = 0, nt = 1;
-#endif
+        int t, nt;
+        thread_index(&t, &nt);
         char *next = (char *)(((uintptr_t)(memory + (size_t)t * per_thread) + 63) & ~(uintptr_t)63);
-#define TAKE(bytes) (next += ((size_t)(bytes) + 63) & ~(size_t)63, next - (((size_t)(bytes) + 63) & ~(size_t)63))
         float **my_w = grad_w + (size_t)t * n_layers * AMX_MAX_INPUTS;
         float **my_b = grad_b + (size_t)t * n_layers;
         for (int l = 0; l < n_layers; ++l) {
             for (int s = 0; s < layers[l].n_in; ++s)
                 my_w[l * AMX_MAX_INPUTS + s] =
-                    (float *)TAKE((size_t)layers[l].n_out * bufs[layers[l].in[s]].width * 4);
-            my_b[l] = (float *)TAKE((size_t)layers[l].n_out * 4);
+                    (float *)take(&next, (size_t)layers[l].n_out * bufs[layers[l].in[s]].width * 4);
+            my_b[l] = (float *)take(&next, (size_t)layers[l].n_out * 4);
         }
         amx_grad_slot *slots = all_slots + (size_t)t * n_bufs;
         for (int b = 0; b < n_bufs; ++b)
             if (wants[b] && !bufs[b].is_f32)
-                slots[b].grad_acc = (float *)TAKE((size_t)tile_rows * bufs[b].width * 4);
-        uint16_t *g = (uint16_t *)TAKE((size_t)tile_rows * max_n * 2);
-        uint16_t *gt = (uint16_t *)TAKE((size_t)tile_rows * max_n * 2);
-        uint16_t *xp = (uint16_t *)TAKE((size_t)tile_rows * max_k * 2);
-        float *acc = (float *)TAKE(32 * (size_t)max_n * 4);
+                slots[b].grad_acc = (float *)take(&next, (size_t)tile_rows * bufs[b].width * 4);
+        uint16_t *g = (uint16_t *)take(&next, (size_t)tile_rows * max_n * 2);
+        uint16_t *gt = (uint16_t *)take(&next, (size_t)tile_rows * max_n * 2);
+        uint16_t *xp = (uint16_t *)take(&next, (size_t)tile_rows * max_k * 2);
+        float *acc = (float *)take(&next, 32 * (size_t)max_n * 4);
         amx_view view = {bufs, tile_rows, 0, scratch + (size_t)t * n_bufs};
-        for (int b = 0; b < n_bufs; ++b)
-            if (!bufs[b].data && !bufs[b].is_f32)
-                view.scratch[b] = TAKE((size_t)tile_rows * bufs[b].width * 2);
-#undef TAKE
+        place_tile_scratch(bufs, n_bufs, tile_rows, &next, view.scratch);
         tile_config saved;
         amx_begin(&saved);
         for (int64_t tile = t; tile < n_tiles; tile += nt) {
