@@ -4,7 +4,7 @@ The public API: cameras and rays, interval samplers, the discrete volume rendere
 radiance fields. Import from here (``from nerf import render_rays``) rather than from submodules.
 """
 
-from .cameras import (
+from nerf.cameras import (
     Intrinsics,
     Rays,
     hemisphere_poses,
@@ -15,9 +15,16 @@ from .cameras import (
     ray_aabb_intersect,
     spiral_poses,
 )
-from .encoding import PositionalEncoding
-from .fields import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
-from .io import (
+from nerf.errors import (
+    ConfigError,
+    DatasetError,
+    RunFolderError,
+    SceneError,
+    UserError,
+)
+from nerf.fields.encoding import PositionalEncoding
+from nerf.fields.mlp import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
+from nerf.io import (
     ImageReadError,
     ImageWriteError,
     apply_colormap,
@@ -31,8 +38,8 @@ from .io import (
     write_depth_exr,
     write_image,
 )
-from .metrics import kornia_ssim, mse_to_psnr, psnr, ssim
-from .render import (
+from nerf.metrics import kornia_ssim, mse_to_psnr, psnr, ssim
+from nerf.render.dense import (
     RenderOptions,
     RenderOutput,
     accumulate_along_rays,
@@ -47,27 +54,37 @@ from .render import (
     weights_from_alpha,
     weights_from_density,
 )
-from .sampling import (
+from nerf.render.sampling import (
     hierarchical_samples,
     interval_midpoints,
     sample_pdf,
     stratified_samples,
     uniform_edges,
 )
+from nerf.runtime import package_version
 
-__version__ = "0.1.0"
+__version__ = package_version()
 
 __all__ = [
     "PAPER_NERF_PARAMETERS",
+    "ConfigError",
+    "DatasetError",
+    "FieldBase",
+    "GridField",
+    "GridFieldOptions",
     "ImageReadError",
     "ImageWriteError",
     "Intrinsics",
     "NeRFField",
     "NeRFFieldOptions",
     "PositionalEncoding",
+    "RadianceField",
     "Rays",
     "RenderOptions",
     "RenderOutput",
+    "RunFolderError",
+    "SceneError",
+    "UserError",
     "__version__",
     "accumulate_along_rays",
     "alpha_from_density",

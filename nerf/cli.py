@@ -6,6 +6,10 @@ The contract (kept stable; documented in the README)::
     nerf-train RUN_DIR --resume [key.sub=value ...]       (CONFIG may be a run folder)
     nerf-eval RUN_DIR [--split test] [--max-views N] [--video-frames N]
     nerf-quickstart [--out RUN_DIR] [--minutes M] [--data DATA_DIR]
+    nerf-make-scene SCENE OUT_DIR [--seed N] [--resolution N] [--spp N] [--overwrite]
+    nerf-bench [DATASET ...] --configs NAMES --out DIR      (see nerf-bench --help)
+
+CONFIG and SCENE are preset names (``nerf-train fast``) or files; see :mod:`nerf.resources`.
 
 Exit status: 0 on success, 2 on bad input (a one-line ``PROG: error: ...`` on stderr, naming the
 file and the problem, and no traceback), 130 when Ctrl-C stopped training (after a checkpoint was
@@ -20,31 +24,18 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from nerf.errors import ConfigError, UserError
+from nerf.resources import find_preset, preset_names
+
 __all__ = ["bench_main", "eval_main", "make_scene_main", "quickstart_main", "train_main"]
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
-_REPO = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = _REPO / "configs" / "train" / "cpu.yaml"
-DEFAULT_SCENE = _REPO / "configs" / "scenes" / "blob.yaml"
-
-
-def _user_errors() -> tuple[type[BaseException], ...]:
-    from .config import ConfigError
-    from .data import DatasetError
-    from .io import ImageReadError
-    from .train import RunFolderError
-
-    errors: list[type[BaseException]] = [ConfigError, DatasetError, ImageReadError, RunFolderError]
-    try:
-        from .scene import DatasetError as SceneDatasetError
-        from .scene import SceneError
-
-        errors += [SceneError, SceneDatasetError]
-    except ImportError:  # the scene package is optional for training
-        pass
-    return tuple(errors)
+DEFAULT_CONFIG = "cpu"
+"""The quick start's training preset (``configs/train/cpu.yaml``)."""
+DEFAULT_SCENE = "blob"
+"""The quick start's scene preset (``configs/scenes/blob.yaml``)."""
 
 
 def _fail(prog: str, error: BaseException) -> int:
@@ -57,10 +48,10 @@ def _run(prog: str, body: Callable[[], int]) -> int:
     """Runs ``body``, mapping bad input to exit status 2 and Ctrl-C to 130."""
     try:
         return body()
-    except _user_errors() as error:
+    except UserError as error:
         return _fail(prog, error)
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted (finished files were left intact)", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 
@@ -75,7 +66,10 @@ def _train_parser() -> argparse.ArgumentParser:
         description="Train a NeRF on a Blender-layout dataset. Every config key can be "
         "overridden as key.sub=value, e.g. data.path=/path/to/scene train.max_seconds=300.",
     )
-    parser.add_argument("config", help="YAML config (configs/train/*.yaml) or a run folder")
+    parser.add_argument(
+        "config",
+        help=f"a preset ({', '.join(preset_names('train'))}), a YAML config file or a run folder",
+    )
     parser.add_argument("--out", help="run folder (default: runs/<config name>-<date-time>)")
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its checkpoint.pt"
@@ -91,9 +85,7 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def _resolve_train_args(args: argparse.Namespace) -> tuple[Path, Path]:
     """The config file and run folder of a ``nerf-train`` call."""
-    from .config import ConfigError
-
-    config = Path(args.config)
+    config = find_preset(args.config, "train")
     out = Path(args.out) if args.out else None
     if config.is_dir():
         if not (config / "config.yaml").is_file():
@@ -112,8 +104,8 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     args = _train_parser().parse_intermixed_args(argv)
 
     def body() -> int:
-        from .config import load_config
-        from .train import train
+        from nerf.config import load_config
+        from nerf.train import train
 
         config_path, out = _resolve_train_args(args)
         config = load_config(config_path, args.overrides)
@@ -179,7 +171,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     args = _eval_parser().parse_args(argv)
 
     def body() -> int:
-        from .evaluate import evaluate_run
+        from nerf.evaluate import evaluate_run
 
         report = evaluate_run(
             args.run_dir,
@@ -208,8 +200,12 @@ def _quickstart_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default="runs/quickstart", help="run folder (replaced)")
     parser.add_argument("--minutes", type=float, default=4.0, help="training budget in minutes")
     parser.add_argument("--data", default="data/blob", help="where the scene is generated")
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="training config")
-    parser.add_argument("--scene", default=str(DEFAULT_SCENE), help="scene description")
+    parser.add_argument(
+        "--config", default=DEFAULT_CONFIG, help="training preset or config file (default: cpu)"
+    )
+    parser.add_argument(
+        "--scene", default=DEFAULT_SCENE, help="scene preset or description (default: blob)"
+    )
     parser.add_argument(
         "overrides", nargs="*", metavar="key.sub=value", help="extra training config overrides"
     )
@@ -223,9 +219,9 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
     def body() -> int:
         import shutil
 
-        from .config import ConfigError, load_config
-        from .evaluate import evaluate_run
-        from .train import train
+        from nerf.config import load_config
+        from nerf.evaluate import evaluate_run
+        from nerf.train import train
 
         if not args.minutes > 0:
             raise ConfigError(f"--minutes must be > 0, got {args.minutes}")
@@ -233,17 +229,17 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
         if (data / "transforms_train.json").is_file():
             print(f"nerf-quickstart: using the dataset in {data}", file=sys.stderr)
         else:
-            from .scene import make_dataset
+            from nerf.scene import make_dataset
 
             print(f"nerf-quickstart: generating {args.scene} into {data}", file=sys.stderr)
             data.parent.mkdir(parents=True, exist_ok=True)
-            make_dataset(args.scene, data)
+            make_dataset(find_preset(args.scene, "scenes"), data)
         overrides = [
             f"data.path={data}",
             f"train.max_seconds={60.0 * args.minutes}",
             *args.overrides,
         ]
-        config = load_config(args.config, overrides)
+        config = load_config(find_preset(args.config, "train"), overrides)
         out = Path(args.out)
         if out.is_dir() and (out / "config.yaml").is_file():
             shutil.rmtree(out)  # a previous quickstart run: the command is meant to be re-run
@@ -270,18 +266,76 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def make_scene_main(argv: Sequence[str] | None = None) -> int:
-    """``nerf-make-scene``: see :mod:`nerf.scene.cli`."""
-    from .scene import cli_main
+def _make_scene_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nerf-make-scene",
+        description="Render a procedural scene into a Blender-layout NeRF dataset "
+        "(transforms_*.json, RGBA PNGs, linear/depth/normal EXRs, ground truth).",
+    )
+    parser.add_argument(
+        "scene",
+        help=f"a scene preset ({', '.join(preset_names('scenes'))}) or a scene description YAML",
+    )
+    parser.add_argument("out_dir", help="output folder (replaced atomically)")
+    parser.add_argument("--seed", type=int, help="scene seed (overrides the file's `seed`)")
+    parser.add_argument("--resolution", type=int, help="square image size in pixels")
+    parser.add_argument("--spp", type=int, help="samples per pixel (path integrator)")
+    for split in ("train", "val", "test"):
+        parser.add_argument(
+            f"--{split}-views", type=int, metavar="N", help=f"number of {split} views"
+        )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    parser.add_argument(
+        "--threads", type=int, metavar="N", help="torch CPU threads (default: torch's choice)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    return parser
 
-    return cli_main(argv)
+
+def make_scene_main(argv: Sequence[str] | None = None) -> int:
+    """``nerf-make-scene SCENE OUT_DIR [--seed N] [--resolution N] [--spp N] [--overwrite]``.
+
+    Ctrl-C returns 130 with any previous dataset intact (datasets are swapped in whole).
+    """
+    args = _make_scene_parser().parse_args(argv)
+
+    def body() -> int:
+        import torch
+
+        from nerf.scene import make_dataset
+
+        views = {
+            split: getattr(args, f"{split}_views")
+            for split in ("train", "val", "test")
+            if getattr(args, f"{split}_views") is not None
+        }
+        if args.threads is not None:
+            if args.threads < 1:
+                raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+            torch.set_num_threads(args.threads)
+        start = time.perf_counter()
+        out = make_dataset(
+            find_preset(args.scene, "scenes"),
+            args.out_dir,
+            seed=args.seed,
+            resolution=args.resolution,
+            spp=args.spp,
+            views=views or None,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+        )
+        if not args.quiet:
+            print(
+                f"nerf-make-scene: wrote {out} in {time.perf_counter() - start:.1f} s",
+                file=sys.stderr,
+            )
+        return 0
+
+    return _run("nerf-make-scene", body)
 
 
 def bench_main(argv: Sequence[str] | None = None) -> int:
-    """``nerf-bench``: delegates to ``nerf.bench.main`` when that module exists."""
-    try:
-        from .bench import main  # type: ignore[import-not-found]
-    except ImportError:
-        print("nerf-bench: error: nerf.bench is not available in this version", file=sys.stderr)
-        return EXIT_USAGE
+    """``nerf-bench``: see :mod:`nerf.bench`."""
+    from nerf.bench import main
+
     return main(argv)

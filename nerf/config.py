@@ -38,11 +38,15 @@ from typing import Any
 
 import yaml
 
-from .fields import NeRFFieldOptions
-from .grid_fields import GridFieldOptions
-from .io import atomic_write_text
-from .occupancy import OccupancyOptions
-from .render import RenderOptions
+from nerf.data import Dataset
+from nerf.errors import ConfigError
+from nerf.fields.grid import GridFieldOptions
+from nerf.fields.mlp import NeRFFieldOptions
+from nerf.fields.registry import field_kinds
+from nerf.io.atomic import atomic_write_text
+from nerf.render.dense import RenderOptions
+from nerf.render.occupancy import OccupancyConfig
+from nerf.resources import find_preset
 
 __all__ = [
     "Config",
@@ -60,12 +64,9 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "load_config",
+    "resolve_config",
     "save_config",
 ]
-
-
-class ConfigError(ValueError):
-    """A config file or override is malformed: the message names the source and the key."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,29 +144,6 @@ class FieldConfig:
     grid: GridFieldOptions = field(default_factory=GridFieldOptions)
     """Options of the voxel-grid field for ``kind: grid`` (``nerf.grid_fields.GridFieldOptions``);
     its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
-
-
-@dataclass
-class OccupancyConfig:
-    """Empty-space skipping: rays are marched only through the occupied cells of a grid that is
-    kept up to date from the field's density during training (``nerf.occupancy``). When enabled it
-    replaces the coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
-    ``background`` are used) and one field is trained."""
-
-    enabled: bool = False
-    """March rays through the occupancy grid with the packed renderer."""
-    deferred_color: bool = True
-    """Evaluate colour only at samples whose rendering weight is above ``weight_threshold``
-    (density first, then colour where it matters); needs a field with ``color``."""
-    weight_threshold: float = 1e-4
-    """Weight below which a sample's colour is not evaluated (``deferred_color``)."""
-    grid: OccupancyOptions = field(default_factory=OccupancyOptions)
-    """The grid: resolution, marching steps, threshold, update schedule
-    (``nerf.occupancy.OccupancyOptions``)."""
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.weight_threshold < 1:
-            raise ValueError(f"weight_threshold must be in [0, 1), got {self.weight_threshold}")
 
 
 @dataclass
@@ -576,14 +554,15 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
     """Loads a YAML config strictly and applies command-line overrides.
 
     Args:
-        path: the YAML file.
+        path: the YAML file, or the name of a training preset (``fast``, ``cpu``: see
+            :func:`nerf.resources.find_preset`).
         overrides: ``key.sub=value`` strings, applied in order after the file.
 
     Raises:
         ConfigError: missing or malformed file, unknown key, wrong type or invalid value; the
             message names the file (or the override) and the key.
     """
-    path = Path(path)
+    path = find_preset(path, "train")
     data = _read_yaml(path)
     config = config_from_dict(data, str(path))  # errors of the file itself name the file
     source = str(path)
@@ -595,8 +574,6 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
 
 
 def _check_field_kind(config: Config, source: str) -> None:
-    from .models import field_kinds  # models imports this module; the registry fills on import
-
     kinds = field_kinds()
     if config.field.kind not in kinds:
         nearest = max(
@@ -614,3 +591,28 @@ def save_config(config: Config, path: str | os.PathLike) -> None:
     text = "# Resolved config of this run: nerf-train this file to re-run it.\n"
     text += yaml.safe_dump(config_to_dict(config), sort_keys=False, default_flow_style=None)
     atomic_write_text(path, text)
+
+
+def resolve_config(config: Config, dataset: Dataset) -> Config:
+    """``config`` with near/far/aabb taken from the dataset json where it has them."""
+    if not config.data.bounds_from_dataset:
+        return config
+    train = dataset.train
+    changes: dict[str, Any] = {}
+    if train.near is not None:
+        changes["near"] = train.near
+    if train.far is not None:
+        changes["far"] = train.far
+    if train.aabb is not None:
+        changes["scene_aabb"] = list(train.aabb)
+    if not changes:
+        return config
+    try:
+        render = dataclasses.replace(config.render, **changes)
+    except ValueError as error:
+        raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
+    field_config = config.field
+    if "scene_aabb" in changes:  # the grid field covers the scene box
+        grid = dataclasses.replace(field_config.grid, aabb=list(changes["scene_aabb"]))
+        field_config = dataclasses.replace(field_config, grid=grid)
+    return dataclasses.replace(config, render=render, field=field_config)

@@ -29,9 +29,10 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from .cameras import Intrinsics, Rays, pixel_rays
-from .io import read_image
-from .render import composite_background
+from nerf.cameras import Intrinsics, Rays, pixel_rays
+from nerf.errors import DatasetError
+from nerf.io import read_image
+from nerf.render.dense import composite_background
 
 __all__ = [
     "BYTES_PER_PIXEL",
@@ -50,10 +51,6 @@ BYTES_PER_PIXEL = 16
 """In-memory cost of one pixel: float32 premultiplied RGB plus float32 alpha."""
 
 _IMAGE_SUFFIXES = (".png", ".exr", ".jpg", ".jpeg")
-
-
-class DatasetError(ValueError):
-    """A dataset folder or file is missing or malformed; the message names the file."""
 
 
 @dataclass

@@ -33,20 +33,24 @@ from typing import Any
 
 import torch
 
-from .cameras import orbit_poses, pixel_rays
-from .config import Config, config_to_dict, load_config
-from .data import ImageSet, load_split
-from .io import (
+from nerf.cameras import orbit_poses, pixel_rays
+from nerf.config import Config, config_to_dict, load_config
+from nerf.data import ImageSet, load_split
+from nerf.errors import RunFolderError
+from nerf.io import (
     apply_colormap,
-    atomic_write_text,
+    atomic_write_json,
     image_grid,
+    read_image,
     save_video_or_gif,
     write_depth_exr,
     write_image,
 )
-from .metrics import psnr, ssim
-from .render import background_color
-from .train import RunFolderError, environment_info, load_trained, render_image
+from nerf.metrics import psnr, ssim
+from nerf.render.dense import background_color
+from nerf.render.image import render_image
+from nerf.runtime import environment_info
+from nerf.train.checkpoint import load_trained
 
 __all__ = [
     "constant_colour_psnr",
@@ -91,8 +95,6 @@ def noise_psnr_ceiling(
     photographs). ``background`` is a grey level or an RGB ``(3,)``; ``max_views`` limits the
     average to the first views (as an evaluation of fewer views does).
     """
-    from .io import read_image
-
     root = Path(root)
     path = root / f"transforms_{split}.json"
     if not path.is_file():
@@ -129,10 +131,6 @@ def orbit_cameras(images: ImageSet, n_frames: int, target=(0.0, 0.0, 0.0)) -> to
     )
 
 
-def _atomic_json(path: Path, data: dict[str, Any]) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
-
-
 def _load_run_config(run_dir: Path) -> Config:
     if not run_dir.is_dir():
         raise RunFolderError(f"{run_dir}: run folder does not exist")
@@ -154,7 +152,7 @@ def evaluate_run(
     """Renders and scores every view of ``split`` and writes the report into ``run_dir``.
 
     Args:
-        run_dir: a run folder written by :func:`nerf.train.train`.
+        run_dir: a run folder written by :func:`nerf.train.loop.train`.
         split: the split (default: ``data.test_split`` of the run's config).
         max_views: override ``eval.max_views``.
         video_frames: override ``eval.video_frames`` (0: no orbit video).
@@ -165,8 +163,8 @@ def evaluate_run(
         The content of the metrics file (see the module docstring).
 
     Raises:
-        RunFolderError, ConfigError, nerf.data.DatasetError, nerf.io.ImageReadError: bad input;
-            nothing is written then.
+        nerf.errors.UserError: bad input (run folder, config, dataset, images); nothing is
+            written then.
     """
     run_dir = Path(run_dir)
     echo = echo or (lambda message: print(message, file=sys.stderr))
@@ -191,7 +189,7 @@ def evaluate_run(
         "chunk": eval_cfg.chunk,
         "bf16": config.train.bf16,
         "occupancy": occupancy,
-        "config": config,
+        "marching": config.occupancy,
     }
 
     bar = None
@@ -287,6 +285,6 @@ def evaluate_run(
         "environment": environment_info(),
     }
     path = metrics_path(run_dir, split)
-    _atomic_json(path, report)
+    atomic_write_json(path, report)
     report["path"] = str(path)
     return report

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .metrics import kornia_ssim
-from .render import RenderOutput
+from nerf.metrics import kornia_ssim
+from nerf.render.dense import RenderOutput
 
 __all__ = [
     "LOSSES",

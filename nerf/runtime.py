@@ -1,22 +1,81 @@
-"""Process-wide settings that make CPU training faster.
+"""The machine and the process: CPU features, versions, and settings that make training faster.
+
+:func:`cpu_flags` is the one CPU-feature probe (``/proc/cpuinfo``); :func:`environment_info`
+the versions and machine facts every run records.
 
 :func:`set_memory_retention`: a training step allocates and frees the same multi-megabyte
 activation buffers every step. glibc serves blocks that large with ``mmap`` and returns them to
 the kernel on ``free``, so every step page-faults its activations in afresh (zeroed pages, one
 fault per 4 KiB). Telling glibc to keep freed memory in its heap (``M_MMAP_MAX = 0``, no
-trimming) lets later steps reuse warm pages. Measured on the 4 x 128 MLP's forward + backward
-over 65,536 points (bf16, fused kernels, 2 cores): 47,000 page faults per step with glibc's own
-dynamic thresholds, under 1 retained. The process's resident memory stays at its peak instead
-of shrinking between steps.
+trimming) lets later steps reuse warm pages (``tests/test_runtime.py`` counts the page faults).
+The process's resident memory stays at its peak instead of shrinking between steps.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import functools
+import importlib.metadata
+import os
 import platform
+from pathlib import Path
+from typing import Any
 
-__all__ = ["set_memory_retention"]
+import torch
+
+__all__ = ["cpu_flags", "cpu_model", "environment_info", "package_version", "set_memory_retention"]
+
+
+@functools.cache
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    model, flags = "", frozenset()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "Model", "cpu model") and not model:
+                model = value.strip()
+            elif key in ("flags", "Features") and not flags:
+                flags = frozenset(value.split())
+    return model or platform.processor() or platform.machine(), flags
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as the kernel reports them (``avx2``, ``avx512f``, ``amx_bf16``,
+    ...; on ARM the ``Features`` line); empty where ``/proc/cpuinfo`` is not readable."""
+    return _cpuinfo()[1]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else what :mod:`platform` knows)."""
+    return _cpuinfo()[0]
+
+
+def package_version() -> str:
+    """The installed version of this package (its metadata; ``0+unknown`` run from a bare
+    source tree)."""
+    try:
+        return importlib.metadata.version("nerf")
+    except importlib.metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def environment_info() -> dict[str, Any]:
+    """Versions and machine facts recorded with every run."""
+    return {
+        "nerf": package_version(),
+        "torch": str(torch.__version__),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+        "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
+    }
+
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3

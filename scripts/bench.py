@@ -1,11 +1,11 @@
 """Benchmark training and rendering on this machine: ``python scripts/bench.py DATASET... --out DIR``.
 
-A thin wrapper of ``nerf.bench.main`` (the ``nerf-bench`` command); see ``--help``.
+The same as the ``nerf-bench`` console script (see nerf/cli.py).
 """
 
 import sys
 
-from nerf.bench import main
+from nerf.cli import bench_main
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(bench_main())

@@ -1,11 +1,11 @@
 """Render a procedural scene into a NeRF dataset: ``python scripts/make_scene.py SCENE OUT``.
 
-A thin wrapper of ``nerf.scene.cli_main`` (the ``nerf-make-scene`` command); see ``--help``.
+The same as the ``nerf-make-scene`` console script (see nerf/cli.py).
 """
 
 import sys
 
-from nerf.scene import cli_main
+from nerf.cli import make_scene_main
 
 if __name__ == "__main__":
-    sys.exit(cli_main(sys.argv[1:]))
+    sys.exit(make_scene_main())

@@ -17,7 +17,7 @@ import torch
 
 from nerf.cameras import Intrinsics, hemisphere_poses, orbit_poses, pixel_rays
 from nerf.io import write_image
-from nerf.render import RenderOptions, render_rays
+from nerf.render.dense import RenderOptions, render_rays
 
 BLOB_SIZE = 24
 BLOB_ANGLE_X = 0.6

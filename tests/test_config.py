@@ -23,7 +23,7 @@ from nerf.config import (
     save_config,
 )
 from nerf.fields import PAPER_NERF_PARAMETERS, NeRFField
-from nerf.models import build_fields
+from nerf.train.state import build_fields
 
 TRAIN_CONFIGS = sorted((REPO / "configs" / "train").glob("*.yaml"))
 

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from conftest import BLOB_ANGLE_X, BLOB_SIZE, BLOB_VIEWS, write_blob_dataset
 
 from nerf.cameras import project_points
-from nerf.config import config_from_dict
+from nerf.config import config_from_dict, resolve_config
 from nerf.data import (
     DatasetError,
     composite,
@@ -22,7 +22,6 @@ from nerf.data import (
     sample_ray_batch,
 )
 from nerf.io import ImageReadError, read_image, write_image
-from nerf.train import resolve_config
 
 
 @pytest.fixture

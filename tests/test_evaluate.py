@@ -13,10 +13,11 @@ from PIL import Image
 
 from nerf.config import load_config
 from nerf.data import load_split
+from nerf.errors import RunFolderError
 from nerf.evaluate import constant_colour_psnr, evaluate_run, metrics_path, orbit_cameras
 from nerf.io import read_image
 from nerf.metrics import psnr, ssim
-from nerf.train import CHECKPOINT_NAME, RunFolderError
+from nerf.train import CHECKPOINT_NAME
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -4,7 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nerf import NeRFField, NeRFFieldOptions, native, tiled
+from nerf import NeRFField, NeRFFieldOptions
+from nerf.fields.kernels import native, tiled
 
 
 @pytest.fixture(params=["amx", "native", "torch-ops"])

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nerf.grid_fields import (
+from nerf.fields.grid import (
     GridField,
     GridFieldOptions,
     cauchy_sparsity,
@@ -107,7 +107,7 @@ def test_fits_a_known_volume():
     g = torch.Generator().manual_seed(1)
 
     def make_optimizer():
-        return torch.optim.Adam(field.param_groups(), eps=1e-8)
+        return torch.optim.Adam(field.param_groups(1.0), eps=1e-8)
 
     optimizer = make_optimizer()
     for step in range(300):

@@ -9,17 +9,18 @@ import OpenImageIO as oiio
 import pytest
 import torch
 
-from nerf import io as nio
 from nerf.io import (
     ImageReadError,
     ImageWriteError,
     apply_colormap,
+    atomic,
     image_grid,
     linear_to_srgb,
     read_depth_exr,
     read_image,
     save_video_or_gif,
     srgb_to_linear,
+    video,
     write_depth_exr,
     write_image,
 )
@@ -238,7 +239,7 @@ def test_failed_replace_keeps_old_file_and_no_temp(tmp_path, monkeypatch):
     def refuse(src, dst):
         raise PermissionError("simulated: destination locked")
 
-    monkeypatch.setattr(nio.os, "replace", refuse)
+    monkeypatch.setattr(atomic.os, "replace", refuse)
     with pytest.raises(ImageWriteError, match="destination locked"):
         write_image(path, torch.ones(4, 4, 3))
     assert path.read_bytes() == old
@@ -258,11 +259,8 @@ def _frames(n=4, h=12, w=16) -> torch.Tensor:
     return values.expand(n, h, w, 3).clone()
 
 
-@pytest.mark.parametrize("backend", ["pillow", "oiio"])
-def test_gif_frames_and_timing(tmp_path, monkeypatch, backend):
+def test_gif_frames_and_timing(tmp_path):
     image_module = pytest.importorskip("PIL.Image")
-    if backend == "oiio":
-        monkeypatch.setattr(nio, "_pillow_image", lambda: None)
     frames = _frames()
     out = save_video_or_gif(tmp_path / "a.gif", frames, fps=20)
     assert out == tmp_path / "a.gif" and _leftovers(tmp_path) == []
@@ -277,7 +275,7 @@ def test_gif_frames_and_timing(tmp_path, monkeypatch, backend):
 
 
 def test_mp4_without_encoder_falls_back_to_gif(tmp_path, monkeypatch):
-    monkeypatch.setattr(nio, "_mp4_available", lambda: False)
+    monkeypatch.setattr(video, "_mp4_available", lambda: False)
     with pytest.warns(UserWarning, match="MP4"):
         out = save_video_or_gif(tmp_path / "v.mp4", list(_frames(2)))
     assert out == tmp_path / "v.gif" and out.is_file() and not (tmp_path / "v.mp4").exists()
@@ -305,7 +303,9 @@ def test_colormap_endpoints_and_inferno_monotonic_luminance():
     assert inferno.shape == (1001, 3) and inferno.dtype == torch.float32
     assert inferno[0].max() < 0.02  # black
     assert inferno[-1, 0] > 0.95 and inferno[-1, 1] > 0.95  # pale yellow
-    assert torch.all(torch.diff(_luminance(inferno)) > 0)
+    # matplotlib's map is a 256-entry table: luminance never falls and rises over every entry.
+    assert torch.all(torch.diff(_luminance(inferno)) >= 0)
+    assert torch.all(torch.diff(_luminance(inferno[::4])) > 0)
     turbo = apply_colormap(u, "turbo", normalize=False)
     assert turbo[0, 2] > turbo[0, 0] and turbo[0, 2] > turbo[0, 1]  # dark blue
     assert turbo[-1, 0] > 5 * turbo[-1, 1]  # dark red
@@ -314,12 +314,12 @@ def test_colormap_endpoints_and_inferno_monotonic_luminance():
 
 
 @pytest.mark.parametrize("name", ["turbo", "inferno"])
-def test_colormap_close_to_matplotlib(name):
+def test_colormap_is_matplotlibs(name):
     matplotlib = pytest.importorskip("matplotlib")
     u = np.linspace(0, 1, 512)
     reference = matplotlib.colormaps[name](u)[:, :3]
     ours = apply_colormap(torch.from_numpy(u), name, normalize=False).numpy()
-    assert np.abs(ours - reference).max() < 0.025
+    assert np.abs(ours - reference).max() < 1e-6
 
 
 def test_colormap_normalisation_and_non_finite():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from nerf import native
-from nerf.encoding import PositionalEncoding
+from nerf.fields.encoding import PositionalEncoding
+from nerf.fields.kernels import native
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C compiler / OpenMP torch")
 
@@ -187,7 +187,7 @@ def test_frequency_encode_and_row_dot_do_not_depend_on_the_thread_count():
 
 
 def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):
-    code = "from nerf import native; print(native.available())"
+    code = "from nerf.fields.kernels import native; print(native.available())"
     env = {**os.environ, "NERF_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "True", out.stderr

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from nerf.cameras import Rays
-from nerf.occupancy import OccupancyGrid, OccupancyOptions, render_rays_occupancy
-from nerf.packed import unpack
-from nerf.render import render_from_samples
+from nerf.render.dense import render_from_samples
+from nerf.render.occupancy import OccupancyGrid, OccupancyOptions, render_rays_occupancy
+from nerf.render.packed import unpack
 
 AABB = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
 CENTERS = torch.tensor([[0.3, -0.2, 0.1], [-0.45, 0.4, -0.3]])
@@ -247,7 +247,7 @@ def test_carving_is_a_no_op_without_transparent_pixels_and_coarse_to_fine_is_exa
     assert opaque.carve(torch.ones_like(alpha), c2w, intrinsics) == 0.0
     assert opaque.occupied.all()
     # The coarse-to-fine carving (32 -> 16 -> 8 ...) equals carving every cell directly.
-    from nerf.occupancy import _visual_hull
+    from nerf.render.occupancy import _visual_hull
 
     grid = OccupancyGrid(AABB, OccupancyOptions(resolution=32))
     grid.carve(alpha, c2w, intrinsics)

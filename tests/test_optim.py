@@ -6,8 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nerf.grid_fields import GridField, GridFieldOptions, total_variation
-from nerf.optim import RowSparseAdam, accumulate_rows_, is_row_sparse, mark_row_sparse
+from nerf.fields.grid import GridField, GridFieldOptions, total_variation
+from nerf.fields.sparse import accumulate_rows_, is_row_sparse, mark_row_sparse
+from nerf.train.optim import RowSparseAdam
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from nerf.cameras import Rays
-from nerf.packed import (
+from nerf.render.dense import render_from_samples, weights_from_density
+from nerf.render.packed import (
     PackedSamples,
     accumulate_along_rays_packed,
     exclusive_cumsum_packed,
@@ -22,8 +23,7 @@ from nerf.packed import (
     unpack,
     weights_from_density_packed,
 )
-from nerf.render import render_from_samples, weights_from_density
-from nerf.sampling import stratified_samples
+from nerf.render.sampling import stratified_samples
 
 
 def _random_edges(n_rays: int, n_samples: int, seed: int) -> torch.Tensor:

@@ -23,8 +23,8 @@ from nerf.reference import (
     path_trace,
     render_emission_absorption,
 )
-from nerf.render import render_from_samples
-from nerf.sampling import uniform_edges
+from nerf.render.dense import render_from_samples
+from nerf.render.sampling import uniform_edges
 
 F64 = torch.float64
 

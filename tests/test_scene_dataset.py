@@ -16,8 +16,9 @@ import pytest
 import torch
 
 from nerf.cameras import Intrinsics, Rays, pixel_rays, project_points
+from nerf.errors import DatasetError
 from nerf.io import linear_to_srgb, read_depth_exr, read_image
-from nerf.scene.dataset import DatasetError, RayRender, write_dataset
+from nerf.scene.dataset import RayRender, write_dataset
 from nerf.scene.rig import RigConfig, ViewCounts, make_rig
 
 CENTER = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nerf.scene import cli_main
+from nerf.cli import make_scene_main as cli_main
 from nerf.scene.description import (
     GaussiansVolume,
     MeshSurface,

@@ -21,8 +21,9 @@ import torch
 
 import nerf.reference
 from nerf.cameras import Intrinsics, pixel_rays, project_points
+from nerf.cli import make_scene_main as cli_main
 from nerf.io import linear_to_srgb, read_depth_exr, read_image
-from nerf.scene import cli_main, make_dataset
+from nerf.scene import make_dataset
 
 TINY = Path(__file__).parent.parent / "configs" / "scenes" / "tiny.yaml"
 CORE_EMISSION = torch.tensor([0.9, 0.5, 0.2])

@@ -9,7 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nerf import NeRFField, NeRFFieldOptions, native, tiled
+from nerf import NeRFField, NeRFFieldOptions
+from nerf.fields.kernels import native, tiled
 
 pytestmark = pytest.mark.skipif(
     not native.amx_available(), reason="no AMX-BF16 on this CPU, no native kernels or NERF_AMX=0"

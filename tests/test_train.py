@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,12 +15,12 @@ from conftest import REPO, smoke_overrides
 
 from nerf.config import ConfigError, config_from_dict, load_config
 from nerf.data import RayBatch, load_dataset, sample_ray_batch
+from nerf.errors import RunFolderError
 from nerf.evaluate import evaluate_run
 from nerf.losses import charbonnier, huber, mse, nerf_loss
-from nerf.render import RenderOutput
+from nerf.render.dense import RenderOutput
 from nerf.train import (
     CHECKPOINT_NAME,
-    RunFolderError,
     create_state,
     learning_rate,
     load_checkpoint,
@@ -217,8 +218,8 @@ def test_checkpoint_writes_are_atomic(blob_dataset, tmp_path, monkeypatch):
     good = path.read_bytes()
     state.step = 99
 
-    def broken_save(obj, handle):
-        handle.write(b"half a checkpoint")
+    def broken_save(obj, target):
+        Path(target).write_bytes(b"half a checkpoint")
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", broken_save)

@@ -18,8 +18,9 @@ import numpy as np
 import torch
 import trimesh
 
-from .. import reference as ref
-from ..cameras import Rays
+from nerf import reference as ref
+from nerf.cameras import Rays
+
 from .dataset import RayRender
 from .description import (
     BoxSurface,

@@ -43,8 +43,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .. import io as nerf_io
-from ..cameras import Intrinsics, Rays, pixel_rays
+from nerf import io as nerf_io
+from nerf.cameras import Intrinsics, Rays, pixel_rays
+from nerf.errors import DatasetError
+
 from .procedural import derive_seed
 from .rig import SPLITS, Rig
 
@@ -61,11 +63,6 @@ __all__ = [
 MANIFEST = "dataset.json"
 ALPHA_EPSILON = 1e-4
 """Below this alpha a pixel counts as empty: colour 0, depth inf (it would be noise / alpha)."""
-
-
-class DatasetError(ValueError):
-    """The output folder cannot be (re)placed: it exists without ``--overwrite``, or is not a
-    dataset written by this module."""
 
 
 @dataclass
@@ -438,10 +435,10 @@ def _versions() -> dict[str, str]:
     import OpenImageIO
     import trimesh
 
-    from .. import __version__
+    from nerf.runtime import package_version
 
     return {
-        "nerf": __version__,
+        "nerf": package_version(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": np.__version__,

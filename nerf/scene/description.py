@@ -41,6 +41,8 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import yaml
 
+from nerf.errors import SceneError
+
 from .procedural import derive_seed
 from .rig import RigConfig
 
@@ -80,13 +82,6 @@ __all__ = [
 ]
 
 Vec3 = tuple[float, float, float]
-
-
-class SceneError(ValueError):
-    """A scene file is missing, malformed, or holds an unknown key or an invalid value.
-
-    The message is one line that names the file and, where there is one, the key path.
-    """
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..cameras import Intrinsics, hemisphere_poses, spiral_poses
+from nerf.cameras import Intrinsics, hemisphere_poses, spiral_poses
+
 from .procedural import derive_seed
 
 __all__ = ["BLENDER_CAMERA_ANGLE_X", "Rig", "RigConfig", "SplitViews", "ViewCounts", "make_rig"]

@@ -1,26 +1,25 @@
 """The field registry: ``field.kind`` in a config names a builder registered here.
 
-A builder takes the :class:`~nerf.config.FieldConfig` and returns an ``nn.Module`` that maps
-``(positions (N, 3), directions (N, 3)) -> (rgb (N, 3), sigma (N,))``. New kinds register with::
+A builder takes the config's ``field`` section (:class:`nerf.config.FieldConfig`) and returns a
+:class:`~nerf.fields.protocol.RadianceField`. A new kind registers with::
 
     @register_field("grid")
-    def _build_grid(config: FieldConfig) -> nn.Module:
+    def _build_grid(config) -> RadianceField:
         return GridField(config.grid)
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
-from torch import nn
+from nerf.fields.grid import GridField
+from nerf.fields.mlp import NeRFField
+from nerf.fields.protocol import RadianceField
 
-from .config import Config, FieldConfig
-from .fields import NeRFField
-from .grid_fields import GridField
+__all__ = ["build_field", "field_kinds", "register_field"]
 
-__all__ = ["build_field", "build_fields", "field_kinds", "register_field"]
-
-FieldBuilder = Callable[[FieldConfig], nn.Module]
+FieldBuilder = Callable[[Any], RadianceField]
 _BUILDERS: dict[str, FieldBuilder] = {}
 
 
@@ -41,8 +40,8 @@ def field_kinds() -> list[str]:
     return sorted(_BUILDERS)
 
 
-def build_field(config: FieldConfig) -> nn.Module:
-    """One field network of the configured kind.
+def build_field(config: Any) -> RadianceField:
+    """One field network of the kind ``config.kind`` (a :class:`nerf.config.FieldConfig`).
 
     Raises:
         ValueError: ``config.kind`` is not registered (the message lists the kinds).
@@ -53,19 +52,11 @@ def build_field(config: FieldConfig) -> nn.Module:
     return builder(config)
 
 
-def build_fields(config: Config) -> tuple[nn.Module, nn.Module | None]:
-    """The coarse network and the fine one (``None`` when the passes share one network or there
-    is no fine pass). Both are built right after each other, so the seed fixes both."""
-    coarse = build_field(config.field)
-    needs_fine = config.field.separate_fine and config.render.n_fine > 0
-    return coarse, (build_field(config.field) if needs_fine else None)
-
-
 @register_field("mlp")
-def _build_mlp(config: FieldConfig) -> nn.Module:
+def _build_mlp(config: Any) -> RadianceField:
     return NeRFField(config.mlp)
 
 
 @register_field("grid")
-def _build_grid(config: FieldConfig) -> nn.Module:
+def _build_grid(config: Any) -> RadianceField:
     return GridField(config.grid)

@@ -31,8 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .encoding import PositionalEncoding
-from .optim import accumulate_rows_, is_row_sparse, mark_row_sparse
+from nerf.fields.encoding import PositionalEncoding
+from nerf.fields.protocol import FieldBase
+from nerf.fields.sparse import accumulate_rows_, is_row_sparse, mark_row_sparse
 
 __all__ = [
     "GridField",
@@ -304,13 +305,15 @@ def cauchy_sparsity(sigma: torch.Tensor, scale: float = 2.0) -> torch.Tensor:
     return torch.log1p(scale * sigma.square()).mean()
 
 
-class GridField(nn.Module):
+class GridField(FieldBase):
     """Dense voxel grids of density and features with a tiny view-dependent colour MLP.
 
     ``sigma = softplus(interp(density_grid) + shift)`` (zero outside the box) and
     ``rgb = sigmoid(MLP([features, PE(direction)]))``. The shift makes the initial density give
     opacity ``initial_alpha`` over ``initial_step``: ``shift = log(expm1(-log1p(-a) / step))``.
     """
+
+    has_separable_color = True
 
     def __init__(self, options: GridFieldOptions | None = None) -> None:
         super().__init__()
@@ -388,11 +391,12 @@ class GridField(nn.Module):
         return torch.sigmoid(self.color_mlp(features).float())  # (N, 3)
 
     # ------------------------------------------------------------------ training helpers
-    def param_groups(self, scale: float = 1.0) -> list[dict]:
-        """Adam parameter groups: the grids at ``grid_lr``, the MLP at ``mlp_lr`` (times scale)."""
+    def param_groups(self, lr: float) -> list[dict]:
+        """Adam parameter groups: the grids at ``grid_lr``, the MLP at ``mlp_lr``; their own
+        rates (``lr``, the config's base rate, only scales them through the schedule)."""
         return [
-            {"params": [self.density_grid, self.feature_grid], "lr": self.options.grid_lr * scale},
-            {"params": list(self.color_mlp.parameters()), "lr": self.options.mlp_lr * scale},
+            {"params": [self.density_grid, self.feature_grid], "lr": self.options.grid_lr},
+            {"params": list(self.color_mlp.parameters()), "lr": self.options.mlp_lr},
         ]
 
     def resolution_at(self, step: int, progress: float | None = None) -> int:

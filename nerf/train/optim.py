@@ -19,40 +19,17 @@ optimiser's steps. Parameters without ``touched_rows`` (the colour MLP) get ordi
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
 import torch
 
-__all__ = ["RowSparseAdam", "is_row_sparse", "mark_row_sparse"]
+from nerf.fields.protocol import RadianceField
+from nerf.fields.sparse import is_row_sparse
 
+if TYPE_CHECKING:
+    from nerf.config import OptimiserConfig
 
-def mark_row_sparse(param: torch.Tensor) -> torch.Tensor:
-    """Give a 2-D table parameter a ``touched_rows`` mask (``(rows,)`` bool, all False).
-
-    Custom backward passes that know which rows they touch (:mod:`nerf.grid_fields`) then add
-    their gradient into ``param.grad`` in place and set those rows; :class:`RowSparseAdam`
-    updates and re-zeroes only them. Returns ``param``.
-    """
-    if param.ndim != 2:
-        raise ValueError(f"row-sparse parameters are (rows, channels) tables, got {param.shape}")
-    param.touched_rows = torch.zeros(param.shape[0], dtype=torch.bool, device=param.device)
-    return param
-
-
-def is_row_sparse(param: torch.Tensor) -> bool:
-    """Whether ``param`` was marked by :func:`mark_row_sparse`."""
-    return getattr(param, "touched_rows", None) is not None
-
-
-def accumulate_rows_(param: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> None:
-    """``param.grad[rows] += values`` (duplicates summed) and mark ``rows`` touched.
-
-    The gradient buffer is allocated once and kept (zeroed row-wise by the optimiser), so no
-    full-size tensor is allocated per step.
-    """
-    if param.grad is None:
-        param.grad = torch.zeros_like(param)
-    param.grad.index_add_(0, rows, values.to(param.grad.dtype))
-    param.touched_rows[rows] = True
+__all__ = ["RowSparseAdam", "make_optimizer"]
 
 
 class RowSparseAdam(torch.optim.Optimizer):
@@ -134,3 +111,30 @@ class RowSparseAdam(torch.optim.Optimizer):
                     denom = (v / bias2).sqrt_().add_(eps)
                     p.addcdiv_(m, denom, value=-lr / bias1)
         return loss
+
+
+def make_optimizer(
+    opt: OptimiserConfig, coarse: RadianceField, fine: RadianceField | None
+) -> torch.optim.Optimizer:
+    """Adam over both fields' parameter groups (:meth:`RadianceField.param_groups`). Each group
+    keeps ``lr_scale``, its rate relative to ``optimiser.lr``, so the schedule scales every group
+    alike."""
+    groups = []
+    for module in (coarse, fine):
+        if module is None:
+            continue
+        for group in module.param_groups(opt.lr):
+            groups.append({**group, "lr_scale": group["lr"] / opt.lr})
+    if any(is_row_sparse(p) for group in groups for p in group["params"]):
+        # Voxel-grid tables: update only the rows a step touched (nerf.optim).
+        return RowSparseAdam(
+            groups, lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps, weight_decay=opt.weight_decay
+        )
+    return torch.optim.Adam(
+        groups,
+        lr=opt.lr,
+        betas=tuple(opt.betas),
+        eps=opt.eps,
+        weight_decay=opt.weight_decay,
+        fused=opt.fused,
+    )

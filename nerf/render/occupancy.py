@@ -23,23 +23,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .cameras import Intrinsics, Rays, project_points, ray_aabb_intersect
-from .packed import (
+from nerf.cameras import Intrinsics, Rays, project_points, ray_aabb_intersect
+from nerf.render.dense import FieldFn, background_color
+from nerf.render.packed import (
     PackedRenderOutput,
     PackedSamples,
     prune_mask,
     render_packed,
     render_packed_deferred,
 )
-from .render import FieldFn, background_color
 
 __all__ = [
+    "OccupancyConfig",
     "OccupancyGrid",
     "OccupancyOptions",
     "render_rays_occupancy",
@@ -118,6 +119,29 @@ class OccupancyOptions:
                 f"need update_every >= 1, coarse_factor >= 1 and first_update >= 0, got "
                 f"{self.update_every}, {self.coarse_factor}, {self.first_update}"
             )
+
+
+@dataclass
+class OccupancyConfig:
+    """Empty-space skipping: rays are marched only through the occupied cells of a grid that is
+    kept up to date from the field's density during training . When enabled it
+    replaces the coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
+    ``background`` are used) and one field is trained."""
+
+    enabled: bool = False
+    """March rays through the occupancy grid with the packed renderer."""
+    deferred_color: bool = True
+    """Evaluate colour only at samples whose rendering weight is above ``weight_threshold``
+    (density first, then colour where it matters); needs a field with ``color``."""
+    weight_threshold: float = 1e-4
+    """Weight below which a sample's colour is not evaluated (``deferred_color``)."""
+    grid: OccupancyOptions = field(default_factory=OccupancyOptions)
+    """The grid: resolution, marching steps, threshold, update schedule
+    (:class:`OccupancyOptions`)."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.weight_threshold < 1:
+            raise ValueError(f"weight_threshold must be in [0, 1), got {self.weight_threshold}")
 
 
 class OccupancyGrid(nn.Module):

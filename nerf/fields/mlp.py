@@ -11,8 +11,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .encoding import PositionalEncoding
-from .fused import fused_available, fused_density, fused_forward
+from nerf.fields.encoding import PositionalEncoding
+from nerf.fields.kernels.fused import fused_available, fused_density, fused_forward
+from nerf.fields.protocol import FieldBase
 
 __all__ = ["PAPER_NERF_PARAMETERS", "NeRFField", "NeRFFieldOptions"]
 
@@ -63,7 +64,7 @@ class NeRFFieldOptions:
         return cls()
 
 
-class NeRFField(nn.Module):
+class NeRFField(FieldBase):
     """The NeRF MLP with positional encoding, skip connections and a view-dependent colour head.
 
     ``sigma = act(density_head(h) + bias)`` with ``act`` ReLU or softplus, so ``sigma >= 0``;

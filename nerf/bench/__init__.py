@@ -43,11 +43,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import native
-from .fields import NeRFField
-from .grid_fields import GridField, GridFieldOptions
-from .io import atomic_write_text
-from .runtime import set_memory_retention
+from nerf.fields.grid import GridField, GridFieldOptions
+from nerf.fields.kernels import native
+from nerf.fields.mlp import NeRFField
+from nerf.io import atomic_write_text
+from nerf.resources import find_preset
+from nerf.runtime import set_memory_retention
 
 __all__ = [
     "CONFIGS",
@@ -225,7 +226,7 @@ def field_throughput(
 
 
 def _test_psnr(render_fn, test_images, max_views: int | None) -> float:
-    from .metrics import psnr
+    from nerf.metrics import psnr
 
     white = torch.ones(3)
     n = len(test_images) if max_views is None else min(max_views, len(test_images))
@@ -318,19 +319,17 @@ def time_to_quality(
 # --------------------------------------------------------------------------------------------
 
 
-REPO = Path(__file__).resolve().parents[1]
-
 CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "fast": ("configs/train/fast.yaml", ()),
+    "fast": ("fast", ()),
     # Lever ablations of the fast config at the same wall time.
-    "fast-no-carving": ("configs/train/fast.yaml", ("occupancy.grid.mask_carving=false",)),
-    "fast-dense-adam": ("configs/train/fast.yaml", ("field.grid.sparse_updates=false",)),
-    "fast-no-occupancy": ("configs/train/fast.yaml", ("occupancy.enabled=false",)),
-    "fast-no-deferred": ("configs/train/fast.yaml", ("occupancy.deferred_color=false",)),
-    "vanilla": ("configs/train/cpu.yaml", ()),
+    "fast-no-carving": ("fast", ("occupancy.grid.mask_carving=false",)),
+    "fast-dense-adam": ("fast", ("field.grid.sparse_updates=false",)),
+    "fast-no-occupancy": ("fast", ("occupancy.enabled=false",)),
+    "fast-no-deferred": ("fast", ("occupancy.deferred_color=false",)),
+    "vanilla": ("cpu", ()),
     # The same network with the levers off: fp32, unfused Adam, no empty-space skipping.
     "vanilla-no-levers": (
-        "configs/train/cpu.yaml",
+        "cpu",
         (
             "train.bf16=false",
             "optimiser.fused=false",
@@ -340,7 +339,7 @@ CONFIGS: dict[str, tuple[str, tuple[str, ...]]] = {
     ),
     # The same network marched through the occupancy grid (one network, packed samples).
     "vanilla-occupancy": (
-        "configs/train/cpu.yaml",
+        "cpu",
         (
             "occupancy.enabled=true",
             "field.separate_fine=false",
@@ -385,12 +384,13 @@ def _pipeline(
     extra_overrides: Sequence[str] = (),
 ):
     """The training pipeline's own state, step and renderer for a named or given config."""
-    from .config import load_config
-    from .data import load_dataset, sample_ray_batch
-    from .train import create_state, learning_rate, render_image, resolve_config, train_step
+    from nerf.config import load_config, resolve_config
+    from nerf.data import load_dataset
+    from nerf.render.image import render_image
+    from nerf.train.state import create_state, learning_rate, next_batch, train_step
 
     path, overrides = CONFIGS.get(name, (name, ()))
-    config_path = Path(path) if Path(path).is_absolute() or Path(path).exists() else REPO / path
+    config_path = find_preset(path, "train")
     overrides = [
         *overrides,
         *extra_overrides,
@@ -409,14 +409,7 @@ def _pipeline(
     cameras = dataset.train.camera_tensor()
 
     def step(progress: float) -> None:
-        batch = sample_ray_batch(
-            dataset.train,
-            config.sampling.rays_per_batch,
-            state.generator,
-            cameras=cameras,
-            pixels=state.ray_pixels,
-            jitter=config.sampling.pixel_jitter,
-        )
+        batch = next_batch(state, dataset.train, cameras)
         # The trainer's clock: budget fractions drive the schedule and grid upsampling.
         state.elapsed = progress * budget
         train_step(state, batch, learning_rate(config, state.step, progress))
@@ -430,7 +423,7 @@ def _pipeline(
             background="white",
             bf16=config.train.bf16,
             occupancy=state.occupancy,
-            config=config,
+            marching=config.occupancy,
         )
         return out["rgb"]
 
@@ -710,13 +703,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def _micro(quick: bool) -> tuple[list, list]:
     """Roofline at every matrix product the MLPs' training pass runs, and field timings."""
-    from .config import load_config
-    from .fields import NeRFFieldOptions
+    from nerf.config import load_config
+    from nerf.fields.mlp import NeRFFieldOptions
 
     n = 4096 if quick else 65536
     candidates = {
         "mlp 8x256 (paper)": NeRFFieldOptions(),
-        "mlp 4x128 (cpu.yaml)": load_config(REPO / "configs/train/cpu.yaml").field.mlp,
+        "mlp 4x128 (cpu.yaml)": load_config("cpu").field.mlp,
     }
     if quick:
         candidates = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
@@ -771,7 +764,7 @@ def _micro(quick: bool) -> tuple[list, list]:
 
 def _measure(job: dict[str, Any]) -> dict[str, Any]:
     """One configuration on one dataset: train against the clock, evaluate, return the record."""
-    from .data import load_split
+    from nerf.data import load_split
 
     torch.set_num_threads(job["threads"])
     test = load_split(job["data_path"], "test")
@@ -818,7 +811,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    from .evaluate import noise_psnr_ceiling
+    from nerf.evaluate import noise_psnr_ceiling
 
     args.out.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .cameras import Rays, ray_aabb_intersect
-from .sampling import hierarchical_samples, interval_midpoints, stratified_samples
+from nerf.cameras import Rays, ray_aabb_intersect
+from nerf.render.sampling import hierarchical_samples, interval_midpoints, stratified_samples
 
 __all__ = [
     "FieldFn",

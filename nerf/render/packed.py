@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .cameras import Rays
-from .render import FieldFn, composite_background
+from nerf.cameras import Rays
+from nerf.render.dense import FieldFn, composite_background
 
 __all__ = [
     "PackedRenderOutput",

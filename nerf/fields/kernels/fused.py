@@ -34,15 +34,20 @@ from typing import TYPE_CHECKING
 import torch
 from torch.autograd.function import once_differentiable
 
-from . import native, tiled
+from nerf.fields.kernels import native, tiled
 
 if TYPE_CHECKING:
-    from .fields import NeRFField
+    from nerf.fields.mlp import NeRFField
 
 __all__ = ["fused_available", "fused_density", "fused_forward"]
 
 _HAS_LINEAR_POINTWISE = torch.backends.mkldnn.is_available() and hasattr(
     torch.ops.mkldnn, "_linear_pointwise"
+)
+# oneDNN's bf16 inner product needs AVX-512 (or AMX) on x86: on an AVX2-only CPU it refuses to
+# create the primitive, so bf16 products go through addmm there.
+_BF16_LINEAR_POINTWISE = _HAS_LINEAR_POINTWISE and bool(
+    getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()
 )
 
 
@@ -66,7 +71,7 @@ def compute_dtype() -> torch.dtype:
 
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
     """``x W^T + b``, then ReLU if asked, in one oneDNN call where available."""
-    if _HAS_LINEAR_POINTWISE:
+    if _BF16_LINEAR_POINTWISE if x.dtype == torch.bfloat16 else _HAS_LINEAR_POINTWISE:
         return torch.ops.mkldnn._linear_pointwise(
             x, weight, bias, "relu" if relu else "none", [], ""
         )

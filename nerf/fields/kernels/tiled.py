@@ -26,10 +26,10 @@ from typing import TYPE_CHECKING
 import torch
 from torch.autograd.function import once_differentiable
 
-from . import native
+from nerf.fields.kernels import native
 
 if TYPE_CHECKING:
-    from .fields import NeRFField
+    from nerf.fields.mlp import NeRFField
 
 __all__ = ["tiled_available", "tiled_density", "tiled_forward"]
 
@@ -250,7 +250,7 @@ class _TiledNeRF(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_rgb, grad_sigma):
-        from .fused import _parameters, _sigma_derivative
+        from nerf.fields.kernels.fused import _parameters, _sigma_derivative
 
         field, net = ctx.field, ctx.net
         raw, rgb = ctx.saved_tensors
@@ -287,7 +287,7 @@ def tiled_forward(
         positions: ``(..., 3)`` points.
         directions: ``(..., 3)`` unit view directions, one per point.
     """
-    from .fused import _parameters
+    from nerf.fields.kernels.fused import _parameters
 
     if positions.shape[-1:] != (3,) or directions.shape != positions.shape:
         raise ValueError(

@@ -1,0 +1,336 @@
+"""The training loop: ``nerf-train``'s driver around :func:`nerf.train.state.train_step`.
+
+:func:`train` checks everything that can fail on bad input before it touches the run folder,
+then steps until the step or time budget ends, logging, validating and checkpointing on the way
+(:mod:`nerf.train.run` holds the run folder's files). A resumed run restores the step, the
+optimiser and the generator, so it continues exactly where the checkpoint was taken.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from nerf.config import Config, config_to_dict, resolve_config, save_config
+from nerf.data import Dataset, ImageSet, load_dataset
+from nerf.errors import ConfigError
+from nerf.io.images import write_image
+from nerf.io.visualize import apply_colormap, image_grid
+from nerf.losses import LossTerms
+from nerf.metrics import mse_to_psnr, psnr
+from nerf.render.dense import background_color
+from nerf.render.image import render_image
+from nerf.runtime import environment_info, set_memory_retention
+from nerf.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_state, save_checkpoint
+from nerf.train.run import (
+    MetricsLog,
+    StopRequest,
+    config_differences,
+    dataset_summary,
+    format_eta,
+    plot_curves,
+    prepare_run_folder,
+    truncate_metrics,
+    write_run_info,
+)
+from nerf.train.state import (
+    TrainState,
+    create_state,
+    learning_rate,
+    next_batch,
+    run_progress,
+    train_step,
+)
+
+__all__ = ["TrainResult", "train"]
+
+
+@dataclass
+class TrainResult:
+    """How a call to :func:`train` ended.
+
+    Attributes:
+        run_dir: the run folder.
+        status: ``finished`` or ``interrupted`` (Ctrl-C; a checkpoint was saved).
+        step: steps done.
+        elapsed: training seconds.
+        train_psnr: PSNR (dB) of the fine pass over the last logging interval.
+        val_psnr: mean PSNR of the last validation render (``None`` without validation).
+        state: the final training state.
+    """
+
+    run_dir: Path
+    status: str
+    step: int
+    elapsed: float
+    train_psnr: float | None
+    val_psnr: float | None
+    state: TrainState
+
+
+def _validate(
+    state: TrainState, images: ImageSet, run_dir: Path, logger: MetricsLog
+) -> float | None:
+    """Renders the first validation views, saves a grid image, logs and returns the mean PSNR."""
+    config = state.config
+    n_views = min(config.logging.val_views, len(images))
+    if n_views == 0:
+        return None
+    background = background_color(config.eval.background, 1)[0]
+    rows, values = [], []
+    for index in range(n_views):
+        out = render_image(
+            state.coarse,
+            state.fine,
+            images.rays(index),
+            config.render,
+            background=config.eval.background,
+            chunk=config.eval.chunk,
+            bf16=config.train.bf16,
+            occupancy=state.occupancy,
+            marching=config.occupancy,
+        )
+        truth = images.image(index, background)
+        values.append(float(psnr(out["rgb"], truth)))
+        error = apply_colormap((out["rgb"] - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=0.25)
+        depth = apply_colormap(
+            out["depth"], "turbo", vmin=config.render.near, vmax=config.render.far
+        )
+        rows += [truth, out["rgb"], error, depth]
+    grid = image_grid(rows, ncols=4)
+    (run_dir / "val").mkdir(exist_ok=True)
+    write_image(run_dir / "val" / f"step_{state.step:07d}.png", grid)
+    logger.image("val/grid", grid, state.step)
+    mean = sum(values) / len(values)
+    logger.log(
+        {
+            "kind": "val",
+            "step": state.step,
+            "time": round(state.elapsed, 3),
+            "psnr": mean,
+            "views": n_views,
+        }
+    )
+    return mean
+
+
+def train(
+    config: Config,
+    run_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    on_step: Callable[[TrainState, LossTerms], None] | None = None,
+    echo: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Trains a run into ``run_dir`` (or resumes it).
+
+    Everything that can fail on bad input -- the dataset, the run folder, the checkpoint to
+    resume -- is checked before the folder is touched, so an error leaves an existing run as it
+    was. Ctrl-C (SIGINT) finishes the current step, writes a checkpoint and returns with status
+    ``interrupted``.
+
+    Args:
+        config: the run's config (dataset bounds are resolved into it, see
+            :func:`resolve_config`).
+        run_dir: the run folder (created if needed).
+        resume: continue from ``run_dir/checkpoint.pt``.
+        on_step: called after every step with the state and the step's detached losses.
+        echo: prints one-line messages (default: to stderr).
+
+    Raises:
+        nerf.errors.UserError: bad input (config, dataset, images, run folder).
+    """
+    run_dir = Path(run_dir)
+    echo = echo or (lambda message: print(message, file=sys.stderr))
+    if config.logging.tensorboard:
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ConfigError(
+                "logging.tensorboard=true needs the tensorboard package (pip install tensorboard)"
+            )
+    prepare_run_folder(run_dir, resume)
+    data = config.data
+    dataset = load_dataset(
+        data.path,
+        train_split=data.train_split,
+        val_split=data.val_split,
+        fallback_val_split=data.test_split,
+        downscale=data.downscale,
+        max_memory_gb=data.max_memory_gb,
+    )
+    config = resolve_config(config, dataset)
+    checkpoint = load_checkpoint(run_dir / CHECKPOINT_NAME) if resume else None
+
+    previous_threads = torch.get_num_threads()
+    previous_deterministic = torch.are_deterministic_algorithms_enabled()
+    try:
+        if config.train.threads is not None:
+            torch.set_num_threads(config.train.threads)
+        set_memory_retention(config.train.retain_memory)
+        torch.use_deterministic_algorithms(config.train.deterministic, warn_only=True)
+        state = create_state(config, dataset.train)
+        if checkpoint is not None:
+            differences = config_differences(checkpoint["config"], config_to_dict(config))
+            if differences:
+                echo(f"resuming with a changed config: {', '.join(differences)}")
+            restore_state(state, checkpoint, str(run_dir / CHECKPOINT_NAME))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if checkpoint is not None:
+            truncate_metrics(run_dir / "metrics.jsonl", state.step)
+        save_config(config, run_dir / "config.yaml")
+        return _loop(state, dataset, run_dir, on_step, echo)
+    finally:
+        torch.set_num_threads(previous_threads)
+        torch.use_deterministic_algorithms(previous_deterministic)
+
+
+def _loop(
+    state: TrainState,
+    dataset: Dataset,
+    run_dir: Path,
+    on_step: Callable[[TrainState, LossTerms], None] | None,
+    echo: Callable[[str], None],
+) -> TrainResult:
+    config = state.config
+    log_cfg = config.logging
+    images = dataset.train
+    cameras = images.camera_tensor()
+    info = {
+        "status": "running",
+        "seed": config.seed,
+        "environment": environment_info(),
+        "dataset": dataset_summary(dataset),
+        "started_at_step": state.step,
+    }
+    write_run_info(run_dir, info)
+    logger = MetricsLog(run_dir, log_cfg.tensorboard)
+
+    bar = None
+    if log_cfg.progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=1000,
+            desc="train",
+            unit="‰",
+            bar_format="{l_bar}{bar}| {postfix}",
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
+        bar.update(round(1000 * run_progress(config, state.step, state.elapsed)))
+
+    loss_sum = torch.zeros(())
+    mse_sum = torch.zeros(())
+    interval_steps = 0
+    interval_start = time.perf_counter()
+    last_checkpoint = time.perf_counter()
+    train_psnr = val_psnr = None
+    status = "finished"
+    speed = {"steps_per_second": None, "rays_per_second": None}
+    clock_origin = time.perf_counter() - state.elapsed
+    n_rays = config.sampling.rays_per_batch
+
+    try:
+        with StopRequest(echo if bar is None else bar.write) as stop:
+            while True:
+                progress = run_progress(config, state.step, state.elapsed)
+                if progress >= 1.0:
+                    break
+                if stop.requested:
+                    status = "interrupted"
+                    break
+                batch = next_batch(state, images, cameras)
+                lr = learning_rate(config, state.step, progress)
+                terms = train_step(state, batch, lr)
+                state.elapsed = time.perf_counter() - clock_origin
+                loss_sum += terms.total
+                mse_sum += terms.mse_fine
+                interval_steps += 1
+                if on_step is not None:
+                    on_step(state, terms)
+
+                done = run_progress(config, state.step, state.elapsed) >= 1.0
+                if state.step % log_cfg.every_steps == 0 or done:
+                    now = time.perf_counter()
+                    seconds = max(now - interval_start, 1e-9)
+                    loss = loss_sum.item() / interval_steps
+                    train_psnr = float(mse_to_psnr(mse_sum.item() / interval_steps))
+                    steps_per_second = interval_steps / seconds
+                    speed = {
+                        "steps_per_second": steps_per_second,
+                        "rays_per_second": steps_per_second * n_rays,
+                    }
+                    record = {
+                        "kind": "train",
+                        "step": state.step,
+                        "time": round(state.elapsed, 3),
+                        "loss": loss,
+                        "psnr": train_psnr,
+                        "lr": lr,
+                        **speed,
+                    }
+                    logger.log(record)
+                    if bar is not None:
+                        remaining = math.inf
+                        if config.train.max_steps is not None:
+                            remaining = (config.train.max_steps - state.step) / steps_per_second
+                        if config.train.max_seconds is not None:
+                            remaining = min(remaining, config.train.max_seconds - state.elapsed)
+                        p = run_progress(config, state.step, state.elapsed)
+                        bar.update(max(0, round(1000 * p) - bar.n))
+                        bar.set_postfix_str(
+                            f"step {state.step} loss {loss:.4f} psnr {train_psnr:.2f} "
+                            f"{speed['rays_per_second']:.0f} rays/s eta {format_eta(remaining)}",
+                            refresh=True,
+                        )
+                    loss_sum.zero_()
+                    mse_sum.zero_()
+                    interval_steps = 0
+                    interval_start = time.perf_counter()
+
+                if (
+                    dataset.val is not None
+                    and log_cfg.val_every_steps
+                    and state.step % log_cfg.val_every_steps == 0
+                    and not done
+                ):
+                    started = time.perf_counter()
+                    val_psnr = _validate(state, dataset.val, run_dir, logger)
+                    interval_start += time.perf_counter() - started  # not in rays/s
+                periodic = (
+                    log_cfg.checkpoint_every_steps
+                    and state.step % log_cfg.checkpoint_every_steps == 0
+                ) or time.perf_counter() - last_checkpoint > log_cfg.checkpoint_every_seconds
+                if periodic and not done:
+                    started = time.perf_counter()
+                    save_checkpoint(state, run_dir / CHECKPOINT_NAME)
+                    last_checkpoint = time.perf_counter()
+                    interval_start += last_checkpoint - started
+    finally:
+        if bar is not None:
+            bar.close()
+
+    save_checkpoint(state, run_dir / CHECKPOINT_NAME)
+    if status == "finished" and dataset.val is not None:
+        val_psnr = _validate(state, dataset.val, run_dir, logger)
+    logger.close()
+    plot_curves(run_dir)
+    info.update(
+        status=status,
+        step=state.step,
+        elapsed_seconds=round(state.elapsed, 3),
+        train_psnr=train_psnr,
+        val_psnr=val_psnr,
+        **speed,
+    )
+    write_run_info(run_dir, info)
+    if status == "interrupted":
+        echo(f"interrupted at step {state.step}; checkpoint saved to {run_dir / CHECKPOINT_NAME}")
+    return TrainResult(run_dir, status, state.step, state.elapsed, train_psnr, val_psnr, state)

@@ -1,0 +1,202 @@
+"""The run folder: what a run writes besides checkpoints, and how it stops on Ctrl-C.
+
+A run folder holds everything a run produced::
+
+    RUN/config.yaml      the resolved config (``nerf-train RUN/config.yaml`` re-runs it)
+    RUN/run.json         seed, versions, threads, dataset summary, status, speed, final metrics
+    RUN/metrics.jsonl    one JSON object per log line: {"kind": "train" | "val", "step", ...}
+    RUN/checkpoint.pt    fields, optimiser, step, elapsed time and RNG states (atomic)
+    RUN/val/step_*.png   validation renders: ground truth | prediction | error | depth
+    RUN/curves.png       loss, PSNR and learning rate against steps
+    RUN/tensorboard/     event files, with ``logging.tensorboard: true``
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from nerf.data import Dataset
+from nerf.errors import RunFolderError
+from nerf.io.atomic import atomic_write, atomic_write_json, atomic_write_text
+from nerf.train.checkpoint import CHECKPOINT_NAME
+
+__all__ = [
+    "MetricsLog",
+    "StopRequest",
+    "config_differences",
+    "dataset_summary",
+    "format_eta",
+    "plot_curves",
+    "prepare_run_folder",
+    "truncate_metrics",
+    "write_run_info",
+]
+
+
+class StopRequest:
+    """SIGINT sets a flag that the loop checks between steps; a second Ctrl-C aborts at once."""
+
+    def __init__(self, announce: Callable[[str], None]) -> None:
+        self.requested = False
+        self._announce = announce
+        self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self._announce("Ctrl-C: saving a checkpoint after this step (press again to abort)")
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def prepare_run_folder(run_dir: Path, resume: bool) -> None:
+    """Checks, before anything is written, that the folder can take this run."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderError(f"{run_dir}: exists and is not a folder")
+    checkpoint = run_dir / CHECKPOINT_NAME
+    if resume:
+        if not checkpoint.is_file():
+            raise RunFolderError(f"{run_dir}: nothing to resume (no {CHECKPOINT_NAME})")
+    elif run_dir.is_dir() and (checkpoint.exists() or (run_dir / "config.yaml").exists()):
+        raise RunFolderError(
+            f"{run_dir}: already holds a run; pass --resume to continue it, or choose another --out"
+        )
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    keys = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            keys += config_differences(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            keys.append(f"{prefix}{key}")
+    return keys
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Drops log lines written after the checkpoint a run resumes from."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                kept.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut short by a crash
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+
+class MetricsLog:
+    """``metrics.jsonl`` lines, optional TensorBoard scalars and images."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool) -> None:
+        self.path = run_dir / "metrics.jsonl"
+        self._handle = open(self.path, "a", encoding="utf-8")
+        self._writer = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def log(self, record: dict[str, Any]) -> None:
+        self._handle.write(json.dumps(record) + "\n")
+        self._handle.flush()
+        if self._writer is not None:
+            kind, step = record["kind"], record["step"]
+            for key, value in record.items():
+                if key not in ("kind", "step") and isinstance(value, int | float):
+                    self._writer.add_scalar(f"{kind}/{key}", value, step)
+
+    def image(self, tag: str, image: torch.Tensor, step: int) -> None:
+        if self._writer is not None:
+            self._writer.add_image(tag, image.clamp(0, 1), step, dataformats="HWC")
+
+    def close(self) -> None:
+        self._handle.close()
+        if self._writer is not None:
+            self._writer.close()
+
+
+def plot_curves(run_dir: str | os.PathLike) -> Path | None:
+    """Draws ``metrics.jsonl`` as ``curves.png`` (loss, PSNR, learning rate against steps)."""
+    run_dir = Path(run_dir)
+    records = []
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return None
+    for line in path.read_text(encoding="utf-8").splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            records.append(json.loads(line))
+    train_rows = [r for r in records if r.get("kind") == "train"]
+    val_rows = [r for r in records if r.get("kind") == "val"]
+    if not train_rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in train_rows]
+    figure, axes = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
+    axes[0].semilogy(steps, [r["loss"] for r in train_rows])
+    axes[0].set(title="loss (fine + coarse)", xlabel="step")
+    axes[1].plot(steps, [r["psnr"] for r in train_rows], label="train (fine)")
+    if val_rows:
+        axes[1].plot(
+            [r["step"] for r in val_rows], [r["psnr"] for r in val_rows], "o-", label="validation"
+        )
+    axes[1].set(title="PSNR (dB)", xlabel="step")
+    axes[1].legend()
+    axes[2].plot(steps, [r["lr"] for r in train_rows])
+    axes[2].set(title="learning rate", xlabel="step", yscale="log")
+    for axis in axes:
+        axis.grid(alpha=0.3)
+    try:
+        return atomic_write(run_dir / "curves.png", lambda temp: figure.savefig(temp, dpi=100))
+    finally:
+        plt.close(figure)
+
+
+def format_eta(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def dataset_summary(dataset: Dataset) -> dict[str, Any]:
+    train = dataset.train
+    return {
+        "path": str(dataset.root),
+        "train_images": len(train),
+        "val_split": None if dataset.val is None else dataset.val.name,
+        "val_images": 0 if dataset.val is None else len(dataset.val),
+        "width": train.width,
+        "height": train.height,
+        "has_alpha": train.has_alpha,
+    }
+
+
+def write_run_info(run_dir: Path, info: dict[str, Any]) -> None:
+    """Writes ``RUN/run.json`` atomically."""
+    atomic_write_json(run_dir / "run.json", info)

@@ -1,0 +1,242 @@
+"""The training state and one optimisation step: fields, optimiser, generator, schedule.
+
+Reproducibility: the seed fixes the initialisation (the global torch RNG, seeded right before the
+fields are built) and every training draw (one ``torch.Generator``: pixels, stratified jitter,
+importance samples, random backgrounds). The schedule is a function of the step -- or of elapsed
+time with ``train.max_seconds``, which is then the one thing not reproducible bit for bit.
+
+:func:`train_step` is a plain function of a :class:`TrainState` and a
+:class:`~nerf.data.RayBatch`, and :func:`next_batch` draws the batch the loop would draw, so
+benchmarks drive exactly the trainer's step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from nerf.config import Config
+from nerf.data import ImageSet, RayBatch, sample_ray_batch
+from nerf.fields.protocol import RadianceField
+from nerf.fields.registry import build_field
+from nerf.losses import LossTerms, nerf_loss
+from nerf.render.image import density_fn, render_batch
+from nerf.render.occupancy import OccupancyGrid
+from nerf.train.optim import make_optimizer
+
+__all__ = [
+    "TrainState",
+    "build_fields",
+    "create_state",
+    "learning_rate",
+    "next_batch",
+    "run_progress",
+    "scene_aabb",
+    "train_step",
+]
+
+
+@dataclass
+class TrainState:
+    """Everything that changes during training.
+
+    Attributes:
+        config: the resolved config.
+        coarse: the coarse field (the only one when ``fine`` is ``None``).
+        fine: the fine field, or ``None`` when both passes use ``coarse``.
+        optimizer: Adam over the parameters of both.
+        generator: the source of every training draw.
+        occupancy: the occupancy grid when ``occupancy.enabled`` (empty-space skipping).
+        step: optimisation steps done.
+        elapsed: seconds of training so far (across resumes).
+        samples: field samples evaluated with gradients so far in this process (a throughput
+            statistic; not saved in checkpoints).
+        regularized_vertices: with an occupancy grid and a grid field, the field's vertices in
+            occupied cells, where its total variation is computed (derived; recomputed after
+            every occupancy update and upsampling, not saved).
+        ray_pixels: flat indices of the training pixels whose rays can meet a cell the alpha
+            masks did not carve; batches are drawn from these (the others render the background
+            exactly and carry no gradient). ``None``: all pixels. Derived from the dataset.
+    """
+
+    config: Config
+    coarse: RadianceField
+    fine: RadianceField | None
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    occupancy: OccupancyGrid | None = None
+    step: int = 0
+    elapsed: float = 0.0
+    samples: int = 0
+    regularized_vertices: torch.Tensor | None = None
+    ray_pixels: torch.Tensor | None = None
+
+    def fields(self) -> tuple[RadianceField, RadianceField | None]:
+        return self.coarse, self.fine
+
+    def parameters(self) -> list[nn.Parameter]:
+        params = list(self.coarse.parameters())
+        if self.fine is not None:
+            params += list(self.fine.parameters())
+        return params
+
+
+def build_fields(config: Config) -> tuple[RadianceField, RadianceField | None]:
+    """The coarse network and the fine one (``None`` when the passes share one network or there
+    is no fine pass). Both are built right after each other, so the seed fixes both."""
+    coarse = build_field(config.field)
+    needs_fine = config.field.separate_fine and config.render.n_fine > 0
+    return coarse, (build_field(config.field) if needs_fine else None)
+
+
+def scene_aabb(config: Config) -> list[float]:
+    """The scene box ``[x0, y0, z0, x1, y1, z1]``: ``render.scene_aabb``, else the grid's."""
+    box = config.render.scene_aabb
+    return list(box) if box is not None else list(config.field.grid.aabb)
+
+
+def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
+    """Fresh fields, optimiser, generator (from ``config.seed``) and occupancy grid.
+
+    With ``images`` (the training split) and ``occupancy.grid.mask_carving``, the occupancy grid
+    is carved from the images' alpha masks (:meth:`nerf.render.occupancy.OccupancyGrid.carve`); the
+    seconds it takes are counted as training time (``state.elapsed``), as they are spent for it.
+    """
+    torch.manual_seed(config.seed)
+    coarse, fine = build_fields(config)
+    optimizer = make_optimizer(config.optimiser, coarse, fine)
+    # A separate stream for training draws, so that changing the architecture (which consumes the
+    # global RNG at initialisation) does not change which pixels are drawn.
+    generator = torch.Generator().manual_seed(config.seed + 0x5EED)
+    occupancy = None
+    if config.occupancy.enabled:
+        occupancy = OccupancyGrid(scene_aabb(config), config.occupancy.grid)
+    state = TrainState(config, coarse, fine, optimizer, generator, occupancy)
+    if occupancy is not None and config.occupancy.grid.mask_carving and images is not None:
+        if images.has_alpha:
+            started = time.perf_counter()
+            occupancy.carve(images.alpha, images.c2w, images.intrinsics)
+            informative = occupancy.informative_pixels(
+                images.height, images.width, images.c2w, images.intrinsics
+            ).reshape(-1)
+            if 0 < int(informative.sum()) < informative.numel():
+                state.ray_pixels = informative.nonzero()[:, 0]
+            state.elapsed += time.perf_counter() - started
+    return state
+
+
+def run_progress(config: Config, step: int, elapsed: float) -> float:
+    """Progress ``p`` in ``[0, 1]``: the larger of ``step / max_steps`` and
+    ``elapsed / max_seconds`` (each only when that limit is set). Training stops at ``p = 1``."""
+    train = config.train
+    p = 0.0
+    if train.max_steps is not None:
+        p = max(p, 1.0 if train.max_steps == 0 else step / train.max_steps)
+    if train.max_seconds is not None:
+        p = max(p, elapsed / train.max_seconds)
+    return min(p, 1.0)
+
+
+def learning_rate(config: Config, step: int, progress: float) -> float:
+    """``lr (lr_final / lr)^p`` (or ``lr``), times ``step / warmup_steps`` during warm-up."""
+    lr = config.optimiser.lr
+    schedule = config.schedule
+    if schedule.kind == "exponential":
+        lr = lr * (schedule.lr_final / lr) ** progress
+    if schedule.warmup_steps and step < schedule.warmup_steps:
+        lr *= (step + 1) / schedule.warmup_steps
+    return lr
+
+
+def next_batch(
+    state: TrainState, images: ImageSet, cameras: torch.Tensor | None = None
+) -> RayBatch:
+    """The batch the training loop draws at ``state.step``: ``sampling.rays_per_batch`` pixels
+    (from the centre crop during ``precrop_steps``, from ``state.ray_pixels`` when the hull was
+    carved), from ``state.generator``.
+
+    Args:
+        state: the training state (its generator advances).
+        images: the training split.
+        cameras: ``images.camera_tensor()``, computed once by the caller (else per call).
+    """
+    sampling = state.config.sampling
+    crop = sampling.precrop_fraction if state.step < sampling.precrop_steps else None
+    return sample_ray_batch(
+        images,
+        sampling.rays_per_batch,
+        state.generator,
+        crop_fraction=crop,
+        cameras=images.camera_tensor() if cameras is None else cameras,
+        pixels=state.ray_pixels,
+        jitter=sampling.pixel_jitter,
+    )
+
+
+def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
+    """One optimisation step on a batch; advances ``state.step``.
+
+    Renders the batch with stratified coarse and hierarchical fine sampling (randomness from
+    ``state.generator``), composites the ground truth over the background the renderer drew
+    (``RenderOutput.background``), and takes an Adam step on ``L_fine + w_c L_coarse``.
+
+    Args:
+        state: the training state (modified).
+        batch: the rays and their ground truth.
+        lr: learning rate of this step.
+
+    Returns:
+        The detached :class:`~nerf.losses.LossTerms` (no host synchronisation happens here).
+    """
+    config = state.config
+    if state.occupancy is not None and state.occupancy.should_update(state.step):
+        state.occupancy.update(
+            density_fn(state.coarse, config.train.bf16), state.step, generator=state.generator
+        )
+        state.regularized_vertices = None
+    progress = run_progress(config, state.step, state.elapsed)
+    if state.coarse.maybe_upsample(state.step, progress=progress):
+        # The grids changed shape: a new optimiser (moments restart, as in DVGO).
+        state.optimizer = make_optimizer(config.optimiser, state.coarse, state.fine)
+        state.regularized_vertices = None
+    if (
+        state.occupancy is not None
+        and state.coarse.regularized
+        and state.regularized_vertices is None
+    ):
+        state.regularized_vertices = state.coarse.vertices_where(state.occupancy.is_occupied)
+    for group in state.optimizer.param_groups:
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+    output = render_batch(
+        state.coarse,
+        state.fine,
+        batch.rays,
+        config.render,
+        bf16=config.train.bf16,
+        occupancy=state.occupancy,
+        marching=config.occupancy,
+        generator=state.generator,
+    )
+    if state.occupancy is not None:
+        state.samples += len(output.samples)
+    else:
+        state.samples += len(batch.rays) * (config.render.n_coarse + config.render.n_fine)
+    target = batch.target(output.background)
+    terms = nerf_loss(
+        output, target, kind=config.train.loss, coarse_weight=config.train.coarse_loss_weight
+    )
+    total = terms.total
+    if state.coarse.regularized:
+        total = total + state.coarse.regularization(state.regularized_vertices)
+    total.backward()
+    if config.optimiser.grad_clip is not None:
+        nn.utils.clip_grad_norm_(state.parameters(), config.optimiser.grad_clip)
+    state.optimizer.step()
+    state.optimizer.zero_grad(set_to_none=True)
+    state.step += 1
+    return LossTerms(
+        terms.total.detach(), terms.fine.detach(), terms.coarse.detach(), terms.mse_fine
+    )
