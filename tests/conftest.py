@@ -18,6 +18,7 @@ import torch
 from nerf.cameras import Intrinsics, hemisphere_poses, orbit_poses, pixel_rays
 from nerf.io import write_image
 from nerf.render.dense import RenderOptions, render_rays
+from nerf.render.packed import PackedSamples, ray_offsets
 
 BLOB_SIZE = 24
 BLOB_ANGLE_X = 0.6
@@ -141,3 +142,48 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+# ---- packed samples from padded layouts (test helpers: the library never needs them) ---------
+
+
+def pack_edges(t_edges: torch.Tensor, keep: torch.Tensor | None = None) -> PackedSamples:
+    """Packed intervals from padded edges ``(n_rays, n_samples + 1)``.
+
+    Args:
+        t_edges: ``(n_rays, n_samples + 1)`` sorted edges.
+        keep: optional ``(n_rays, n_samples)`` boolean mask of the intervals to keep.
+
+    Returns:
+        The kept intervals, ray by ray in order.
+    """
+    if t_edges.ndim != 2 or t_edges.shape[1] < 2:
+        raise ValueError(f"t_edges must be (n_rays, n_samples + 1), got {tuple(t_edges.shape)}")
+    n_rays, n_samples = t_edges.shape[0], t_edges.shape[1] - 1
+    ray_indices = torch.arange(n_rays, device=t_edges.device)[:, None].expand(n_rays, n_samples)
+    starts, ends = t_edges[:, :-1], t_edges[:, 1:]
+    if keep is None:
+        return PackedSamples(starts.reshape(-1), ends.reshape(-1), ray_indices.reshape(-1), n_rays)
+    if keep.shape != (n_rays, n_samples):
+        raise ValueError(f"keep must be ({n_rays}, {n_samples}), got {tuple(keep.shape)}")
+    return PackedSamples(starts[keep], ends[keep], ray_indices[keep], n_rays)
+
+
+def unpack(
+    values: torch.Tensor, samples: PackedSamples, fill: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scatter packed per-sample values back to a padded ``(n_rays, max_samples, ...)`` layout.
+
+    Returns:
+        ``(padded, mask)``: ``(n_rays, max_samples, ...)`` values (``fill`` where a ray has fewer
+        samples) and the ``(n_rays, max_samples)`` boolean mask of real samples.
+    """
+    offsets = ray_offsets(samples.ray_indices, samples.n_rays)
+    counts = offsets[1:] - offsets[:-1]
+    width = int(counts.max()) if samples.n_rays else 0
+    position = torch.arange(len(samples), device=values.device) - offsets[samples.ray_indices]
+    padded = values.new_full((samples.n_rays, width, *values.shape[1:]), fill)
+    padded[samples.ray_indices, position] = values
+    mask = torch.zeros(samples.n_rays, width, dtype=torch.bool, device=values.device)
+    mask[samples.ray_indices, position] = True
+    return padded, mask

@@ -6,11 +6,11 @@ import math
 
 import pytest
 import torch
+from conftest import unpack
 
 from nerf.cameras import Rays
 from nerf.render.dense import render_from_samples
 from nerf.render.occupancy import OccupancyGrid, OccupancyOptions, render_rays_occupancy
-from nerf.render.packed import unpack
 
 AABB = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
 CENTERS = torch.tensor([[0.3, -0.2, 0.1], [-0.45, 0.4, -0.3]])
@@ -247,11 +247,11 @@ def test_carving_is_a_no_op_without_transparent_pixels_and_coarse_to_fine_is_exa
     assert opaque.carve(torch.ones_like(alpha), c2w, intrinsics) == 0.0
     assert opaque.occupied.all()
     # The coarse-to-fine carving (32 -> 16 -> 8 ...) equals carving every cell directly.
-    from nerf.render.occupancy import _visual_hull
+    from nerf.render.carving import visual_hull
 
     grid = OccupancyGrid(AABB, OccupancyOptions(resolution=32))
     grid.carve(alpha, c2w, intrinsics)
-    coarse_to_fine = _visual_hull(grid.aabb, 32, alpha, c2w, intrinsics, 0.5 / 255, 1)
+    coarse_to_fine = visual_hull(grid.aabb, 32, alpha, c2w, intrinsics, 0.5 / 255, 1)
     carved = torch.ones(32**3, dtype=torch.bool)
     carved[coarse_to_fine] = False
     assert torch.equal(carved.reshape(32, 32, 32), grid.carved)

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from conftest import pack_edges, unpack
 
 from nerf.cameras import Rays
 from nerf.render.dense import render_from_samples, weights_from_density
@@ -13,14 +14,11 @@ from nerf.render.packed import (
     PackedSamples,
     accumulate_along_rays_packed,
     exclusive_cumsum_packed,
-    pack_edges,
     prune_mask,
-    prune_samples,
     ray_offsets,
     render_packed,
     render_packed_deferred,
     transmittance_from_density_packed,
-    unpack,
     weights_from_density_packed,
 )
 from nerf.render.sampling import stratified_samples
@@ -154,7 +152,7 @@ def test_prune_samples_bounds_colour_change():
     full = accumulate_along_rays_packed(w, samples.ray_indices, 64, rgb)
     eps = 1e-3
     keep = prune_mask(samples, sigma, early_stop_eps=eps, alpha_threshold=0.0)
-    pruned = prune_samples(samples, sigma, early_stop_eps=eps, alpha_threshold=0.0)
+    pruned = samples.select(keep)
     assert len(pruned) == int(keep.sum()) < len(samples)
     w_p, _, _ = weights_from_density_packed(sigma[keep], pruned)
     part = accumulate_along_rays_packed(w_p, pruned.ray_indices, 64, rgb[keep])

@@ -29,7 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nerf.cameras import Intrinsics, Rays, project_points, ray_aabb_intersect
+from nerf.cameras import Intrinsics, Rays, ray_aabb_intersect
+from nerf.render.carving import informative_pixels, unravel, visual_hull
 from nerf.render.dense import FieldFn, background_color
 from nerf.render.packed import (
     PackedRenderOutput,
@@ -45,9 +46,6 @@ __all__ = [
     "OccupancyOptions",
     "render_rays_occupancy",
 ]
-
-_CELL_CORNERS = torch.tensor([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
-"""Offsets of the eight corners of a cell, ``(8, 3)``."""
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 """Density of a field: ``positions (N, 3) -> sigma (N,)``."""
@@ -278,7 +276,7 @@ class OccupancyGrid(nn.Module):
     def _index_to_point(
         self, flat: torch.Tensor, res: int, jitter: torch.Tensor | None
     ) -> torch.Tensor:
-        ijk = _unravel(flat, res).float()
+        ijk = unravel(flat, res).float()
         if jitter is not None:
             ijk = ijk + jitter
         return self.aabb[:3] + ijk * self.cell_size
@@ -337,7 +335,7 @@ class OccupancyGrid(nn.Module):
                 f"carve needs alpha (n, H, W), c2w (n, 4, 4) and n intrinsics, got "
                 f"{tuple(alpha.shape)}, {tuple(c2w.shape)}, {len(intrinsics)}"
             )
-        remaining = _visual_hull(
+        remaining = visual_hull(
             self.aabb, res, alpha, c2w, intrinsics, opts.mask_alpha, opts.mask_margin
         )
         carved = torch.ones(res**3, dtype=torch.bool, device=self.aabb.device)
@@ -372,27 +370,9 @@ class OccupancyGrid(nn.Module):
         footprint is the rectangle around its projected corners widened by one pixel, and a cell
         with a corner behind a camera marks the whole image.
         """
-        remaining = (~self.carved).reshape(-1).nonzero()[:, 0]
-        res, device = self.resolution, self.aabb.device
-        marked = torch.zeros(c2w.shape[0], height, width, dtype=torch.bool, device=device)
-        if remaining.numel() == 0:
-            return marked
-        for view in range(c2w.shape[0]):
-            u_lo, u_hi, v_lo, v_hi, z_min = _cell_footprints(
-                self.aabb, res, remaining, intrinsics[view], c2w[view], margin=1
-            )
-            if bool((z_min <= 1e-6).any()):
-                marked[view] = True
-                continue
-            c0, c1 = u_lo.clamp(0, width).long(), (u_hi + 1).clamp(0, width).long()
-            r0, r1 = v_lo.clamp(0, height).long(), (v_hi + 1).clamp(0, height).long()
-            # Rectangles [r0, r1) x [c0, c1) through a 2-D difference array and two cumsums.
-            diff = torch.zeros(height + 1, width + 1, dtype=torch.int32, device=device)
-            ones = torch.ones_like(r0, dtype=torch.int32)
-            for rows, cols, sign in ((r0, c0, 1), (r0, c1, -1), (r1, c0, -1), (r1, c1, 1)):
-                diff.index_put_((rows, cols), sign * ones, accumulate=True)
-            marked[view] = diff.cumsum(0).cumsum(1)[:height, :width] > 0
-        return marked
+        return informative_pixels(
+            self.aabb, self.resolution, self.carved, height, width, c2w, intrinsics
+        )
 
     # ------------------------------------------------------------------ marching
     @torch.no_grad()
@@ -568,87 +548,6 @@ def render_rays_occupancy(
             autocast=autocast,
         )
     return render_packed(field_fn, rays, samples, bg, far=far, autocast=autocast)
-
-
-def _unravel(flat: torch.Tensor, res: int) -> torch.Tensor:
-    """Cell (or vertex) coordinates ``(N, 3)`` of flat indices ``(i R + j) R + k``."""
-    return torch.stack([flat // (res * res), (flat // res) % res, flat % res], dim=-1)
-
-
-def _cell_footprints(
-    aabb: torch.Tensor,
-    res: int,
-    cells: torch.Tensor,
-    intrinsics: Intrinsics,
-    c2w: torch.Tensor,
-    margin: int,
-) -> tuple[torch.Tensor, ...]:
-    """Pixel rectangles covering the projections of cells of a ``res^3`` grid over ``aabb``.
-
-    A cell's projection lies in the rectangle around its eight projected corners (for a cell in
-    front of the camera); the pixels meeting it are columns ``floor(u_min) .. floor(u_max)`` and
-    rows ``floor(v_min) .. floor(v_max)``, widened by ``margin``.
-
-    Returns:
-        ``(u_lo, u_hi, v_lo, v_hi, z_min)``, each ``(N,)``: inclusive pixel bounds (floats, not
-        clipped to the image) and the smallest corner depth (a cell with ``z_min <= 0`` reaches
-        behind the camera and its rectangle means nothing).
-    """
-    cell_size = (aabb[3:] - aabb[:3]) / res
-    corners = _unravel(cells, res)[:, None, :] + _CELL_CORNERS.to(cells.device)
-    uv, z = project_points(aabb[:3] + corners.float() * cell_size, intrinsics, c2w)
-    u_lo = torch.floor(uv[..., 0].amin(dim=1)) - margin
-    u_hi = torch.floor(uv[..., 0].amax(dim=1)) + margin
-    v_lo = torch.floor(uv[..., 1].amin(dim=1)) - margin
-    v_hi = torch.floor(uv[..., 1].amax(dim=1)) + margin
-    return u_lo, u_hi, v_lo, v_hi, z.amin(dim=1)
-
-
-def _visual_hull(
-    aabb: torch.Tensor,
-    res: int,
-    alpha: torch.Tensor,
-    c2w: torch.Tensor,
-    intrinsics: Sequence[Intrinsics],
-    mask_alpha: float,
-    margin: int,
-) -> torch.Tensor:
-    """Flat indices of the cells of a ``res^3`` grid that no view sees as wholly transparent.
-
-    Coarse to fine: a cell inside a carved cell of the half-resolution grid is carved too (its
-    projection lies inside its parent's), so only the children of the parent grid's survivors
-    are projected.
-    """
-    device = aabb.device
-    offsets = _CELL_CORNERS.to(device)
-    if res % 2 == 0 and res >= 32:
-        parents = _visual_hull(aabb, res // 2, alpha, c2w, intrinsics, mask_alpha, margin)
-        half = res // 2
-        ijk = (2 * _unravel(parents, half)[:, None, :] + offsets).reshape(-1, 3)
-        remaining = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
-    else:
-        remaining = torch.arange(res**3, device=device)
-    height, width = alpha.shape[1:]
-    for view in range(alpha.shape[0]):
-        if remaining.numel() == 0:
-            break
-        opaque = (alpha[view] > mask_alpha).to(torch.int32)
-        # Summed-area table with a zero row and column in front: sat[i, j] = sum over rows < i
-        # and columns < j.
-        sat = F.pad(opaque.cumsum(0).cumsum(1), (1, 0, 1, 0))
-        u_lo, u_hi, v_lo, v_hi, z_min = _cell_footprints(
-            aabb, res, remaining, intrinsics[view], c2w[view], margin
-        )
-        valid = (z_min > 1e-6) & (u_lo >= 0) & (v_lo >= 0)
-        valid &= (u_hi <= width - 1) & (v_hi <= height - 1)
-        # Inclusive pixel rectangle [u_lo, u_hi] x [v_lo, v_hi] (columns u, rows v).
-        c0 = u_lo.clamp(0, width - 1).long()
-        c1 = u_hi.clamp(0, width - 1).long() + 1
-        r0 = v_lo.clamp(0, height - 1).long()
-        r1 = v_hi.clamp(0, height - 1).long() + 1
-        count = sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
-        remaining = remaining[~(valid & (count == 0))]
-    return remaining
 
 
 def _fine_edge(

@@ -34,14 +34,11 @@ __all__ = [
     "PackedSamples",
     "accumulate_along_rays_packed",
     "exclusive_cumsum_packed",
-    "pack_edges",
     "prune_mask",
-    "prune_samples",
     "ray_offsets",
     "render_packed",
     "render_packed_deferred",
     "transmittance_from_density_packed",
-    "unpack",
     "weights_from_density_packed",
 ]
 
@@ -243,48 +240,6 @@ def accumulate_along_rays_packed(
     return out.index_add(0, ray_indices, src)
 
 
-def pack_edges(t_edges: torch.Tensor, keep: torch.Tensor | None = None) -> PackedSamples:
-    """Packed intervals from padded edges ``(n_rays, n_samples + 1)``.
-
-    Args:
-        t_edges: ``(n_rays, n_samples + 1)`` sorted edges.
-        keep: optional ``(n_rays, n_samples)`` boolean mask of the intervals to keep.
-
-    Returns:
-        The kept intervals, ray by ray in order.
-    """
-    if t_edges.ndim != 2 or t_edges.shape[1] < 2:
-        raise ValueError(f"t_edges must be (n_rays, n_samples + 1), got {tuple(t_edges.shape)}")
-    n_rays, n_samples = t_edges.shape[0], t_edges.shape[1] - 1
-    ray_indices = torch.arange(n_rays, device=t_edges.device)[:, None].expand(n_rays, n_samples)
-    starts, ends = t_edges[:, :-1], t_edges[:, 1:]
-    if keep is None:
-        return PackedSamples(starts.reshape(-1), ends.reshape(-1), ray_indices.reshape(-1), n_rays)
-    if keep.shape != (n_rays, n_samples):
-        raise ValueError(f"keep must be ({n_rays}, {n_samples}), got {tuple(keep.shape)}")
-    return PackedSamples(starts[keep], ends[keep], ray_indices[keep], n_rays)
-
-
-def unpack(
-    values: torch.Tensor, samples: PackedSamples, fill: float = 0.0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scatter packed per-sample values back to a padded ``(n_rays, max_samples, ...)`` layout.
-
-    Returns:
-        ``(padded, mask)``: ``(n_rays, max_samples, ...)`` values (``fill`` where a ray has fewer
-        samples) and the ``(n_rays, max_samples)`` boolean mask of real samples.
-    """
-    offsets = ray_offsets(samples.ray_indices, samples.n_rays)
-    counts = offsets[1:] - offsets[:-1]
-    width = int(counts.max()) if samples.n_rays else 0
-    position = torch.arange(len(samples), device=values.device) - offsets[samples.ray_indices]
-    padded = values.new_full((samples.n_rays, width, *values.shape[1:]), fill)
-    padded[samples.ray_indices, position] = values
-    mask = torch.zeros(samples.n_rays, width, dtype=torch.bool, device=values.device)
-    mask[samples.ray_indices, position] = True
-    return padded, mask
-
-
 def prune_mask(
     samples: PackedSamples,
     sigma: torch.Tensor,
@@ -315,20 +270,6 @@ def prune_mask(
         if alpha_threshold >= 0.0:
             keep &= alpha > alpha_threshold
     return keep
-
-
-def prune_samples(
-    samples: PackedSamples,
-    sigma: torch.Tensor,
-    *,
-    early_stop_eps: float = 1e-4,
-    alpha_threshold: float = 0.0,
-) -> PackedSamples:
-    """The samples kept by :func:`prune_mask` (same arguments)."""
-    keep = prune_mask(
-        samples, sigma, early_stop_eps=early_stop_eps, alpha_threshold=alpha_threshold
-    )
-    return samples.select(keep)
 
 
 @dataclass
