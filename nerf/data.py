@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from nerf.cameras import Intrinsics, Rays, pixel_rays
+from nerf.cameras import Intrinsics, Rays, pixel_rays, rays_for_pixels
 from nerf.errors import DatasetError
 from nerf.io import read_image
 from nerf.render.dense import composite_background
@@ -43,7 +43,6 @@ __all__ = [
     "composite",
     "load_dataset",
     "load_split",
-    "rays_for_pixels",
     "sample_ray_batch",
 ]
 
@@ -427,42 +426,6 @@ class RayBatch:
     def target(self, background: torch.Tensor) -> torch.Tensor:
         """Ground truth over ``background`` ``(n_rays, 3)``, e.g. ``RenderOutput.background``."""
         return composite(self.rgb, self.alpha, background)
-
-
-def rays_for_pixels(
-    c2w: torch.Tensor,
-    cameras: torch.Tensor,
-    rows: torch.Tensor,
-    cols: torch.Tensor,
-    offsets: torch.Tensor | None = None,
-) -> Rays:
-    """Rays through pixel centres ``(cols + 0.5, rows + 0.5)`` of per-ray cameras (or through
-    ``(cols, rows) + offsets``).
-
-    The same mapping as :func:`nerf.cameras.pixel_rays`, vectorised over individual pixels of
-    different images: direction ``R ((u - cx) / fx, -(v - cy) / fy, -1)``, normalised.
-
-    Args:
-        c2w: ``(n_rays, 4, 4)`` (or ``(n_rays, 3, 4)``) camera-to-world poses.
-        cameras: ``(n_rays, 4)`` ``fx, fy, cx, cy``.
-        rows, cols: ``(n_rays,)`` integer pixel indices.
-        offsets: optional ``(n_rays, 2)`` positions inside the pixels, ``(du, dv)`` in
-            ``[0, 1)`` (default: the centre, 0.5).
-
-    Returns:
-        ``(n_rays,)`` rays in the dtype of ``c2w``.
-    """
-    if offsets is None:
-        u = cols.to(c2w.dtype) + 0.5
-        v = rows.to(c2w.dtype) + 0.5
-    else:
-        u = cols.to(c2w.dtype) + offsets[:, 0].to(c2w.dtype)
-        v = rows.to(c2w.dtype) + offsets[:, 1].to(c2w.dtype)
-    fx, fy, cx, cy = cameras.to(c2w.dtype).unbind(-1)
-    dirs_cam = torch.stack([(u - cx) / fx, -(v - cy) / fy, -torch.ones_like(u)], dim=-1)
-    dirs = torch.einsum("nij,nj->ni", c2w[:, :3, :3], dirs_cam)  # (n_rays, 3)
-    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-    return Rays(c2w[:, :3, 3].contiguous(), dirs)
 
 
 def sample_ray_batch(

@@ -10,7 +10,6 @@ same file either way::
 
 from __future__ import annotations
 
-import importlib.resources
 import os
 from pathlib import Path
 
@@ -21,15 +20,13 @@ PRESET_KINDS = ("train", "scenes")
 
 
 def presets_root() -> Path:
-    """The folder holding ``train/`` and ``scenes/``."""
-    try:
-        root = importlib.resources.files("nerf.presets")
-        candidate = Path(str(root))
-        if (candidate / "train").is_dir():
-            return candidate
-    except (ModuleNotFoundError, TypeError):
-        pass
-    return Path(__file__).resolve().parents[1] / "configs"  # a bare source tree
+    """The folder holding ``train/`` and ``scenes/``: ``nerf/presets`` in an installed package,
+    the top-level ``configs/`` in a checkout (editable installs included)."""
+    package = Path(__file__).resolve().parent
+    installed = package / "presets"
+    if (installed / "train").is_dir():
+        return installed
+    return package.parent / "configs"
 
 
 def preset_names(kind: str) -> list[str]:

@@ -11,14 +11,13 @@ import torch
 import torch.nn.functional as F
 from conftest import BLOB_ANGLE_X, BLOB_SIZE, BLOB_VIEWS, write_blob_dataset
 
-from nerf.cameras import project_points
+from nerf.cameras import project_points, rays_for_pixels
 from nerf.config import config_from_dict, resolve_config
 from nerf.data import (
     DatasetError,
     composite,
     load_dataset,
     load_split,
-    rays_for_pixels,
     sample_ray_batch,
 )
 from nerf.io import ImageReadError, read_image, write_image

@@ -10,7 +10,8 @@ from conftest import unpack
 
 from nerf.cameras import Rays
 from nerf.render.dense import render_from_samples
-from nerf.render.occupancy import OccupancyGrid, OccupancyOptions, render_rays_occupancy
+from nerf.render.marching import render_rays_occupancy
+from nerf.render.occupancy import OccupancyGrid, OccupancyOptions
 
 AABB = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
 CENTERS = torch.tensor([[0.3, -0.2, 0.1], [-0.45, 0.4, -0.3]])

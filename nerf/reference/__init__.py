@@ -14,11 +14,13 @@ coefficients in 1/length, radiance linear. Directions ``wo``/``wi`` point away f
 scattering point (:mod:`nerf.reference.phase`).
 """
 
-from .integrators import RenderResult, path_trace, render_emission_absorption
+from .grid import GridMedium, bake_medium
+from .integrators import RenderResult, render_emission_absorption
 from .intersect import Hit, MeshIntersector, embree_available
 from .lights import AreaLights, DirectionalLight, EnvironmentLight, LightSample, PointLight
 from .majorant import MajorantGrid
-from .media import GaussianMixtureMedium, GridMedium, HomogeneousMedium, Medium, bake_medium
+from .media import GaussianMixtureMedium, HomogeneousMedium, Medium
+from .path_tracing import path_trace
 from .phase import HenyeyGreenstein
 from .scene import MediumCoefficients, Scene
 from .surfaces import Material, Surface

@@ -22,7 +22,8 @@ from nerf.render.dense import (
     render_rays,
     render_rays_chunked,
 )
-from nerf.render.occupancy import OccupancyConfig, OccupancyGrid, render_rays_occupancy
+from nerf.render.marching import OccupancyConfig, render_rays_occupancy
+from nerf.render.occupancy import OccupancyGrid
 from nerf.render.packed import PackedRenderOutput
 
 __all__ = ["autocast", "density_fn", "render_batch", "render_image"]

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -31,20 +31,14 @@ from torch import nn
 
 from nerf.cameras import Intrinsics, Rays, ray_aabb_intersect
 from nerf.render.carving import informative_pixels, unravel, visual_hull
-from nerf.render.dense import FieldFn, background_color
 from nerf.render.packed import (
-    PackedRenderOutput,
     PackedSamples,
     prune_mask,
-    render_packed,
-    render_packed_deferred,
 )
 
 __all__ = [
-    "OccupancyConfig",
     "OccupancyGrid",
     "OccupancyOptions",
-    "render_rays_occupancy",
 ]
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
@@ -117,29 +111,6 @@ class OccupancyOptions:
                 f"need update_every >= 1, coarse_factor >= 1 and first_update >= 0, got "
                 f"{self.update_every}, {self.coarse_factor}, {self.first_update}"
             )
-
-
-@dataclass
-class OccupancyConfig:
-    """Empty-space skipping: rays are marched only through the occupied cells of a grid that is
-    kept up to date from the field's density during training . When enabled it
-    replaces the coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
-    ``background`` are used) and one field is trained."""
-
-    enabled: bool = False
-    """March rays through the occupancy grid with the packed renderer."""
-    deferred_color: bool = True
-    """Evaluate colour only at samples whose rendering weight is above ``weight_threshold``
-    (density first, then colour where it matters); needs a field with ``color``."""
-    weight_threshold: float = 1e-4
-    """Weight below which a sample's colour is not evaluated (``deferred_color``)."""
-    grid: OccupancyOptions = field(default_factory=OccupancyOptions)
-    """The grid: resolution, marching steps, threshold, update schedule
-    (:class:`OccupancyOptions`)."""
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.weight_threshold < 1:
-            raise ValueError(f"weight_threshold must be in [0, 1), got {self.weight_threshold}")
 
 
 class OccupancyGrid(nn.Module):
@@ -495,59 +466,6 @@ class OccupancyGrid(nn.Module):
                 alpha_threshold=opts.cull_alpha,
             )
         return samples.select(keep)
-
-
-def render_rays_occupancy(
-    field_fn: FieldFn,
-    rays: Rays,
-    grid: OccupancyGrid,
-    near: torch.Tensor | float,
-    far: torch.Tensor | float,
-    *,
-    density_fn: DensityFn | None = None,
-    color_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
-    weight_threshold: float = 1e-4,
-    background: str | list[float] | torch.Tensor = "white",
-    generator: torch.Generator | None = None,
-    autocast: Callable[[], object] | None = None,
-) -> PackedRenderOutput:
-    """Render rays through the occupied cells of ``grid`` with the packed renderer.
-
-    Args:
-        field_fn: ``(positions (N, 3), directions (N, 3)) -> (rgb (N, 3), sigma (N,))``.
-        rays: ``(n_rays,)`` rays with unit directions.
-        grid: the occupancy grid (its options carry the marching step and early termination).
-        near, far: scalars or ``(n_rays,)``.
-        density_fn: ``positions -> sigma`` for early termination (e.g. ``field.density``);
-            ``None`` keeps every marched sample.
-        color_fn: ``(positions (M, 3), directions (M, 3)) -> rgb (M, 3)`` (e.g. ``field.color``);
-            with ``density_fn`` it selects :func:`nerf.packed.render_packed_deferred`: colour only
-            at intervals of weight above ``weight_threshold``.
-        weight_threshold: see ``color_fn``.
-        background: as in :func:`nerf.render.background_color`.
-        generator: randomness of the marching offsets and of a random background; ``None`` is
-            deterministic (evaluation).
-        autocast: context-manager factory around field evaluations (e.g. bf16 autocast).
-
-    Returns:
-        A :class:`nerf.packed.PackedRenderOutput`; ``depth`` is ``far`` on empty rays.
-    """
-    bg = background_color(background, len(rays), generator=generator, dtype=rays.origins.dtype)
-    samples = grid.sample(
-        rays, near, far, density_fn=density_fn, generator=generator, autocast=autocast
-    )
-    if color_fn is not None and density_fn is not None:
-        return render_packed_deferred(
-            density_fn,
-            color_fn,
-            rays,
-            samples,
-            bg,
-            weight_threshold=weight_threshold,
-            far=far,
-            autocast=autocast,
-        )
-    return render_packed(field_fn, rays, samples, bg, far=far, autocast=autocast)
 
 
 def _fine_edge(

@@ -1,0 +1,207 @@
+"""Voxel-grid media: coefficients trilinearly interpolated from a grid, and baking any medium
+into one (for media without a closed form, and for the datasets' density ground truth)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .majorant import MajorantGrid, cover_ranges, reduce_ranges
+from .media import Medium, box_tensors, rgb_coefficient
+from .phase import HenyeyGreenstein
+
+__all__ = ["GridMedium", "bake_medium"]
+
+_F64 = torch.float64
+
+
+class GridMedium(Medium):
+    """A medium on a regular grid of nodes, trilinearly interpolated.
+
+    Node ``(i, j, k)`` of an ``(Nx, Ny, Nz)`` grid sits at ``bbox_min + (i, j, k) * h`` with
+    ``h = (bbox_max - bbox_min) / (N - 1)``: the first and last nodes lie on the box faces. The
+    extinction is ``sigma_t(x) = density_scale * sigma_t_rgb_scale * density(x)`` (``density`` may
+    carry its own RGB axis), ``sigma_s = albedo * sigma_t``, ``sigma_a = (1 - albedo) sigma_t``.
+
+    Trilinear interpolation attains its extremes at cell corners, so the max (min) over the nodes
+    a majorant cell covers is its *exact* majorant (control extinction).
+
+    Args:
+        density: ``(Nx, Ny, Nz)`` or ``(Nx, Ny, Nz, 3)`` non-negative node values.
+        bbox: ``(min (3,), max (3,))``.
+        albedo: RGB triple or ``(Nx, Ny, Nz, 3)`` grid in [0, 1] (default: no scattering).
+        emission: emitted radiance, RGB triple or ``(Nx, Ny, Nz, 3)`` grid.
+        density_scale: scalar multiplier of the density.
+        g: Henyey–Greenstein asymmetry.
+        sigma_t_rgb_scale: per-channel extinction multiplier (chromatic extinction).
+        majorant_resolution: cells per axis of the majorant grid (at most ``N - 1``).
+    """
+
+    def __init__(
+        self,
+        density: torch.Tensor,
+        bbox,
+        albedo=(0.0, 0.0, 0.0),
+        emission=(0.0, 0.0, 0.0),
+        density_scale: float = 1.0,
+        g: float = 0.0,
+        sigma_t_rgb_scale=(1.0, 1.0, 1.0),
+        majorant_resolution: int = 16,
+    ) -> None:
+        density = torch.as_tensor(density, dtype=_F64)
+        if density.ndim == 4 and density.shape[-1] == 3:
+            chromatic_density = True
+        elif density.ndim == 3:
+            chromatic_density = False
+        else:
+            raise ValueError(
+                f"density must be (Nx, Ny, Nz) or (Nx, Ny, Nz, 3), got {tuple(density.shape)}"
+            )
+        self.node_shape = tuple(density.shape[:3])
+        if min(self.node_shape) < 2:
+            raise ValueError(f"density grid needs at least 2 nodes per axis, got {self.node_shape}")
+        if bool((density < 0).any()) or density_scale < 0:
+            raise ValueError("density and density_scale must be non-negative")
+        self.bbox_min, self.bbox_max = box_tensors(bbox)
+        self.phase = HenyeyGreenstein(g)
+        self.density_scale = float(density_scale)
+        self.rgb_scale = rgb_coefficient(sigma_t_rgb_scale, "sigma_t_rgb_scale")
+        self.majorant_resolution = int(majorant_resolution)
+        channels = [density.reshape(*self.node_shape, -1)]
+        self._albedo = self._constant_or_grid(albedo, "albedo", channels)
+        self._emission = self._constant_or_grid(emission, "emission", channels)
+        self._n_density = channels[0].shape[-1]
+        # grid_sample wants (1, C, D=z, H=y, W=x).
+        self._volume = torch.cat(channels, -1).permute(3, 2, 1, 0)[None].contiguous()
+        albedo_values = self._albedo if self._albedo is not None else channels[1]
+        self.is_gray = bool(
+            not chromatic_density
+            and (self.rgb_scale == self.rgb_scale[0]).all()
+            and (albedo_values == albedo_values[..., :1]).all()
+        )
+        self._density = density
+
+    def __repr__(self) -> str:
+        return f"GridMedium(nodes={self.node_shape}, density_scale={self.density_scale})"
+
+    def _constant_or_grid(self, value, name, channels) -> torch.Tensor | None:
+        t = torch.as_tensor(value, dtype=_F64)
+        if t.shape == (*self.node_shape, 3):
+            channels.append(t)
+            return None
+        return rgb_coefficient(t, name)
+
+    def _sigma_t_nodes(self) -> torch.Tensor:
+        """``(Nx, Ny, Nz, 3)`` extinction at the nodes."""
+        d = self._density if self._density.ndim == 4 else self._density[..., None]
+        return d * self.density_scale * self.rgb_scale
+
+    def coefficients(self, points):
+        n = points.shape[0]
+        rel = (points - self.bbox_min) / (self.bbox_max - self.bbox_min) * 2.0 - 1.0
+        grid = rel.reshape(1, 1, 1, n, 3)
+        values = F.grid_sample(self._volume, grid, mode="bilinear", align_corners=True)
+        values = values.reshape(-1, n).T  # (N, C)
+        values = values * self._inside(points)[:, None]
+        k = self._n_density
+        density = values[:, :k].expand(n, 3) if k == 1 else values[:, :k]
+        sigma_t = density * (self.density_scale * self.rgb_scale)
+        offset = k
+        if self._albedo is None:
+            albedo = values[:, offset : offset + 3]
+            offset += 3
+        else:
+            albedo = self._albedo.expand(n, 3)
+        emission = values[:, offset : offset + 3] if self._emission is None else self._emission
+        emission = emission * self._inside(points)[:, None]
+        sigma_s = albedo * sigma_t
+        return sigma_t - sigma_s, sigma_s, emission
+
+    def _build_majorant(self) -> MajorantGrid:
+        nodes = self._sigma_t_nodes()
+        top, bottom = nodes.amax(-1), nodes.amin(-1)
+        res = [min(self.majorant_resolution, n - 1) for n in self.node_shape]
+        ranges = []
+        for a in range(3):
+            edges = torch.linspace(
+                float(self.bbox_min[a]), float(self.bbox_max[a]), res[a] + 1, dtype=_F64
+            )
+            spacing = float(self.bbox_max[a] - self.bbox_min[a]) / (self.node_shape[a] - 1)
+            ranges.append(
+                cover_ranges(
+                    edges[:-1],
+                    edges[1:],
+                    float(self.bbox_min[a]),
+                    spacing,
+                    self.node_shape[a],
+                    kind="nodes",
+                )
+            )
+        return MajorantGrid(
+            self.bbox_min,
+            self.bbox_max,
+            reduce_ranges(top, ranges, "max"),
+            reduce_ranges(bottom, ranges, "min"),
+        )
+
+
+def bake_medium(
+    fn: Callable[[torch.Tensor], dict[str, torch.Tensor]],
+    bbox,
+    resolution: int | Sequence[int],
+    *,
+    g: float = 0.0,
+    majorant_resolution: int = 16,
+    chunk: int = 1 << 18,
+) -> GridMedium:
+    """Sample a procedural field on grid nodes: the baked :class:`GridMedium` *is* the ground truth.
+
+    Args:
+        fn: ``positions (N, 3) -> {"sigma_t": (N,) or (N, 3), "albedo": (N, 3), "emission":
+            (N, 3)}``; ``albedo`` and ``emission`` are optional (default 0).
+        bbox: ``(min (3,), max (3,))``.
+        resolution: nodes per axis (int or three ints, each >= 2).
+        g: Henyey–Greenstein asymmetry.
+        majorant_resolution: cells per axis of the majorant grid.
+        chunk: points per call of ``fn``.
+    """
+    lo, hi = box_tensors(bbox)
+    res = (
+        (int(resolution),) * 3 if isinstance(resolution, int) else tuple(int(r) for r in resolution)
+    )
+    if len(res) != 3 or min(res) < 2:
+        raise ValueError(f"resolution must be >= 2 nodes per axis, got {resolution}")
+    axes = [torch.linspace(float(lo[a]), float(hi[a]), res[a], dtype=_F64) for a in range(3)]
+    points = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    out: dict[str, list[torch.Tensor]] = {"sigma_t": [], "albedo": [], "emission": []}
+    for start in range(0, points.shape[0], chunk):
+        values = fn(points[start : start + chunk])
+        unknown = set(values) - set(out)
+        if unknown or "sigma_t" not in values:
+            raise ValueError(
+                f"fn must return sigma_t (+ albedo, emission), got keys {sorted(values)}"
+            )
+        n = min(chunk, points.shape[0] - start)
+        sigma_t = torch.as_tensor(values["sigma_t"], dtype=_F64)
+        out["sigma_t"].append(sigma_t.reshape(n, -1))
+        for key in ("albedo", "emission"):
+            v = values.get(key)
+            out[key].append(
+                torch.zeros(n, 3, dtype=_F64)
+                if v is None
+                else torch.as_tensor(v, dtype=_F64).reshape(n, 3)
+            )
+    sigma_t = torch.cat(out["sigma_t"]).clamp_min(0.0)
+    density = sigma_t.reshape(*res) if sigma_t.shape[1] == 1 else sigma_t.reshape(*res, 3)
+    albedo = torch.cat(out["albedo"]).reshape(*res, 3)
+    emission = torch.cat(out["emission"]).reshape(*res, 3)
+    return GridMedium(
+        density,
+        (lo, hi),
+        albedo=albedo,
+        emission=emission,
+        g=g,
+        majorant_resolution=majorant_resolution,
+    )
