@@ -35,6 +35,7 @@ _F64 = torch.float64
 
 
 def rgb_coefficient(value, name: str) -> torch.Tensor:
+    """``value`` (a scalar or an RGB triple) as a ``(3,)`` float64 tensor."""
     t = torch.as_tensor(value, dtype=_F64)
     if t.ndim == 0:
         t = t.expand(3)

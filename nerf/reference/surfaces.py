@@ -23,6 +23,7 @@ from collections.abc import Callable
 import torch
 import trimesh
 
+from .media import rgb_coefficient
 from .phase import frame_from_axis
 
 __all__ = ["Material", "Surface"]
@@ -31,14 +32,6 @@ _F64 = torch.float64
 
 AlbedoFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``(points (N, 3), normals (N, 3)) -> albedo (N, 3)``: spatially varying reflectance."""
-
-
-def _rgb(value, name: str) -> torch.Tensor:
-    t = torch.as_tensor(value, dtype=_F64)
-    t = t.expand(3) if t.ndim == 0 else t
-    if t.shape != (3,):
-        raise ValueError(f"{name} must be a scalar or an RGB triple, got shape {tuple(t.shape)}")
-    return t.clone()
 
 
 def _cosine_hemisphere(n: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -76,13 +69,13 @@ class Material:
         if not 0.0 < roughness <= 1.0:
             raise ValueError(f"roughness must be in (0, 1], got {roughness}")
         self.kind = kind
-        self.albedo = albedo if callable(albedo) else _rgb(albedo, "albedo")
+        self.albedo = albedo if callable(albedo) else rgb_coefficient(albedo, "albedo")
         if not callable(albedo) and bool(((self.albedo < 0) | (self.albedo > 1)).any()):
             raise ValueError(f"albedo must be in [0, 1], got {self.albedo.tolist()}")
         self.specular = float(specular) if kind == "glossy" else 0.0
         self.roughness = float(roughness)
         self.alpha = max(self.roughness**2, 1e-3)
-        self.emission = _rgb(emission, "emission")
+        self.emission = rgb_coefficient(emission, "emission")
 
     def __repr__(self) -> str:
         return f"Material(kind={self.kind!r}, specular={self.specular}, roughness={self.roughness})"
