@@ -192,16 +192,11 @@ def kornia_ssim(
     kornia uses the same 11-tap, sigma 1.5 Gaussian and population moments as :func:`ssim`, but
     with ``padding="same"`` it pads the image by reflection and averages the full ``(H, W)`` map,
     so windows near the border see mirrored content; it also adds ``eps = 1e-12`` to the
-    denominator. Its interior map (5 pixels in from each side) equals the map of :func:`ssim` to
-    ~1e-8 (the ``eps``; measured 1.3e-8 at most on the test image below), and ``padding="valid"`` reproduces :func:`ssim` itself.
-
-    Measured in float64 on a 48x64 RGB test image (horizontal/vertical ramps, a sine and a 4-pixel
-    checkerboard, against a copy with Gaussian noise of std 0.05 added and clipped; the image of
-    ``tests/test_metrics.py``): paper SSIM 0.66160, kornia ``"same"`` 0.66501, a difference of
-    +3.4e-3; the same content at 192x256 differs by +3.5e-3 and at 400x400 by +1.8e-3, so the
-    border effect is of the order of a thousandth and depends on the content near the border.
-    kornia ``"valid"`` differs from :func:`ssim` by 6e-10 (its ``eps``). Report :func:`ssim`;
-    train with either.
+    denominator. Its interior map (5 pixels in from each side) equals the map of :func:`ssim` up to
+    that ``eps``, and ``padding="valid"`` reproduces :func:`ssim` itself; the mirrored border
+    moves the ``"same"`` mean by the order of a thousandth, depending on the content near the
+    border (``tests/test_metrics.py`` holds both to these bounds). Report :func:`ssim`; train
+    with either.
 
     Args:
         pred: ``(H, W, C)`` or ``(B, H, W, C)`` image(s) in ``[0, data_range]``.

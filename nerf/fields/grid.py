@@ -9,11 +9,10 @@ Two dense grids over the scene box, stored channels-last as tables of ``R^3`` ve
   tiny MLP into ``rgb``.
 
 Interpolation is one ``F.embedding_bag`` over the eight corners with the trilinear weights as
-per-sample weights, and its backward one ``index_add_``: on this CPU (2 cores, AVX-512) it is
-~2-3x faster than ``F.grid_sample`` for multi-channel grids, and the eight corner indices and
-weights are computed once for both grids. ``grid_sample`` wins only for a single channel, so it
-is not used at all. Measured on 393k ray-ordered points (fwd+bwd): ``grid_sample`` 12 channels at
-96^3 ~526 ms, this path ~210 ms; 1 channel at 128^3 ~50 ms either way.
+per-sample weights, and its backward one ``index_add_``: the eight corner indices and weights are
+computed once for both grids, and a multi-channel lookup reads each corner's row in one gather
+(``F.grid_sample`` gathers channel by channel; it is on par only for a single channel, so it is
+not used at all).
 
 Coarse-to-fine: the grids start at ``initial_resolution`` and are upsampled (trilinearly, in
 place of the parameters) at the steps of ``upsample_steps`` up to ``resolution``; the optimiser
@@ -211,7 +210,7 @@ def trilinear_interpolate(
 
 class _TotalVariation(torch.autograd.Function):
     """Full-grid TV with an in-place backward: one zero gradient and two slice updates per axis
-    instead of autograd's full-size zero tensor per slice (~3x faster on a 96^3 x 12 grid)."""
+    instead of autograd's full-size zero tensor per slice."""
 
     @staticmethod
     def forward(ctx, table, resolution):

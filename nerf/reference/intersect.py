@@ -8,11 +8,10 @@ Backends (``backend=``):
   ``O(rays x faces)``, fine for the small meshes of tests).
 * ``"auto"``: embree when it imports, else torch.
 
-Measured on this machine (2 cores, shared with other jobs), first hit against a 5120-face
-icosphere: embree 1.7 M rays/s (100k rays in 0.06 s; 0.75 M rays/s on 10k rays); trimesh
-``ray_triangle`` ~670 rays/s (10k rays in 15 s: it tests each ray against rtree candidates one
-at a time); the torch brute force ~610 rays/s. Embree is three orders of magnitude faster:
-install ``embreex``. Without it the fallbacks only suit tiny meshes and test images.
+Embree traverses a BVH in compiled code; trimesh's ``ray_triangle`` tests each ray against its
+rtree candidates one at a time, and the torch brute force tests every ray against every face, so
+both fallbacks are orders of magnitude slower: install ``embreex``. Without it they only suit
+tiny meshes and test images.
 """
 
 from __future__ import annotations

@@ -3,8 +3,7 @@
 A training step of a voxel-grid field touches the vertices around a few tens of thousands of
 samples -- a few per cent of a ``96^3`` table. Dense Adam reads and writes every row of the
 parameter and of both moments each step, and a dense gradient is allocated and zeroed each
-step; on a CPU with two cores that costs more than the samples themselves (measured: ~45 ms of a
-~230 ms step for a ``96^3 x 13`` table). Here the grid's backward passes accumulate straight
+step; on a CPU with two cores that can cost more than the samples themselves. Here the grid's backward passes accumulate straight
 into a persistent ``.grad`` and mark the rows they touch (``param.touched_rows``, see
 :func:`mark_row_sparse`), and the optimiser updates only those rows:
 
