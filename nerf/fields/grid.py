@@ -10,9 +10,9 @@ Two dense grids over the scene box, stored channels-last as tables of ``R^3`` ve
 
 Interpolation is one ``F.embedding_bag`` over the eight corners with the trilinear weights as
 per-sample weights, and its backward one ``index_add_``: the eight corner indices and weights are
-computed once for both grids, and a multi-channel lookup reads each corner's row in one gather
-(``F.grid_sample`` gathers channel by channel; it is on par only for a single channel, so it is
-not used at all).
+computed once for both grids, and a multi-channel lookup reads each corner's feature row in one
+gather. ``F.grid_sample`` was slower for multi-channel grids and only on par for a single one, so
+it is not used.
 
 Coarse-to-fine: the grids start at ``initial_resolution`` and are upsampled (trilinearly, in
 place of the parameters) at the steps of ``upsample_steps`` up to ``resolution``; the optimiser
