@@ -56,14 +56,14 @@ _MLP_OCCUPANCY = (
 
 CONFIGS: dict[str, BenchConfig] = {
     "fast": BenchConfig(
-        "fast", budget="grid", description="the voxel grid marched through the occupancy grid"
+        "fast", budget="grid", description="the voxel grid, marched through the occupancy grid"
     ),
     # Lever ablations of the fast config, compared with it at equal wall time.
     "fast-no-carving": BenchConfig(
         "fast",
         ("occupancy.grid.mask_carving=false",),
         budget="grid",
-        description="fast without carving the occupancy grid from the alpha masks",
+        description="fast, occupancy not carved from the alpha masks",
     ),
     "fast-dense-adam": BenchConfig(
         "fast",
@@ -87,14 +87,14 @@ CONFIGS: dict[str, BenchConfig] = {
         "cpu",
         baseline="mlp-plain",
         budget="mlp",
-        description="the CPU-sized 4x128 MLP (cpu preset) with every speed lever on",
+        description="the CPU-sized 4x128 MLPs, every speed lever on",
     ),
     "mlp-occupancy": BenchConfig(
         "cpu",
         _MLP_OCCUPANCY,
         baseline="mlp-plain",
         budget="mlp",
-        description="mlp with one network marched through the occupancy grid",
+        description="mlp, one network marched through the occupancy grid",
     ),
     "mlp-plain": BenchConfig(
         "cpu",
@@ -105,12 +105,10 @@ CONFIGS: dict[str, BenchConfig] = {
             "train.retain_memory=false",
         ),
         budget="baseline",
-        description="the same network as vanilla NeRF runs it: fp32, module code, unfused "
-        "Adam, no memory retention",
+        description="mlp as vanilla NeRF runs: fp32, module kernel, unfused Adam, no "
+        "memory retention",
     ),
-    "paper": BenchConfig(
-        "paper", budget="mlp", description="the NeRF paper's 8x256 networks (paper preset)"
-    ),
+    "paper": BenchConfig("paper", budget="mlp", description="the NeRF paper's 8x256 MLPs"),
 }
 """The named configurations of ``nerf-bench --configs``. Any other entry names a training preset
 or a config file (:func:`bench_config`)."""

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from nerf.config import Config, config_to_dict, resolve_config, save_config
-from nerf.data import Dataset, ImageSet, load_dataset
+from nerf.data import Dataset, ImageSet
 from nerf.errors import ConfigError
 from nerf.io.images import write_image
 from nerf.io.visualize import apply_colormap, image_grid
@@ -28,7 +28,7 @@ from nerf.losses import LossTerms
 from nerf.metrics import mse_to_psnr, psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
-from nerf.runtime import environment_info, set_memory_retention
+from nerf.runtime import environment_info
 from nerf.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_state, save_checkpoint
 from nerf.train.run import (
     MetricsLog,
@@ -44,10 +44,10 @@ from nerf.train.run import (
 from nerf.train.state import (
     TrainState,
     create_state,
-    learning_rate,
-    next_batch,
+    load_training_data,
+    loop_step,
     run_progress,
-    train_step,
+    trainer_settings,
 )
 
 __all__ = ["TrainResult", "train"]
@@ -156,25 +156,10 @@ def train(
                 "logging.tensorboard=true needs the tensorboard package (pip install tensorboard)"
             )
     prepare_run_folder(run_dir, resume)
-    data = config.data
-    dataset = load_dataset(
-        data.path,
-        train_split=data.train_split,
-        val_split=data.val_split,
-        fallback_val_split=data.test_split,
-        downscale=data.downscale,
-        max_memory_gb=data.max_memory_gb,
-    )
+    dataset = load_training_data(config)
     config = resolve_config(config, dataset)
     checkpoint = load_checkpoint(run_dir / CHECKPOINT_NAME) if resume else None
-
-    previous_threads = torch.get_num_threads()
-    previous_deterministic = torch.are_deterministic_algorithms_enabled()
-    try:
-        if config.train.threads is not None:
-            torch.set_num_threads(config.train.threads)
-        set_memory_retention(config.train.retain_memory)
-        torch.use_deterministic_algorithms(config.train.deterministic, warn_only=True)
+    with trainer_settings(config):
         state = create_state(config, dataset.train)
         if checkpoint is not None:
             differences = config_differences(checkpoint["config"], config_to_dict(config))
@@ -186,9 +171,6 @@ def train(
             truncate_metrics(run_dir / "metrics.jsonl", state.step)
         save_config(config, run_dir / "config.yaml")
         return _loop(state, dataset, run_dir, on_step, echo)
-    finally:
-        torch.set_num_threads(previous_threads)
-        torch.use_deterministic_algorithms(previous_deterministic)
 
 
 def _loop(
@@ -246,9 +228,7 @@ def _loop(
                 if stop.requested:
                     status = "interrupted"
                     break
-                batch = next_batch(state, images, cameras)
-                lr = learning_rate(config, state.step, progress)
-                terms = train_step(state, batch, lr)
+                terms, lr = loop_step(state, images, cameras)
                 state.elapsed = time.perf_counter() - clock_origin
                 loss_sum += terms.total
                 mse_sum += terms.mse_fine

@@ -12,19 +12,22 @@ benchmarks drive exactly the trainer's step.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from nerf.config import Config
-from nerf.data import ImageSet, RayBatch, sample_ray_batch
+from nerf.data import Dataset, ImageSet, RayBatch, load_dataset, sample_ray_batch
 from nerf.fields.protocol import RadianceField
 from nerf.fields.registry import build_field
 from nerf.losses import LossTerms, nerf_loss
 from nerf.render.image import density_fn, render_batch
 from nerf.render.occupancy import OccupancyGrid
+from nerf.runtime import set_memory_retention
 from nerf.train.optim import make_optimizer
 
 __all__ = [
@@ -32,10 +35,13 @@ __all__ = [
     "build_fields",
     "create_state",
     "learning_rate",
+    "load_training_data",
+    "loop_step",
     "next_batch",
     "run_progress",
     "scene_aabb",
     "train_step",
+    "trainer_settings",
 ]
 
 
@@ -240,3 +246,50 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
     return LossTerms(
         terms.total.detach(), terms.fine.detach(), terms.coarse.detach(), terms.mse_fine
     )
+
+
+def loop_step(
+    state: TrainState, images: ImageSet, cameras: torch.Tensor | None = None
+) -> tuple[LossTerms, float]:
+    """One iteration of the training loop at ``state.step`` and ``state.elapsed``: the progress,
+    :func:`next_batch`, the scheduled learning rate, :func:`train_step`.
+
+    Returns:
+        The step's detached losses and its learning rate.
+    """
+    progress = run_progress(state.config, state.step, state.elapsed)
+    batch = next_batch(state, images, cameras)
+    lr = learning_rate(state.config, state.step, progress)
+    return train_step(state, batch, lr), lr
+
+
+def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
+    """The dataset a run trains on: the training split and, with ``validation``, the validation
+    split (else the test split when that is missing, else none)."""
+    data = config.data
+    return load_dataset(
+        data.path,
+        train_split=data.train_split,
+        val_split=data.val_split if validation else None,
+        fallback_val_split=data.test_split if validation else None,
+        downscale=data.downscale,
+        max_memory_gb=data.max_memory_gb,
+    )
+
+
+@contextlib.contextmanager
+def trainer_settings(config: Config) -> Iterator[None]:
+    """The process settings a run trains under -- ``train.threads``, memory retention,
+    deterministic algorithms (warn-only) -- restored on exit (memory retention stays: see
+    :func:`nerf.runtime.set_memory_retention`)."""
+    threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    try:
+        if config.train.threads is not None:
+            torch.set_num_threads(config.train.threads)
+        set_memory_retention(config.train.retain_memory)
+        torch.use_deterministic_algorithms(config.train.deterministic, warn_only=True)
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)

@@ -1,0 +1,278 @@
+"""``nerf-bench``: the command line, and one fresh process per measured configuration."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import textwrap
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from nerf.bench.configs import BUDGET_GROUPS, CONFIGS, BenchConfig, bench_config
+from nerf.bench.machine import machine_info
+from nerf.bench.micro import micro_benchmarks
+from nerf.bench.quality import measure
+from nerf.bench.report import markdown, plot_curves
+from nerf.errors import DatasetError, UserError
+from nerf.io import atomic_write_text
+from nerf.runtime import set_memory_retention
+
+__all__ = ["main"]
+
+PROG = "nerf-bench"
+QUICK_SECONDS = 1.5
+"""The budget of every configuration under ``--quick``."""
+_DEFAULT_SECONDS = {"grid": 60.0, "mlp": 600.0}
+
+
+def _positive(kind):
+    def parse(text: str):
+        value = kind(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _config_table() -> str:
+    width = max(len(name) for name in CONFIGS)
+    lines = [f"  {'name':<{width}}  {'preset':<6}  {'budget':<8}  {'baseline':<9}  what"]
+    for name, bench in CONFIGS.items():
+        lines.append(
+            f"  {name:<{width}}  {bench.preset:<6}  {bench.budget:<8}  "
+            f"{bench.baseline or '-':<9}  {bench.description}"
+        )
+    return "\n".join(lines)
+
+
+_EPILOG = (
+    "Any other --configs entry is a training preset or config file: no baseline, and the "
+    "budget of its field kind's group (grid or mlp). Budgets are training seconds (evaluation "
+    "excluded); --quick replaces them all. A configuration's speed-up is measured against its "
+    "baseline on the same dataset; --configs must include the baseline."
+)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Measure the matmul roofline, field throughput, time to quality and render "
+        "speed on this machine; writes bench.json, bench.md and psnr_vs_time.png into --out.",
+        epilog="configurations (--configs):\n"
+        + _config_table()
+        + "\n\n"
+        + textwrap.fill(_EPILOG, 88)
+        + "\n\nexample:\n  nerf-bench data/blob data/solids --configs fast,mlp,mlp-plain \\\n"
+        "      --grid-seconds 60 --mlp-seconds 600 --baseline-seconds 1200",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("datasets", nargs="*", type=Path, help="dataset folders (Blender layout)")
+    p.add_argument(
+        "--configs",
+        default="fast,mlp,mlp-plain",
+        metavar="NAMES",
+        help="comma list of configuration names (below) or training config files "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("bench"),
+        metavar="DIR",
+        help="output folder (default: bench)",
+    )
+    budgets = p.add_argument_group("budgets (training seconds per budget group)")
+    budgets.add_argument(
+        "--grid-seconds",
+        type=_positive(float),
+        default=_DEFAULT_SECONDS["grid"],
+        metavar="S",
+        help="budget of the 'grid' group (default: %(default)g)",
+    )
+    budgets.add_argument(
+        "--mlp-seconds",
+        type=_positive(float),
+        default=_DEFAULT_SECONDS["mlp"],
+        metavar="S",
+        help="budget of the 'mlp' group (default: %(default)g)",
+    )
+    budgets.add_argument(
+        "--baseline-seconds",
+        type=_positive(float),
+        default=None,
+        metavar="S",
+        help="budget of the 'baseline' group (default: --mlp-seconds); a longer one turns a "
+        "'> x' speed-up bound into a measured ratio",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"tiny sizes and {QUICK_SECONDS:g} s budgets for every group (for the test suite)",
+    )
+    p.add_argument(
+        "--threads",
+        type=_positive(int),
+        default=None,
+        metavar="N",
+        help="torch threads of the micro-benchmarks and of every training run (train.threads; "
+        "default: PyTorch's)",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=_positive(float),
+        default=None,
+        metavar="S",
+        help="training seconds between evaluations (default: a twelfth of the budget, >= 5)",
+    )
+    p.add_argument(
+        "--eval-growth",
+        type=float,
+        default=0.0,
+        metavar="G",
+        help="space evaluations by max(--eval-every, GROWTH x elapsed): e.g. 0.1 for a 10 %% "
+        "precision of the times to quality over long budgets",
+    )
+    p.add_argument(
+        "--curve-views",
+        type=_positive(int),
+        default=None,
+        metavar="N",
+        help="evaluate the PSNR curve on the first N test views (the final PSNR uses all)",
+    )
+    p.add_argument(
+        "--no-isolate",
+        dest="isolate",
+        action="store_false",
+        help="measure every configuration in this process instead of a fresh one each",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, metavar="N", help="the training seed (default: 0)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override applied to every config (repeatable), e.g. render.n_fine=32",
+    )
+    p.add_argument("--skip-micro", action="store_true", help="no roofline / field timings")
+    return p
+
+
+def _plan(args: argparse.Namespace) -> list[tuple[str, BenchConfig, list[str]]]:
+    """Every ``--configs`` entry with its configuration (budget group settled) and overrides,
+    each config loaded once here so that bad input fails before anything is measured."""
+    from nerf.config import load_config
+
+    names = [c.strip() for c in args.configs.split(",") if c.strip()]
+    if not names:
+        raise UserError("--configs names no configuration")
+    extra = [*args.set, *([f"train.threads={args.threads}"] if args.threads else [])]
+    plan = []
+    for name in names:
+        bench = bench_config(name)
+        overrides = [*bench.overrides, *extra]
+        config = load_config(bench.preset, overrides)
+        if name not in CONFIGS:
+            group = "grid" if config.field.kind == "grid" else "mlp"
+            bench = dataclasses.replace(bench, budget=group)
+        plan.append((name, bench, overrides))
+    for path in args.datasets:
+        if not path.is_dir():
+            raise DatasetError(f"{path}: dataset folder does not exist")
+    return plan
+
+
+def _run_isolated(job: dict[str, Any]) -> dict[str, Any]:
+    """:func:`nerf.bench.quality.measure` in a fresh interpreter: no allocator, thread-pool or
+    cache state carries over from the configurations measured before it (glibc's malloc
+    thresholds in particular cannot be reset within a process, see :mod:`nerf.runtime`)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(measure, (job,))
+
+
+def _write(report: dict[str, Any], out: Path) -> None:
+    atomic_write_text(out / "bench.json", json.dumps(report, indent=2) + "\n")
+
+
+def _bench(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    plan = _plan(args)
+    from nerf.evaluate import noise_psnr_ceiling
+
+    seconds_of = {
+        "grid": args.grid_seconds,
+        "mlp": args.mlp_seconds,
+        "baseline": args.baseline_seconds or args.mlp_seconds,
+    }
+    if args.quick:
+        seconds_of = dict.fromkeys(BUDGET_GROUPS, QUICK_SECONDS)
+    args.out.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}
+    report["arguments"] = {k: str(v) for k, v in vars(args).items()}
+    report["budgets"] = seconds_of
+    if not args.skip_micro:
+        set_memory_retention(True)  # as in training (train.retain_memory)
+        report["roofline"], report["fields"] = micro_benchmarks(args.quick)
+    for data_path in args.datasets:
+        ceiling = noise_psnr_ceiling(data_path)
+        for name, bench, overrides in plan:
+            job = {
+                "name": name,
+                "preset": bench.preset,
+                "overrides": overrides,
+                "data_path": str(data_path),
+                "quick": args.quick,
+                "budget": seconds_of[bench.budget],
+                "seed": args.seed,
+                "eval_every": args.eval_every,
+                "max_views": 1 if args.quick else None,
+                "curve_views": args.curve_views,
+                "eval_growth": args.eval_growth,
+                "threads": torch.get_num_threads(),
+            }
+            run = _run_isolated(job) if args.isolate else measure(job)
+            run.update(
+                baseline=bench.baseline,
+                budget_group=bench.budget,
+                budget_seconds=job["budget"],
+                noise_ceiling_db=ceiling,
+            )
+            report["runs"].append(run)
+            _write(report, args.out)  # after every run: an interrupted benchmark keeps it
+            print(
+                f"{run['dataset']} {name}: {run['final_psnr']:.2f} dB after {run['steps']} "
+                f"steps / {run['train_seconds']:.1f} s; time to {run['time_to']}",
+                file=sys.stderr,
+            )
+    _write(report, args.out)
+    atomic_write_text(args.out / "bench.md", markdown(report))
+    if report["runs"]:
+        plot_curves(report, args.out / "psnr_vs_time.png")
+    print(markdown(report))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nerf-bench`` entry point; returns the exit status (2 for bad input, with a one-line
+    ``nerf-bench: error: ...`` on stderr)."""
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:  # --help, or argparse's own usage error
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    try:
+        return _bench(args)
+    except UserError as error:
+        message = " ".join(str(error).split()) or type(error).__name__
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        return 2

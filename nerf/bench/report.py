@@ -1,0 +1,240 @@
+"""The benchmark's report: markdown tables, speed-ups over each configuration's baseline, and
+the PSNR-vs-time plot."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from nerf.bench.quality import THRESHOLDS_DB
+
+__all__ = ["lever_speedups", "markdown", "plot_curves", "psnr_at"]
+
+
+def psnr_at(run: dict[str, Any], seconds: float) -> float | None:
+    """The test PSNR of ``run``'s curve at ``seconds`` of training: its last evaluation at or
+    before then (``None`` before the first one)."""
+    done = [p for t, _, p in run.get("curve", []) if t <= seconds * (1 + 1e-9)]
+    return done[-1] if done else None
+
+
+def _last_evaluation(run: dict[str, Any]) -> float:
+    return run["curve"][-1][0] if run.get("curve") else run["train_seconds"]
+
+
+def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0]) -> list[dict]:
+    """Speed-up bounds to ``db`` of every run over its baseline on the same dataset.
+
+    A run's baseline is its record's ``baseline`` (a configuration name, from
+    :attr:`nerf.bench.configs.BenchConfig.baseline`); runs without one, or whose baseline was
+    not measured on that dataset, get no row. With the crossing of the run in ``(a, t]`` and
+    the baseline's in ``(A, T]``, the speed-up lies in ``[A / t, T / a]`` (``high`` is ``None``
+    for ``a = 0``); a baseline that never got there gives the lower bound ``(its last
+    evaluation) / t`` only.
+
+    Returns:
+        One row per run with a measured baseline: ``dataset``, ``config``, ``baseline``,
+        ``low``, ``high`` and ``equal_time`` (both PSNR curves at the run's last evaluation).
+    """
+    key = f"{db:g}"
+    by_name = {(r["dataset"], r["config"]): r for r in runs}
+    rows = []
+    for run in runs:
+        base = by_name.get((run["dataset"], run.get("baseline")))
+        if base is None or base is run:
+            continue
+        # Quality at equal wall time: both curves (the same test views) at the run's budget.
+        seconds = _last_evaluation(run)
+        equal = {
+            "seconds": seconds,
+            "psnr": psnr_at(run, seconds),
+            "baseline_psnr": psnr_at(base, seconds),
+        }
+        t = run["time_to"].get(key)
+        a = run.get("time_after", {}).get(key, 0.0) or 0.0
+        if t is None:  # the config itself never got there: no speed-up, only the equal time
+            low = high = None
+        elif base["time_to"].get(key) is None:
+            low, high = _last_evaluation(base) / t, None
+        else:
+            big_t = base["time_to"][key]
+            big_a = base.get("time_after", {}).get(key, 0.0) or 0.0
+            low, high = big_a / t, (big_t / a if a > 0 else None)
+        rows.append(
+            {
+                "dataset": run["dataset"],
+                "config": run["config"],
+                "baseline": base["config"],
+                "low": low,
+                "high": high,
+                "equal_time": equal,
+            }
+        )
+    return rows
+
+
+def _db(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def _crossing(run: dict[str, Any], db: float) -> str:
+    hit, after = run["time_to"][f"{db:g}"], run.get("time_after", {}).get(f"{db:g}")
+    if hit is None:
+        return "-"
+    return f"{hit:.1f}" if after is None else f"{after:.1f}-{hit:.1f}"
+
+
+def _roofline_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Roofline (matmul GFLOP/s, best of repeats)",
+        "",
+        "| M x K x N | fp32 | bf16 | bf16 / fp32 |",
+        "|---|---|---|---|",
+    ]
+    for r in report["roofline"]:
+        m, k, n = r["shape"]
+        ratio = r["bf16_gflops"] / r["fp32_gflops"]
+        lines.append(
+            f"| {m} x {k} x {n} | {r['fp32_gflops']:.0f} | {r['bf16_gflops']:.0f} | {ratio:.1f} |"
+        )
+    return lines
+
+
+def _field_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Field forward + backward",
+        "",
+        "Matmul GFLOP/s count the products the pass needs (forward, weight and hidden-input"
+        " gradients); the roofline is the time of those products at the best bf16 rate of"
+        " each shape (table above). Times are medians (best in brackets). Kernel: the MLP's"
+        " `field.mlp.kernel`.",
+        "",
+        "| field | bf16 | kernel | points | ms | Mpoints/s | matmul GFLOP/s | % of bf16 roofline |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report["fields"]:
+        gf = r["linear_gflops"]
+        frac = "-"
+        if r.get("roofline_fraction"):
+            frac = f"{100 * r['roofline_fraction']:.0f} ({100 * r['roofline_fraction_best']:.0f})"
+        lines.append(
+            f"| {r['name']} | {r['bf16']} | {r.get('kernel') or '-'} | {r['n_points']} "
+            f"| {1e3 * r['seconds']:.0f} ({1e3 * r['seconds_min']:.0f}) "
+            f"| {r['points_per_second'] / 1e6:.2f} | {f'{gf:.0f}' if gf else '-'} | {frac} |"
+        )
+    return lines
+
+
+def _training_lines(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Training: time to quality (training seconds; evaluation excluded)",
+        "",
+        "| dataset | config | budget | steps | rays/s | samples/s | "
+        + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB)
+        + " | final PSNR | GT noise ceiling | setup s | render ms/frame |",
+        "|---|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|",
+    ]
+    for run in report["runs"]:
+        times = " | ".join(_crossing(run, db) for db in THRESHOLDS_DB)
+        budget = (
+            f"{run['budget_group']} {run['budget_seconds']:g} s" if "budget_group" in run else "-"
+        )
+        lines.append(
+            f"| {run['dataset']} | {run['config']} | {budget} | {run['steps']} "
+            f"| {run['rays_per_second']:.0f} | {run['samples_per_second']:.0f} | {times} "
+            f"| {run['final_psnr']:.2f} | {_db(run.get('noise_ceiling_db'))} "
+            f"| {run.get('setup_seconds', 0.0):.1f} | {run['render_ms_per_frame']:.0f} |"
+        )
+    lines += [
+        "",
+        "Times to quality: the threshold was crossed between the two evaluations shown (the",
+        "first one at or above it is the upper bound). GT noise ceiling: the PSNR a perfect model",
+        "would score against the test images, whose own Monte Carlo error (`*_stderr.exr`) it",
+        "cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`; '-' for deterministic renders).",
+        "Setup: seconds spent before the first step (carving the occupancy grid), counted in the",
+        "training time.",
+    ]
+    return lines
+
+
+def _speedup_lines(speedups: list[dict]) -> list[str]:
+    lines = [
+        f"## Speed-up to {THRESHOLDS_DB[0]:g} dB over each configuration's baseline",
+        "",
+        "| dataset | config | baseline | speed-up | at equal time: s | PSNR | baseline PSNR |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in speedups:
+        low, high = row["low"], row["high"]
+        if low is None:
+            value = "- (never reached)"
+        else:
+            value = f"> {low:.1f}x" if high is None else f"{low:.1f}x - {high:.1f}x"
+        equal = row["equal_time"]
+        lines.append(
+            f"| {row['dataset']} | {row['config']} | {row['baseline']} | {value} "
+            f"| {equal['seconds']:.0f} | {_db(equal['psnr'])} | {_db(equal['baseline_psnr'])} |"
+        )
+    lines += [
+        "",
+        "Bounds from the evaluation times on both sides; '> x' when the baseline never reached",
+        "the threshold (its whole budget over the config's upper bound). At equal time: the",
+        "PSNR curves (same test views) of the config and its baseline at the config's last",
+        "evaluation.",
+    ]
+    return lines
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """``bench.md``: the machine, the roofline, field throughput, time to quality and the
+    speed-ups of a report (the contents of ``bench.json``)."""
+    m = report["machine"]
+    lines = [
+        "# nerf-bench",
+        "",
+        f"{m['cpu']}, {m['cores']} cores, {', '.join(m['isa'])}; torch {m['torch']}, "
+        f"{m['threads']} threads; load average at start {m['load_average']}",
+        "",
+    ]
+    if report.get("roofline"):
+        lines += [*_roofline_lines(report), ""]
+    if report.get("fields"):
+        lines += [*_field_lines(report), ""]
+    lines += _training_lines(report)
+    speedups = lever_speedups(report["runs"])
+    if speedups:
+        lines += ["", *_speedup_lines(speedups)]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(report: dict[str, Any], path: Path) -> Path | None:
+    """The PSNR-vs-time curves of every run, on a log time axis, as a PNG; ``None`` without
+    matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for run in report["runs"]:
+        curve = run["curve"]
+        ax.plot(
+            [c[0] for c in curve],
+            [c[2] for c in curve],
+            marker=".",
+            label=f"{run['dataset']} / {run['config']}",
+        )
+    for db in THRESHOLDS_DB:
+        ax.axhline(db, color="grey", lw=0.5, ls="--")
+    ax.set_xscale("log")
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
