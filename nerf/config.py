@@ -15,22 +15,19 @@ literal under it), which is the reference documentation of the YAML key of the s
     logging     LoggingConfig     progress bar, metrics, validation images, checkpoints
     eval        EvalConfig        test rendering, background, the orbit video
 
-Loading is strict: an unknown key, a wrong type or an invalid value raises :class:`ConfigError`,
-whose one-line message names the file (or the command-line override), the dotted key and, for an
-unknown key, the nearest valid one. Keys left out take the defaults below.
-
-Types follow the annotations: ``int`` accepts integers only (not ``true``), ``float`` accepts
-integers, floats and numeric strings (PyYAML reads ``5e-4`` without a dot as a string, a YAML 1.1
-quirk), ``bool`` accepts ``true``/``false`` only, ``X | None`` also accepts ``null``.
+Loading is strict (:mod:`nerf.schema`, the one loader of configs and scene files): an unknown
+key, a wrong type or an invalid value raises :class:`ConfigError`, whose one-line message names the
+file (or the command-line override), the dotted key and, for an unknown key, the nearest valid
+one. Keys left out take the defaults below. Types follow the annotations: ``int`` accepts integers
+only (not ``true``), ``float`` accepts integers, floats and numeric strings (PyYAML reads ``5e-4``
+without a dot as a string), finite only; ``bool`` accepts ``true``/``false`` only, ``X | None``
+also accepts ``null``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
-import types
-import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +35,7 @@ from typing import Any
 
 import yaml
 
+from nerf import schema
 from nerf.data import Dataset
 from nerf.errors import ConfigError
 from nerf.fields.grid import GridFieldOptions
@@ -45,7 +43,7 @@ from nerf.fields.mlp import NeRFFieldOptions
 from nerf.fields.registry import field_kinds
 from nerf.io.atomic import atomic_write_text
 from nerf.render.dense import RenderOptions
-from nerf.render.occupancy import OccupancyConfig
+from nerf.render.marching import OccupancyConfig
 from nerf.resources import find_preset
 
 __all__ = [
@@ -333,129 +331,8 @@ class Config:
 
 
 # --------------------------------------------------------------------------------------------
-# Strict conversion from plain data
+# Loading and saving
 # --------------------------------------------------------------------------------------------
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def _all_keys(cls: type, prefix: str = "") -> list[str]:
-    """Every dotted key of the schema below ``cls``, sections included."""
-    keys = []
-    for name, hint in _field_types(cls).items():
-        dotted = f"{prefix}{name}"
-        keys.append(dotted)
-        if dataclasses.is_dataclass(hint):
-            keys.extend(_all_keys(hint, dotted + "."))
-    return keys
-
-
-def _suggest(key: str, cls: type, prefix: str) -> str:
-    """``; did you mean 'x.y'?`` naming the nearest valid key: a sibling, unless a key of the
-    same leaf name elsewhere in the schema is a clearly better match (``train.lr`` ->
-    ``optimiser.lr``)."""
-    leaf = key.rsplit(".", 1)[-1]
-
-    def score(candidate: str) -> float:
-        return difflib.SequenceMatcher(None, leaf, candidate.rsplit(".", 1)[-1]).ratio()
-
-    siblings = [prefix + s for s in _field_types(cls)]
-    best = max(siblings, key=score)
-    elsewhere = max(_all_keys(Config), key=score)
-    if score(elsewhere) >= 0.8 and score(elsewhere) > score(best):
-        best = elsewhere
-    return f"; did you mean '{best}'?"
-
-
-def _type_name(hint: Any) -> str:
-    if hint is type(None):
-        return "null"
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_type_name(a) for a in typing.get_args(hint))
-    if origin is list:
-        return f"a list of {_type_name(typing.get_args(hint)[0])}"
-    if dataclasses.is_dataclass(hint):
-        return "a mapping"
-    return getattr(hint, "__name__", str(hint))
-
-
-class _Mismatch(Exception):
-    pass
-
-
-def _coerce(value: Any, hint: Any, key: str, source: str) -> Any:
-    """``value`` converted to the annotated type, or :class:`_Mismatch`."""
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, Mapping):
-            raise _Mismatch
-        return _build(hint, value, key + ".", source)
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        for arm in typing.get_args(hint):
-            try:
-                return _coerce(value, arm, key, source)
-            except _Mismatch:
-                continue
-        raise _Mismatch
-    if origin is list:
-        if not isinstance(value, list | tuple):
-            raise _Mismatch
-        (item,) = typing.get_args(hint)
-        return [_coerce(v, item, f"{key}[{i}]", source) for i, v in enumerate(value)]
-    if hint is type(None):
-        if value is not None:
-            raise _Mismatch
-        return None
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise _Mismatch
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _Mismatch
-        return value
-    if hint is float:
-        if isinstance(value, bool):
-            raise _Mismatch
-        if isinstance(value, int | float):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)
-            except ValueError:
-                raise _Mismatch from None
-        raise _Mismatch
-    if hint is str:
-        if not isinstance(value, str):
-            raise _Mismatch
-        return value
-    raise TypeError(f"config schema: unsupported annotation {hint!r} at {key}")
-
-
-def _build(cls: type, data: Mapping[str, Any], prefix: str, source: str) -> Any:
-    types_ = _field_types(cls)
-    kwargs = {}
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        if not isinstance(key, str) or key not in types_:
-            raise ConfigError(f"{source}: unknown key '{dotted}'{_suggest(str(key), cls, prefix)}")
-        hint = types_[key]
-        try:
-            kwargs[key] = _coerce(value, hint, dotted, source)
-        except _Mismatch:
-            raise ConfigError(
-                f"{source}: key '{dotted}' expects {_type_name(hint)}, "
-                f"got {type(value).__name__} {value!r}"
-            ) from None
-    try:
-        return cls(**kwargs)
-    except (ValueError, TypeError) as error:
-        section = prefix.rstrip(".") or "top level"
-        raise ConfigError(f"{source}: invalid value in '{section}': {error}") from None
 
 
 def config_from_dict(data: Mapping[str, Any] | None, source: str = "<config>") -> Config:
@@ -468,52 +345,12 @@ def config_from_dict(data: Mapping[str, Any] | None, source: str = "<config>") -
     Raises:
         ConfigError: unknown key, wrong type or invalid value.
     """
-    if data is None:
-        data = {}
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{source}: the top level must be a mapping of sections, got {data!r}")
-    return _build(Config, data, "", source)
+    return schema.load(Config, {} if data is None else data, source=source, error=ConfigError)
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The config as plain nested dicts and lists (what :func:`save_config` writes)."""
-    return dataclasses.asdict(config)
-
-
-def _set_dotted(tree: dict[str, Any], dotted: str, value: Any, source: str) -> None:
-    """Sets ``tree[a][b][c] = value`` for ``a.b.c``, checking each part against the schema."""
-    parts = dotted.split(".")
-    cls: Any = Config
-    node = tree
-    prefix = ""
-    for i, part in enumerate(parts):
-        types_ = _field_types(cls)
-        if part not in types_:
-            raise ConfigError(
-                f"{source}: unknown key '{prefix}{part}'{_suggest(part, cls, prefix)}"
-            )
-        if i == len(parts) - 1:
-            node[part] = value
-            return
-        hint = types_[part]
-        if not dataclasses.is_dataclass(hint):
-            raise ConfigError(
-                f"{source}: '{prefix}{part}' is not a section, it has no '{parts[i + 1]}'"
-            )
-        child = node.get(part)
-        if not isinstance(child, dict):
-            child = {}
-            node[part] = child
-        node, cls, prefix = child, hint, f"{prefix}{part}."
-
-
-def _parse_override_value(text: str) -> Any:
-    """YAML scalar/flow syntax: ``1e-3`` -> float, ``[1, 1, 1]`` -> list, ``null`` -> None."""
-    try:
-        value = yaml.safe_load(text) if text.strip() else ""
-    except yaml.YAMLError:
-        return text
-    return value
+    return schema.dump(config)
 
 
 def apply_overrides(tree: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
@@ -522,32 +359,7 @@ def apply_overrides(tree: dict[str, Any], overrides: Iterable[str]) -> dict[str,
     Raises:
         ConfigError: an override without ``=`` or naming an unknown key.
     """
-    for override in overrides:
-        source = f"command-line override {override!r}"
-        key, sep, text = override.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(f"{source}: expected key.sub=value")
-        _set_dotted(tree, key, _parse_override_value(text), source)
-    return tree
-
-
-def _read_yaml(path: Path) -> Any:
-    if not path.exists():
-        raise ConfigError(f"{path}: no such config file")
-    if path.is_dir():
-        raise ConfigError(f"{path}: is a folder, expected a YAML config file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path}: cannot read ({error})") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
-        raise ConfigError(f"{path}: malformed YAML{where}: {problem}") from None
+    return schema.apply_overrides(tree, overrides, Config, error=ConfigError)
 
 
 def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
@@ -563,7 +375,7 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
             message names the file (or the override) and the key.
     """
     path = find_preset(path, "train")
-    data = _read_yaml(path)
+    data = schema.read_yaml(path, what="config", error=ConfigError)
     config = config_from_dict(data, str(path))  # errors of the file itself name the file
     source = str(path)
     if overrides:
@@ -576,12 +388,11 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
 def _check_field_kind(config: Config, source: str) -> None:
     kinds = field_kinds()
     if config.field.kind not in kinds:
-        nearest = max(
-            kinds, key=lambda k: difflib.SequenceMatcher(None, config.field.kind, k).ratio()
-        )
+        close = schema.nearest(config.field.kind, kinds)
+        hint = f"; did you mean {close!r}?" if close else ""
         raise ConfigError(
-            f"{source}: key 'field.kind' has unknown value {config.field.kind!r}; "
-            f"did you mean {nearest!r}? (registered kinds: {', '.join(kinds)})"
+            f"{source}: key 'field.kind' has unknown value {config.field.kind!r}{hint} "
+            f"(registered kinds: {', '.join(kinds)})"
         )
 
 

@@ -129,7 +129,9 @@ def test_unknown_nested_key_and_section(tmp_path):
         ("render:\n  n_coarse: [1]\n", "render.n_coarse", "int"),
         ("data: /some/path\n", "data", "mapping"),
         ("optimiser:\n  betas: 0.9\n", "optimiser.betas", "list of float"),
-        ("field:\n  mlp:\n    skips: [a]\n", "field.mlp.skips", "a list of int"),
+        ("field:\n  mlp:\n    skips: [a]\n", "field.mlp.skips[0]", "expects int, got str 'a'"),
+        ("eval:\n  background: 3\n", "eval.background", "str or a list of float"),
+        ("optimiser:\n  lr: .inf\n", "optimiser.lr", "finite"),
     ],
 )
 def test_wrong_type_names_key_file_and_type(tmp_path, text, key, expected):

@@ -3,22 +3,33 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from nerf.cli import make_scene_main as cli_main
+from nerf.scene import build
 from nerf.scene.description import (
     GaussiansVolume,
-    MeshSurface,
+    MeshFile,
     NoiseSpec,
     SceneError,
+    SdfShapeSpec,
+    SdfVolume,
+    ShapeSpec,
+    Sphere,
+    Surface,
+    Torus,
     load_scene_description,
     parse_scene_description,
     resolve,
+    scene_to_dict,
     scene_to_yaml,
 )
+from nerf.scene.shapes import SHAPES
 
 PRESETS = sorted((Path(__file__).parent.parent / "configs" / "scenes").glob("*.yaml"))
 
@@ -46,32 +57,77 @@ def _write(tmp_path: Path, text: str, name: str = "scene.yaml") -> Path:
     [
         (
             MINIMAL + "camera: {radus: 4}\n",
-            ["camera.radus", "unknown key 'radus'", "did you mean 'radius'"],
+            ["unknown key 'camera.radus'", "did you mean 'camera.radius'"],
         ),
         (
             MINIMAL.replace("radius: 0.3", "raduis: 0.3"),
-            ["surfaces[0].raduis", "did you mean 'radius'"],
+            ["unknown key 'surfaces[0].raduis'", "did you mean 'surfaces[0].radius'"],
         ),
         (
             MINIMAL.replace("count: 4", "count: four"),
-            ["volumes[0].count", "expected an integer", "'four'"],
+            ["key 'volumes[0].count' expects int, got str 'four'"],
         ),
         (
             MINIMAL.replace("type: gaussians", "type: gausians"),
-            ["volumes[0].type", "did you mean 'gaussians'"],
+            ["key 'volumes[0].type' has unknown value", "did you mean 'gaussians'"],
         ),
         (
             MINIMAL.replace("integrator: path", "integrator: pathtrace"),
-            ["render.integrator", "'pathtrace'", "did you mean 'path'"],
+            ["key 'render.integrator' has unknown value 'pathtrace'", "did you mean 'path'"],
         ),
-        (MINIMAL + "camera: {resolution: 0}\n", ["camera", "resolution must be >= 1"]),
-        (MINIMAL + "bbox: [[0, 0, 0], [1, 1]]\n", ["bbox[1]", "3 values"]),
-        (MINIMAL + "lights: [{type: point}]\n", ["lights[0]", "missing required key 'position'"]),
-        (MINIMAL + "environment: {type: gradient, top: [1, 1]}\n", ["environment.top"]),
+        (
+            MINIMAL + "camera: {resolution: 0}\n",
+            ["invalid value in 'camera'", "resolution must be >= 1"],
+        ),
+        (
+            MINIMAL + "bbox: [[0, 0, 0], [1, 1]]\n",
+            ["key 'bbox[1]' expects [float, float, float]", "got list [1, 1]"],
+        ),
+        (MINIMAL + "lights: [{type: point}]\n", ["missing required key 'lights[0].position'"]),
+        (MINIMAL + "environment: {type: gradient, top: [1, 1]}\n", ["key 'environment.top'"]),
+        (
+            MINIMAL.replace("material:", "materal:"),
+            ["unknown key 'surfaces[0].materal'", "did you mean 'surfaces[0].material'"],
+        ),
+        (
+            MINIMAL + "  - {radius: 0.2}\n",
+            ["key 'surfaces[1]' needs 'shape'", "'sphere', 'box'"],
+        ),
+        (
+            MINIMAL + "  - {shape: sphere, radius: -1}\n",
+            ["invalid value in 'surfaces[1]'", "radius must be > 0"],
+        ),
+        (
+            MINIMAL + "  - {shape: sphere, transform: {scale: big}}\n",
+            ["key 'surfaces[1].transform.scale' expects float or [float, float, float]"],
+        ),
+        (
+            MINIMAL.replace(
+                "count: 4", "count: 4\n  - {type: sdf, shapes: [{shape: mesh, path: a.obj}]}"
+            ),
+            ["key 'volumes[1].shapes[0].shape' has unknown value 'mesh'", "'cylinder'"],
+        ),
+        (
+            MINIMAL.replace("count: 4", "count: 4\n  - {type: sdf, shapes: [{subdivisions: 4}]}"),
+            ["key 'volumes[1].shapes[0]' needs 'shape'"],
+        ),
+        (
+            MINIMAL.replace(
+                "count: 4", "count: 4\n  - {type: sdf, shapes: [{shape: sphere, subdivisions: 4}]}"
+            ),
+            ["invalid value in 'volumes[1]'", "shapes[0]: subdivisions", "mesh"],
+        ),
+        (
+            MINIMAL.replace(
+                "count: 4",
+                "count: 4\n  - {type: sdf, shapes: [{shape: box, transform: {scale: [1, 2, 1]}}]}",
+            ),
+            ["invalid value in 'volumes[1]'", "uniform scale"],
+        ),
         ("seed: 1\n", ["no volumes and no surfaces"]),
-        ("seed: [1\n", ["invalid YAML", "line"]),
+        ("seed: [1\n", ["malformed YAML at line 2, column 1"]),
         ("", ["empty"]),
-        ("- 1\n- 2\n", ["expected a mapping"]),
+        ("- 1\n- 2\n", ["the top level must be a mapping"]),
     ],
 )
 def test_user_errors_name_the_file_and_the_key(tmp_path, text, fragments):
@@ -91,7 +147,7 @@ def test_missing_file_and_missing_mesh(tmp_path):
     path = _write(
         tmp_path, "render: {integrator: path}\nsurfaces: [{shape: mesh, path: bunny.obj}]\n"
     )
-    with pytest.raises(SceneError, match=r"surfaces\[0\]\.path: no such mesh file"):
+    with pytest.raises(SceneError, match=r"key 'surfaces\[0\]\.path' names no such mesh file"):
         load_scene_description(path)
 
 
@@ -105,9 +161,9 @@ def test_mesh_path_is_relative_to_the_yaml(tmp_path):
         "render: {integrator: path}\nsurfaces: [{shape: mesh, path: meshes/cube.stl, fit: 1.0}]\n",
     )
     scene = load_scene_description(path)
-    surface = scene.surfaces[0]
-    assert isinstance(surface, MeshSurface)
-    assert Path(surface.path) == (tmp_path / "meshes" / "cube.stl").resolve()
+    shape = scene.surfaces[0].shape
+    assert isinstance(shape, MeshFile)
+    assert Path(shape.path) == (tmp_path / "meshes" / "cube.stl").resolve()
 
 
 def test_resolved_description_round_trips_and_is_seeded():
@@ -159,3 +215,62 @@ def test_cli_user_error_is_one_line_exit_2(tmp_path, capsys):
     assert cli_main([str(tmp_path / "missing.yaml"), str(tmp_path / "out")]) == 2
     assert "no such scene file" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_one_shape_family_for_surfaces_and_sdf_volumes():
+    text = (
+        "render: {integrator: path}\n"
+        "surfaces: [{shape: torus, major_radius: 0.4, minor_radius: 0.1, major_sections: 12}]\n"
+        "volumes: [{type: sdf, shapes: [{shape: torus, major_radius: 0.4, minor_radius: 0.1}]}]\n"
+    )
+    scene = parse_scene_description(yaml.safe_load(text), "family.yaml")
+    mesh_torus = scene.surfaces[0].shape
+    (volume,) = scene.volumes
+    assert isinstance(volume, SdfVolume)
+    sdf_torus = volume.shapes[0]
+    assert type(mesh_torus) is type(sdf_torus) is Torus
+    assert dataclasses.replace(mesh_torus, major_sections=48) == sdf_torus
+    # The mesh and the signed distance describe the same torus: mesh vertices lie on the zero
+    # level set (up to the polygonal approximation of the tube, which is exact at the vertices).
+    mesh = build.build_mesh(mesh_torus)
+    distance = build.shape_distance(sdf_torus, torch.as_tensor(mesh.vertices))
+    assert float(distance.abs().max()) < 1e-9
+
+
+def test_icosphere_is_a_sphere():
+    scene = parse_scene_description(
+        yaml.safe_load("render: {integrator: path}\nsurfaces: [{shape: icosphere, radius: 0.3}]\n")
+    )
+    assert scene.surfaces[0] == Surface(shape=Sphere(radius=0.3))
+    assert scene_to_dict(scene)["surfaces"][0]["shape"] == "sphere"
+
+
+def test_shape_flags_match_the_unions_and_the_builders():
+    shapes = typing.get_args(ShapeSpec)
+    sdf_shapes = typing.get_args(SdfShapeSpec)
+    assert set(shapes) == set(SHAPES) and all(cls.MESH for cls in shapes)
+    assert set(sdf_shapes) == {cls for cls in SHAPES if cls.SDF}
+    points = torch.zeros(1, 3, dtype=torch.float64)
+    for cls in sdf_shapes:
+        assert build.shape_distance(cls(), points).shape == (1,)
+        assert len(build.build_mesh(cls()).faces) > 0
+
+
+@pytest.mark.parametrize("preset", PRESETS, ids=[p.stem for p in PRESETS])
+def test_presets_round_trip_through_yaml(preset):
+    scene = load_scene_description(preset)
+    for description in (scene, resolve(scene)):
+        again = parse_scene_description(yaml.safe_load(scene_to_yaml(description)), "again.yaml")
+        assert again == description
+
+
+def test_overrides_of_a_scene_file_are_checked(tmp_path):
+    path = _write(tmp_path, MINIMAL)
+    scene = load_scene_description(path, ["render.spp=3", "camera.views.train=2"])
+    assert scene.render.spp == 3 and scene.camera.views.train == 2
+    with pytest.raises(SceneError, match=r"unknown key 'render\.sp'.*did you mean 'render\.spp'"):
+        load_scene_description(path, ["render.sp=3"])
+    with pytest.raises(
+        SceneError, match=r"with overrides render\.spp=0: invalid value in 'render'"
+    ):
+        load_scene_description(path, ["render.spp=0"])

@@ -1,6 +1,7 @@
 """Procedural scenes and the datasets rendered from them.
 
-Pipeline: a YAML scene description (:mod:`.description`) -> seeded procedural content
+Pipeline: a YAML scene description (:mod:`.description`, made of :mod:`.shapes`,
+:mod:`.surfaces`, :mod:`.volumes`, :mod:`.lights` and :mod:`.rig`) -> seeded procedural content
 (:mod:`.procedural`) -> a ``nerf.reference.Scene`` (:mod:`.build`) -> cameras (:mod:`.rig`) ->
 a Blender-layout dataset on disk (:mod:`.dataset`). :func:`make_dataset` runs it all
 (the ``nerf-make-scene`` command, :func:`nerf.cli.make_scene_main`).

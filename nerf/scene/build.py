@@ -20,36 +20,11 @@ import trimesh
 
 from nerf import reference as ref
 from nerf.cameras import Rays
+from nerf.errors import SceneError
 
 from .dataset import RayRender
-from .description import (
-    BoxSurface,
-    CapsuleSurface,
-    CheckerSpec,
-    CloudVolume,
-    CylinderSurface,
-    DirectionalLightSpec,
-    GaussiansVolume,
-    GradientEnvironment,
-    IcosphereSurface,
-    MaterialSpec,
-    MeshSurface,
-    NoiseSpec,
-    PointLightSpec,
-    SceneDescription,
-    SceneError,
-    SdfBox,
-    SdfCapsule,
-    SdfCylinder,
-    SdfShapeSpec,
-    SdfSphere,
-    SdfTorus,
-    SdfVolume,
-    SurfaceSpec,
-    TorusSurface,
-    Transform,
-    UniformEnvironment,
-)
+from .description import SceneDescription
+from .lights import DirectionalLightSpec, GradientEnvironment, PointLightSpec, UniformEnvironment
 from .procedural import (
     CheckerTexture,
     GaussianBlobs,
@@ -64,6 +39,19 @@ from .procedural import (
     sdf_torus,
     smooth_union,
 )
+from .shapes import (
+    Box,
+    Capsule,
+    Cylinder,
+    MeshFile,
+    SdfShapeSpec,
+    ShapeSpec,
+    Sphere,
+    Torus,
+    Transform,
+)
+from .surfaces import CheckerSpec, MaterialSpec, NoiseSpec
+from .volumes import CloudVolume, GaussiansVolume, SdfVolume
 
 __all__ = [
     "BuiltScene",
@@ -72,6 +60,7 @@ __all__ = [
     "gaussian_blobs",
     "make_render_fn",
     "sdf_volume_distance",
+    "shape_distance",
     "volume_coefficients",
 ]
 
@@ -111,34 +100,34 @@ class BuiltScene:
 # --------------------------------------------------------------------------------------------
 
 
-def build_mesh(spec: SurfaceSpec) -> trimesh.Trimesh:
-    """The world-space triangle mesh of a surface spec (object mesh, then its transform)."""
+def build_mesh(shape: ShapeSpec) -> trimesh.Trimesh:
+    """The world-space triangle mesh of a shape (object mesh, then its transform)."""
     creation = trimesh.creation
-    if isinstance(spec, IcosphereSurface):
-        mesh = creation.icosphere(subdivisions=spec.subdivisions, radius=spec.radius)
-    elif isinstance(spec, BoxSurface):
-        mesh = creation.box(extents=spec.size)
-    elif isinstance(spec, TorusSurface):
+    if isinstance(shape, Sphere):
+        mesh = creation.icosphere(subdivisions=shape.subdivisions, radius=shape.radius)
+    elif isinstance(shape, Box):
+        mesh = creation.box(extents=shape.size)
+    elif isinstance(shape, Torus):
         mesh = creation.torus(
-            spec.major_radius,
-            spec.minor_radius,
-            major_sections=spec.major_sections,
-            minor_sections=spec.minor_sections,
+            shape.major_radius,
+            shape.minor_radius,
+            major_sections=shape.major_sections,
+            minor_sections=shape.minor_sections,
         )
-    elif isinstance(spec, CapsuleSurface):
-        mesh = creation.capsule(height=spec.height, radius=spec.radius, count=[32, 32])
-    elif isinstance(spec, CylinderSurface):
-        mesh = creation.cylinder(radius=spec.radius, height=spec.height, sections=spec.sections)
-    elif isinstance(spec, MeshSurface):
-        mesh = _load_mesh(spec)
-    else:  # pragma: no cover - the loader admits only the classes above
-        raise TypeError(f"unknown surface {type(spec).__name__}")
+    elif isinstance(shape, Capsule):
+        mesh = creation.capsule(height=shape.height, radius=shape.radius, count=[32, 32])
+    elif isinstance(shape, Cylinder):
+        mesh = creation.cylinder(radius=shape.radius, height=shape.height, sections=shape.sections)
+    elif isinstance(shape, MeshFile):
+        mesh = _load_mesh(shape)
+    else:  # pragma: no cover - every shape of the family is a mesh
+        raise TypeError(f"no mesh for shape {type(shape).__name__}")
     mesh = mesh.copy()
-    mesh.apply_transform(spec.transform.matrix())
+    mesh.apply_transform(shape.transform.matrix())
     return mesh
 
 
-def _load_mesh(spec: MeshSurface) -> trimesh.Trimesh:
+def _load_mesh(spec: MeshFile) -> trimesh.Trimesh:
     try:
         loaded = trimesh.load(spec.path, force="mesh")
     except Exception as error:  # trimesh raises many kinds for bad files
@@ -220,30 +209,31 @@ def _to_local(points: torch.Tensor, transform: Transform) -> tuple[torch.Tensor,
     return (points - translate) @ rotation / scale, scale
 
 
-def _primitive_distance(shape: SdfShapeSpec, points: torch.Tensor) -> torch.Tensor:
+def shape_distance(shape: SdfShapeSpec, points: torch.Tensor) -> torch.Tensor:
+    """Signed distance to a shape (its transform applied): ``points (N, 3) -> (N,)``."""
     local, scale = _to_local(points, shape.transform)
     origin = (0.0, 0.0, 0.0)
-    if isinstance(shape, SdfSphere):
+    if isinstance(shape, Sphere):
         d = sdf_sphere(local, origin, shape.radius)
-    elif isinstance(shape, SdfBox):
+    elif isinstance(shape, Box):
         d = sdf_box(local, origin, tuple(0.5 * s for s in shape.size))
-    elif isinstance(shape, SdfTorus):
+    elif isinstance(shape, Torus):
         d = sdf_torus(local, origin, shape.major_radius, shape.minor_radius)
-    elif isinstance(shape, SdfCapsule):
+    elif isinstance(shape, Capsule):
         half = 0.5 * shape.height
         d = sdf_capsule(local, (0.0, 0.0, -half), (0.0, 0.0, half), shape.radius)
-    elif isinstance(shape, SdfCylinder):
+    elif isinstance(shape, Cylinder):
         d = sdf_cylinder(local, origin, shape.radius, 0.5 * shape.height)
-    else:  # pragma: no cover
-        raise TypeError(f"unknown SDF primitive {type(shape).__name__}")
+    else:  # pragma: no cover - the loader admits only shapes with SDF
+        raise TypeError(f"no signed distance for shape {type(shape).__name__}")
     return d * scale
 
 
 def sdf_volume_distance(spec: SdfVolume, points: torch.Tensor) -> torch.Tensor:
-    """Signed distance of the (smooth) union of an SDF volume's primitives: ``(N, 3) -> (N,)``."""
-    distance = _primitive_distance(spec.shapes[0], points)
+    """Signed distance of the (smooth) union of an SDF volume's shapes: ``(N, 3) -> (N,)``."""
+    distance = shape_distance(spec.shapes[0], points)
     for shape in spec.shapes[1:]:
-        distance = smooth_union(distance, _primitive_distance(shape, points), spec.blend)
+        distance = smooth_union(distance, shape_distance(shape, points), spec.blend)
     return distance
 
 
@@ -314,10 +304,10 @@ def build_scene(description: SceneDescription) -> BuiltScene:
             )
         built.media.append(medium)
     surfaces = []
-    for spec in description.surfaces:
-        mesh = build_mesh(spec)
+    for surface in description.surfaces:
+        mesh = build_mesh(surface.shape)
         built.meshes.append(mesh)
-        surfaces.append(ref.Surface(mesh, _material(spec.material)))
+        surfaces.append(ref.Surface(mesh, _material(surface.material)))
     lights = []
     for light in description.lights:
         if isinstance(light, PointLightSpec):
