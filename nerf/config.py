@@ -44,7 +44,7 @@ from nerf.fields.registry import field_kinds
 from nerf.io.atomic import atomic_write_text
 from nerf.render.dense import RenderOptions
 from nerf.render.marching import OccupancyConfig
-from nerf.resources import find_preset
+from nerf.resources import find_preset, missing_file_message
 
 __all__ = [
     "Config",
@@ -159,8 +159,7 @@ class OptimiserConfig:
     grad_clip: float | None = None
     """Clip the global gradient norm to this value; ``null`` disables clipping."""
     fused: bool = True
-    """Use PyTorch's fused Adam kernel (same update, one kernel for all parameters: about 5x
-    faster on large grids)."""
+    """Use PyTorch's fused Adam kernel (the same update, one kernel for all parameters)."""
 
     def __post_init__(self) -> None:
         if not self.lr > 0:
@@ -214,7 +213,7 @@ class TrainLoopConfig:
     """``torch.set_num_threads`` for the run; ``null`` keeps PyTorch's default (physical cores)."""
     retain_memory: bool = True
     """Keep freed memory in the process for the next step (glibc ``mallopt``; see
-    :mod:`nerf.runtime`): no page faults on every step's activations, about 7 % faster."""
+    :mod:`nerf.runtime`): no page faults on every step's activations."""
     deterministic: bool = True
     """``torch.use_deterministic_algorithms`` (warn-only): same seed and threads, same result."""
 
@@ -375,6 +374,9 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
             message names the file (or the override) and the key.
     """
     path = find_preset(path, "train")
+    missing = missing_file_message(path, "train", "config")
+    if missing:
+        raise ConfigError(missing)
     data = schema.read_yaml(path, what="config", error=ConfigError)
     config = config_from_dict(data, str(path))  # errors of the file itself name the file
     source = str(path)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["PRESET_KINDS", "find_preset", "preset_names", "presets_root"]
+__all__ = ["PRESET_KINDS", "find_preset", "missing_file_message", "preset_names", "presets_root"]
 
 PRESET_KINDS = ("train", "scenes")
 """The preset folders: training configs and scene descriptions."""
@@ -48,3 +48,15 @@ def find_preset(name_or_path: str | os.PathLike, kind: str) -> Path:
         return path
     candidate = presets_root() / kind / f"{path.stem}.yaml"
     return candidate if candidate.is_file() else path
+
+
+def missing_file_message(path: str | os.PathLike, kind: str, what: str) -> str | None:
+    """The one-line complaint about a ``what`` file (``config``, ``scene``) that does not exist,
+    naming the presets when ``path`` looks like a preset name; ``None`` when it exists."""
+    path = Path(path)
+    if path.exists():
+        return None
+    if len(path.parts) == 1 and path.suffix in ("", ".yaml"):
+        names = ", ".join(preset_names(kind))
+        return f"{path}: no such {what} file or {what} preset (presets: {names})"
+    return f"{path}: no such {what} file"

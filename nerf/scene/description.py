@@ -45,8 +45,8 @@ import yaml
 
 from nerf import schema
 from nerf.errors import SceneError
+from nerf.resources import find_preset, missing_file_message
 
-from .values import Vec3
 from .lights import (
     DirectionalLightSpec,
     EnvironmentSpec,
@@ -70,6 +70,7 @@ from .shapes import (
     Transform,
 )
 from .surfaces import CheckerSpec, MaterialSpec, NoiseSpec, Surface
+from .values import Vec3
 from .volumes import CloudVolume, GaussianBlobSpec, GaussiansVolume, SdfVolume, VolumeSpec
 
 __all__ = [
@@ -251,7 +252,10 @@ def load_scene_description(
         SceneError: the file is missing, unreadable, not valid YAML, or fails validation. The
             message is one line naming the file (or the override) and the key.
     """
-    path = Path(path)
+    path = find_preset(path, "scenes")
+    missing = missing_file_message(path, "scenes", "scene")
+    if missing:
+        raise SceneError(missing)
     data = schema.read_yaml(path, what="scene", error=SceneError)
     scene = parse_scene_description(data, str(path))  # errors of the file itself name the file
     if overrides:
