@@ -1,4 +1,4 @@
-"""The native MLP kernels (nerf.native) against the PyTorch ops they replace."""
+"""The native MLP kernels (nerf.fields.kernels.native) against the PyTorch ops they replace."""
 
 import os
 import subprocess
@@ -186,7 +186,7 @@ def test_frequency_encode_and_row_dot_do_not_depend_on_the_thread_count():
         assert torch.equal(encoded, results[0][0]) and torch.equal(dot, results[0][1])
 
 
-def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):
+def test_kernels_compile_into_a_fresh_cache_and_a_damaged_entry_is_rebuilt(tmp_path):
     code = "from nerf.fields.kernels import native; print(native.available())"
     env = {**os.environ, "NERF_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
@@ -196,13 +196,6 @@ def test_kernels_compile_into_a_fresh_cache_and_can_be_switched_off(tmp_path):
     stamp = built[0].stat().st_mtime_ns
     again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert again.stdout.strip() == "True" and built[0].stat().st_mtime_ns == stamp  # reused
-    off = subprocess.run(
-        [sys.executable, "-c", code],
-        env={**env, "NERF_NATIVE": "0"},
-        capture_output=True,
-        text=True,
-    )
-    assert off.stdout.strip() == "False"
     built[0].write_bytes(b"not a shared library")  # a damaged cache entry is built again
     rebuilt = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert rebuilt.stdout.strip() == "True", rebuilt.stderr

@@ -7,12 +7,11 @@ import os
 import subprocess
 import sys
 import sysconfig
-import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
-
+import tomllib
 from conftest import REPO
 
 pytestmark = pytest.mark.usefixtures("one_thread")

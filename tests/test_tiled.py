@@ -1,9 +1,6 @@
-"""The tiled AMX pass of the NeRF MLP (nerf.tiled) against float64 module code."""
+"""The tiled AMX pass of the NeRF MLP (nerf.fields.kernels.tiled) against float64 module code."""
 
 import ctypes
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -13,7 +10,7 @@ from nerf import NeRFField, NeRFFieldOptions
 from nerf.fields.kernels import native, tiled
 
 pytestmark = pytest.mark.skipif(
-    not native.amx_available(), reason="no AMX-BF16 on this CPU, no native kernels or NERF_AMX=0"
+    not native.amx_available(), reason="no AMX-BF16 on this CPU, or no native kernels"
 )
 
 
@@ -34,12 +31,12 @@ def _grads(field, run, n, dtype=torch.float32, seed=0):
 
 
 def _module(field, positions, directions):
-    field.options.fused = False
+    field.options.kernel = "module"
     return field(positions, directions)
 
 
 def _autocast(field, positions, directions):
-    field.options.fused = False
+    field.options.kernel = "module"
     with torch.autocast("cpu", dtype=torch.bfloat16):
         return field(positions, directions)
 
@@ -175,58 +172,45 @@ def test_bad_inputs_are_refused():
         tiled.tiled_forward(field, positions.requires_grad_(), directions)
 
 
-def test_a_graph_can_be_back_propagated_twice_and_switches_do_not_strand_it():
+def test_a_graph_can_be_back_propagated_twice_and_a_new_kernel_does_not_strand_it():
     torch.manual_seed(6)
-    field = NeRFField(NeRFFieldOptions(depth=3, width=32, skips=[1], head_width=32))
+    field = NeRFField(NeRFFieldOptions(depth=3, width=32, skips=[1], head_width=32, kernel="amx"))
     positions, directions, w_rgb, w_sigma = _inputs(100)
-    rgb, sigma = tiled.tiled_forward(field, positions, directions)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        rgb, sigma = field(positions, directions)
+    assert _node(rgb) == "_TiledNeRFBackward"
     loss = (rgb * w_rgb).sum() + (sigma * w_sigma).sum()
     first = torch.autograd.grad(loss, list(field.parameters()), retain_graph=True)
-    with native.amx_enabled(False), native.enabled(False):  # the backward runs what ran forward
-        again = torch.autograd.grad(loss, list(field.parameters()))
+    field.options.kernel = "torch"  # the backward runs what ran forward
+    again = torch.autograd.grad(loss, list(field.parameters()))
     for a, b in zip(first, again, strict=True):
         assert torch.equal(a, b)
-
-
-def test_nerf_amx_0_switches_the_tiled_pass_off():
-    code = (
-        "import torch; from nerf import NeRFField, NeRFFieldOptions, native\n"
-        "f = NeRFField(NeRFFieldOptions(depth=2, width=16, skips=[]))\n"
-        "with torch.autocast('cpu', dtype=torch.bfloat16):\n"
-        "    rgb, _ = f(torch.rand(40, 3), torch.rand(40, 3))\n"
-        "node = rgb.grad_fn\n"
-        "while node is not None and 'NeRF' not in type(node).__name__:\n"
-        "    node = node.next_functions[0][0]\n"
-        "print(native.amx_available(), type(node).__name__)\n"
-    )
-    env = {**os.environ, "NERF_AMX": "0"}
-    out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
-    assert out.stdout.split() == ["False", "_FusedNeRFBackward"]
 
 
 def _node(output: torch.Tensor) -> str:
     node = output.grad_fn
     while node is not None and "NeRF" not in type(node).__name__:
-        node = node.next_functions[0][0]
+        node = node.next_functions[0][0] if node.next_functions else None
     return type(node).__name__
 
 
 @pytest.mark.parametrize(
-    ("width", "mode", "expected"),
+    ("width", "kernel", "bf16", "expected"),
     [
-        (128, "auto", "_TiledNeRFBackward"),
-        (160, "auto", "_FusedNeRFBackward"),
-        (160, "always", "_TiledNeRFBackward"),
-        (64, "never", "_FusedNeRFBackward"),
+        (128, "auto", True, "_TiledNeRFBackward"),
+        (160, "auto", True, "_FusedNeRFBackward"),
+        (160, "amx", True, "_TiledNeRFBackward"),
+        (64, "amx", False, "_FusedNeRFBackward"),  # float32: layer by layer
+        (64, "native", True, "_FusedNeRFBackward"),
+        (64, "torch", True, "_FusedNeRFBackward"),
+        (64, "module", True, "NoneType"),
     ],
 )
-def test_the_tiled_option_picks_the_pass(width, mode, expected):
-    field = NeRFField(NeRFFieldOptions(depth=1, width=width, skips=[], head_width=32, tiled=mode))
+def test_the_kernel_option_picks_the_pass(width, kernel, bf16, expected):
+    field = NeRFField(
+        NeRFFieldOptions(depth=1, width=width, skips=[], head_width=32, kernel=kernel)
+    )
     positions, directions, *_ = _inputs(40)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         rgb, _ = field(positions, directions)
     assert _node(rgb) == expected
-    with pytest.raises(ValueError, match="tiled must be"):
-        NeRFField(NeRFFieldOptions(depth=1, width=8, skips=[], tiled="sometimes"))

@@ -5,12 +5,11 @@
 # higher learning rate, and a wall-clock budget that the learning-rate schedule follows.
 # Measured on the blob preset with fixed step counts: 6x128 at lr 2e-3 reached a validation PSNR of
 # 18 dB after 240 steps, this config 22.7 dB after 160 steps.
-# Speed levers, all on by default: bf16 autocast (train.bf16), the fused MLP kernels
-# (field.mlp.fused, with the native C kernels where GCC is present; NERF_NATIVE=0 turns those
-# off), on CPUs with AMX the whole MLP run tile by tile on the matrix units (field.mlp.tiled:
-# auto; NERF_AMX=0 turns it off), fused Adam (optimiser.fused) and memory retention
-# (train.retain_memory): 8.6x (blob) and 11x (solids) the steps per second of the same config in
-# fp32 without them (README, Performance).
+# Speed levers, all on by default: bf16 autocast (train.bf16), the MLP's fast passes
+# (field.mlp.kernel: auto = the fused pass with the native C kernels where GCC is present, and on
+# CPUs with AMX the whole MLP tile by tile on the matrix units; module | torch | native | amx
+# force one), fused Adam (optimiser.fused) and memory retention (train.retain_memory); README,
+# Performance, gives the steps per second with and without them.
 #
 #   nerf-train configs/train/cpu.yaml data.path=data/blob train.max_seconds=240
 seed: 0

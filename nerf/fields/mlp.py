@@ -12,7 +12,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from nerf.fields.encoding import PositionalEncoding
-from nerf.fields.kernels.fused import fused_available, fused_density, fused_forward
+from nerf.fields.kernels.dispatch import check_kernel, fused_pass
+from nerf.fields.kernels.fused import (
+    compute_dtype,
+    fused_available,
+    fused_density,
+    fused_forward,
+)
+from nerf.fields.kernels.tiled import tiled_density, tiled_forward
 from nerf.fields.protocol import FieldBase
 
 __all__ = ["PAPER_NERF_PARAMETERS", "NeRFField", "NeRFFieldOptions"]
@@ -47,16 +54,31 @@ class NeRFFieldOptions:
     """``relu`` (paper) or ``softplus`` (smoother gradients when density starts at zero)."""
     density_bias: float = 0.0
     """Added to the raw density before the activation; negative values start the scene empty."""
-    fused: bool = True
-    """Run forward and backward through the hand-fused kernels of :mod:`nerf.fused` (oneDNN
-    linear + ReLU, no concatenations, one autograd node): the same function, about twice as fast
-    under bf16 autocast. Off: plain module code (also used whenever an input needs a gradient)."""
-    tiled: str = "auto"
-    """Where the CPU has AMX, run fused bf16 calls tile by tile through the whole network
-    (:mod:`nerf.tiled`), recomputing activations instead of storing them: ``auto`` does so for
-    networks at most 128 wide (measured at 65,536 points: 42 ms against 82 layer by layer for
-    4 x 128; but 263 against 217 for the paper's 8 x 256, whose recomputation costs more than the
-    memory traffic it saves), ``always``, ``never``."""
+    kernel: str = "auto"
+    """Which pass runs the network: ``auto``, ``module``, ``torch``, ``native`` or ``amx``.
+
+    * ``module``: the plain ``nn.Module`` code, autograd through every op.
+    * ``torch``: the hand-fused pass (:mod:`nerf.fields.kernels.fused`): oneDNN linear + ReLU,
+      no concatenations, one autograd node for forward and backward; elementwise work as
+      PyTorch ops. Computes the module code's function (in float32 to rounding).
+    * ``native``: the fused pass with its elementwise work (ReLU backward and bias gradients,
+      positional encoding, density head) in the native C kernels
+      (:mod:`nerf.fields.kernels.native`), layer by layer; PyTorch ops where those are not
+      available (:func:`nerf.fields.kernels.native.available`: no GCC, no OpenMP PyTorch, a
+      failed build; a one-line warning says what failed).
+    * ``amx``: under bf16 autocast, the whole network tile by tile on the CPU's AMX units
+      (:mod:`nerf.fields.kernels.tiled`), recomputing activations instead of storing them.
+      Where that cannot run -- float32, a CPU (or Linux kernel) without AMX-BF16, native kernels
+      that did not compile -- it falls back to ``native`` (layer by layer, native kernels where
+      they compiled); a density query whose tiles cannot get their memory does too.
+    * ``auto`` (default): ``amx`` for networks at most
+      :data:`~nerf.fields.kernels.dispatch.AUTO_MAX_WIDTH` wide (``width`` and ``head_width``),
+      ``native`` otherwise (wider networks spend more on the tiles' recomputation than they
+      save in memory traffic; ``nerf-bench`` compares the passes).
+
+    Every value but ``module`` runs the module code where the fused passes do not apply: an
+    input needs a gradient (they give none), a parameter is not float32 on the CPU, or there are
+    no points. Density queries take the fused pass only without autograd."""
 
     @classmethod
     def paper(cls) -> NeRFFieldOptions:
@@ -81,8 +103,7 @@ class NeRFField(FieldBase):
         bad = [s for s in options.skips if not 0 < s < options.depth]
         if bad:
             raise ValueError(f"skip layers must be in 1..{options.depth - 1}, got {bad}")
-        if options.tiled not in ("auto", "always", "never"):
-            raise ValueError(f"tiled must be auto, always or never, got {options.tiled!r}")
+        check_kernel(options.kernel)
         if options.density_activation not in ("relu", "softplus"):
             raise ValueError(
                 f"density_activation must be relu or softplus, got {options.density_activation!r}"
@@ -131,12 +152,24 @@ class NeRFField(FieldBase):
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         """Density ``sigma`` ``(...)`` at ``positions`` ``(..., 3)``."""
-        if self._use_fused(positions) and not torch.is_grad_enabled():
-            return fused_density(self, positions)
+        kernel = self._pass(positions) if not torch.is_grad_enabled() else "module"
+        if kernel == "amx":
+            sigma = tiled_density(self, positions)
+            if sigma is not None:
+                return sigma
+            kernel = "native"  # the tiles could not get their memory: layer by layer
+        if kernel != "module":
+            return fused_density(self, positions, use_native=kernel == "native")
         return self._sigma(self._trunk(positions))
 
-    def _use_fused(self, positions: torch.Tensor, directions: torch.Tensor | None = None) -> bool:
-        return self.options.fused and fused_available(self, positions, directions)
+    def _pass(self, positions: torch.Tensor, directions: torch.Tensor | None = None) -> str:
+        """The pass a call on these inputs runs: ``module``, ``torch``, ``native`` or ``amx``
+        (:attr:`NeRFFieldOptions.kernel`)."""
+        kernel = self.options.kernel
+        if kernel == "module" or not fused_available(self, positions, directions):
+            return "module"
+        widest = max(self.options.width, self.options.head_width)
+        return fused_pass(kernel, widest, compute_dtype())
 
     def forward(
         self, positions: torch.Tensor, directions: torch.Tensor
@@ -145,8 +178,11 @@ class NeRFField(FieldBase):
 
         Returns: ``(rgb (..., 3) in (0, 1), sigma (...) >= 0)``.
         """
-        if self._use_fused(positions, directions):
-            return fused_forward(self, positions, directions)
+        kernel = self._pass(positions, directions)
+        if kernel == "amx":
+            return tiled_forward(self, positions, directions)
+        if kernel != "module":
+            return fused_forward(self, positions, directions, use_native=kernel == "native")
         h = self._trunk(positions)
         sigma = self._sigma(h)
         if self.options.view_dependent:

@@ -18,8 +18,8 @@ from typing import ClassVar, Literal
 
 from nerf.schema import INLINE
 
-from .values import Vec3, check_color
 from .shapes import ShapeSpec
+from .values import Vec3, check_color
 
 __all__ = ["CheckerSpec", "MaterialSpec", "NoiseSpec", "Surface"]
 

@@ -12,8 +12,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from .values import Vec3, check_color
 from .shapes import SdfShapeSpec
+from .values import Vec3, check_color
 
 __all__ = ["CloudVolume", "GaussianBlobSpec", "GaussiansVolume", "SdfVolume", "VolumeSpec"]
 

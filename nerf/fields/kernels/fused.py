@@ -1,10 +1,9 @@
 """A hand-fused forward and backward pass of the NeRF MLP: one autograd node per field call.
 
-Under ``torch.autocast`` a CPU-sized NeRF MLP (4 x 128) spends less than half of its training
-step in matrix products. The rest is memory traffic around them: the skip and colour-head
-concatenations, which autocast promotes to float32 and casts back; bias additions and ReLUs as
-separate passes; and the autograd bookkeeping of some sixty nodes. Measured on 65,536 points
-(2 cores, AMX): the matrix products take 75 ms of a 197 ms step.
+Under ``torch.autocast`` a CPU-sized NeRF MLP spends much of its training step outside its
+matrix products, in memory traffic around them: the skip and colour-head concatenations, which
+autocast promotes to float32 and casts back; bias additions and ReLUs as separate passes; and the
+autograd bookkeeping of dozens of nodes (``nerf-bench`` reports the split).
 
 This module computes the same function with the same parameters, but:
 
@@ -17,14 +16,15 @@ This module computes the same function with the same parameters, but:
   ``sum(G)`` in the same pass (and the density head's gradient folded into the last trunk
   layer's), weight gradients ``G^T X`` per layer, no gradient for the inputs;
 * the elementwise passes -- that ReLU backward, the positional encoding, the density head --
-  run as native kernels (:mod:`nerf.native`) where they compiled, else as PyTorch ops;
+  run as native kernels (:mod:`~nerf.fields.kernels.native`) when the caller asks for them
+  (``use_native``) and they compiled, else as PyTorch ops;
 * ``sigma`` and ``rgb`` are returned in float32 (their activations run in float32).
 
-In bf16 on a CPU with AMX the whole pass runs tile by tile instead (:mod:`nerf.tiled`).
-
-:class:`~nerf.fields.NeRFField` uses it when ``fused`` is set, the inputs need no gradient and
-the tensors live on the CPU; otherwise it runs its module code. In float32 the two agree to
-rounding (``tests/test_fused.py``).
+:class:`~nerf.fields.NeRFField` runs it for ``field.mlp.kernel`` ``torch`` (``use_native``
+false) and ``native`` (true), and for ``auto`` / ``amx`` where the AMX tiles do not run
+(:mod:`~nerf.fields.kernels.dispatch`), when the inputs need no gradient and the tensors live on
+the CPU; otherwise it runs its module code. In float32 the two agree to rounding
+(``tests/test_fused.py``).
 """
 
 from __future__ import annotations
@@ -34,12 +34,13 @@ from typing import TYPE_CHECKING
 import torch
 from torch.autograd.function import once_differentiable
 
-from nerf.fields.kernels import native, tiled
+from nerf.fields.kernels import native
+from nerf.fields.kernels.layers import density_derivative, parameters
 
 if TYPE_CHECKING:
     from nerf.fields.mlp import NeRFField
 
-__all__ = ["fused_available", "fused_density", "fused_forward"]
+__all__ = ["compute_dtype", "fused_available", "fused_density", "fused_forward"]
 
 _HAS_LINEAR_POINTWISE = torch.backends.mkldnn.is_available() and hasattr(
     torch.ops.mkldnn, "_linear_pointwise"
@@ -82,14 +83,15 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: boo
 def _pre_activation_grad(
     grad: torch.Tensor,
     output: torch.Tensor | None,
-    head: tuple[torch.Tensor, torch.Tensor] | None = None,
+    head: tuple[torch.Tensor, torch.Tensor] | None,
+    use_native: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The gradient before a layer's ReLU (``output`` is the ReLU's output; ``None``: no ReLU),
     its column sums (the bias gradient) and, with ``head = (r, w)`` -- a one-output head reading
     ``output`` with weight ``w`` and receiving gradient ``r`` -- that head's share ``r w`` of
     ``grad`` and its weight gradient ``r^T output``. One native pass where available (``grad`` is
-    overwritten), else PyTorch ops."""
-    fused = native.relu_grad_colsum(grad, output, head)
+    overwritten) with ``use_native``, else PyTorch ops."""
+    fused = native.relu_grad_colsum(grad, output, head) if use_native else None
     if fused is not None:
         return fused
     head_grad = None
@@ -103,10 +105,16 @@ def _pre_activation_grad(
     return grad, _column_sum(grad), head_grad
 
 
-def _encode(encoding, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """``encoding(x)`` in ``dtype``: one native pass where available."""
-    encoded = native.frequency_encode(x, encoding.frequencies, encoding.include_input, dtype)
+def _encode(encoding, x: torch.Tensor, dtype: torch.dtype, use_native: bool) -> torch.Tensor:
+    """``encoding(x)`` in ``dtype``: one native pass with ``use_native`` where available."""
+    encoded = None
+    if use_native:
+        encoded = native.frequency_encode(x, encoding.frequencies, encoding.include_input, dtype)
     return encoded if encoded is not None else encoding(x).to(dtype)
+
+
+def _relu_(x: torch.Tensor, use_native: bool) -> torch.Tensor:
+    return native.relu_(x) if use_native else x.relu_()
 
 
 _SUM_BLOCKS = 256
@@ -114,8 +122,7 @@ _SUM_BLOCKS = 256
 
 def _column_sum(grad: torch.Tensor) -> torch.Tensor:
     """``grad.sum(0)``, reduced as blocks of rows first: PyTorch parallelises a reduction over
-    the outer dimension poorly (measured on 65,536 x 256 bf16: 1.7 ms directly, 0.9 ms in
-    256 blocks)."""
+    the outer dimension poorly, and one over blocks of rows well."""
     rows = grad.shape[0]
     whole = rows - rows % _SUM_BLOCKS
     if whole == 0:
@@ -132,9 +139,8 @@ def _weight_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``grad^T x`` (the weight gradient of a layer fed ``x``), as a sum over blocks of rows.
 
     A single ``mm`` of the transposed gradient runs well below oneDNN's rate at that shape when
-    the gradient was just written (measured on 65,536 x 128 bf16, interleaved: 6.5 ms after the
-    ReLU backward against 5.0 ms as 8 batched blocks); one batched product over blocks of rows
-    reads each block where it was written. The blocks' products are added in float32."""
+    the gradient was just written; one batched product over blocks of rows reads each block
+    where it was written. The blocks' products are added in float32."""
     rows = grad.shape[0]
     block = rows // _SPLIT_BLOCKS
     if block < _SPLIT_MIN_ROWS or not (grad.is_contiguous() and x.is_contiguous()):
@@ -181,20 +187,7 @@ class _Weights:
         self.color_out = (cast(field.color_out.weight), cast(field.color_out.bias))
 
 
-def _parameters(field: NeRFField) -> list[torch.nn.Parameter]:
-    """The field's parameters in the order :class:`_FusedNeRF` returns their gradients."""
-    params = []
-    for layer in field.trunk:
-        params += [layer.weight, layer.bias]
-    params += [field.density_head.weight, field.density_head.bias]
-    if field.options.view_dependent:
-        params += [field.feature.weight, field.feature.bias]
-        params += [field.color_hidden.weight, field.color_hidden.bias]
-    params += [field.color_out.weight, field.color_out.bias]
-    return params
-
-
-def _trunk(field: NeRFField, weights: _Weights, encoded: torch.Tensor) -> list[torch.Tensor]:
+def _trunk(weights: _Weights, encoded: torch.Tensor, use_native: bool) -> list[torch.Tensor]:
     """The ReLU outputs of every trunk layer."""
     hidden: list[torch.Tensor] = []
     for i, (w_h, w_e, b) in enumerate(weights.trunk):
@@ -203,42 +196,36 @@ def _trunk(field: NeRFField, weights: _Weights, encoded: torch.Tensor) -> list[t
         elif w_e is None:
             h = _linear(hidden[-1], w_h, b, relu=True)
         else:
-            h = native.relu_(_linear(encoded, w_e, b, relu=False).addmm_(hidden[-1], w_h.t()))
+            h = _linear(encoded, w_e, b, relu=False).addmm_(hidden[-1], w_h.t())
+            h = _relu_(h, use_native)
         hidden.append(h)
     return hidden
 
 
-def _raw_density(weights: _Weights, h: torch.Tensor) -> torch.Tensor:
+def _raw_density(weights: _Weights, h: torch.Tensor, use_native: bool) -> torch.Tensor:
     """The density head's output (before the density bias and activation), in float32."""
     w_d, b_d = weights.density
-    raw = native.row_dot(h, w_d, b_d)
+    raw = native.row_dot(h, w_d, b_d) if use_native else None
     return raw if raw is not None else torch.addmm(b_d, h, w_d.t())[:, 0].float()
-
-
-def _sigma_derivative(field: NeRFField, raw: torch.Tensor) -> torch.Tensor:
-    raw = raw + field.options.density_bias
-    if field.options.density_activation == "relu":
-        return (raw > 0).to(raw.dtype)
-    return torch.sigmoid(raw)
 
 
 class _FusedNeRF(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, positions, directions, field, dtype, *params):
+    def forward(ctx, positions, directions, field, dtype, use_native, *params):
         with torch.autocast("cpu", enabled=False):
             weights = _Weights(field, dtype)
-            encoded = _encode(field.position_encoding, positions, dtype)
-            hidden = _trunk(field, weights, encoded)
+            encoded = _encode(field.position_encoding, positions, dtype, use_native)
+            hidden = _trunk(weights, encoded, use_native)
             h = hidden[-1]
-            raw = _raw_density(weights, h)
+            raw = _raw_density(weights, h, use_native)
             sigma = field.activate_density(raw)
             if weights.view_dependent:
                 w_f, b_f = weights.feature
                 feature = _linear(h, w_f, b_f, relu=False)
                 w_cf, w_cd, b_c = weights.color_hidden
-                dir_encoded = _encode(field.direction_encoding, directions, dtype)
+                dir_encoded = _encode(field.direction_encoding, directions, dtype, use_native)
                 color = _linear(feature, w_cf, b_c, relu=False)
-                native.relu_(color.addmm_(dir_encoded, w_cd.t()))
+                _relu_(color.addmm_(dir_encoded, w_cd.t()), use_native)
                 head_input = color
             else:
                 feature = dir_encoded = None
@@ -247,7 +234,7 @@ class _FusedNeRF(torch.autograd.Function):
             rgb = torch.sigmoid(torch.addmm(b_o, head_input, w_o.t()).float())
         # Unused outputs get None, not zeros: a head nobody reads is not back-propagated.
         ctx.set_materialize_grads(False)
-        ctx.field, ctx.weights, ctx.n_hidden = field, weights, len(hidden)
+        ctx.field, ctx.weights, ctx.use_native = field, weights, use_native
         # Through save_for_backward (not ctx attributes): no output -> node -> output cycle, and
         # in-place edits of the outputs are caught.
         ctx.save_for_backward(raw, feature, dir_encoded, head_input, rgb, encoded, *hidden)
@@ -256,7 +243,7 @@ class _FusedNeRF(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_rgb, grad_sigma):
-        field, weights = ctx.field, ctx.weights
+        field, weights, use_native = ctx.field, ctx.weights, ctx.use_native
         raw, feature, dir_encoded, head_input, rgb, encoded, *hidden = ctx.saved_tensors
         dtype = encoded.dtype
         h = hidden[-1]
@@ -272,15 +259,19 @@ class _FusedNeRF(torch.autograd.Function):
         if grad_rgb is not None:
             grad_logits = (grad_rgb * rgb * (1.0 - rgb)).to(dtype)
             w_o, _ = weights.color_out
-            linear_grads(grad_logits, _pre_activation_grad(grad_logits, None)[1], head_input)
+            bias_logits = _pre_activation_grad(grad_logits, None, None, use_native)[1]
+            linear_grads(grad_logits, bias_logits, head_input)
             grad_head = grad_logits.mm(w_o)
             if weights.view_dependent:
-                grad_color, bias_color, _ = _pre_activation_grad(grad_head, head_input)
+                grad_color, bias_color, _ = _pre_activation_grad(
+                    grad_head, head_input, None, use_native
+                )
                 w_cf, _, _ = weights.color_hidden
                 linear_grads(grad_color, bias_color, feature, dir_encoded)
                 grad_feature = grad_color.mm(w_cf)
                 w_f, _ = weights.feature
-                linear_grads(grad_feature, _pre_activation_grad(grad_feature, None)[1], h)
+                bias_feature = _pre_activation_grad(grad_feature, None, None, use_native)[1]
+                linear_grads(grad_feature, bias_feature, h)
                 grad_h = grad_feature.mm(w_f)
             else:
                 grad_h = grad_head
@@ -291,7 +282,9 @@ class _FusedNeRF(torch.autograd.Function):
         density_head = None  # (gradient, weight), folded into the last trunk layer's pass
         density_slot = -1
         if grad_sigma is not None:
-            grad_raw = grad_sigma * _sigma_derivative(field, raw)
+            grad_raw = grad_sigma * density_derivative(
+                raw, field.options.density_bias, field.options.density_activation
+            )
             w_d, _ = weights.density
             if grad_h is not None:
                 density_head = (grad_raw, w_d)  # the rounded weight the forward pass used
@@ -309,7 +302,7 @@ class _FusedNeRF(torch.autograd.Function):
                 continue
             last = i == len(hidden) - 1
             grad_pre, bias, head_grad = _pre_activation_grad(
-                grad_h, hidden[i], density_head if last else None
+                grad_h, hidden[i], density_head if last else None, use_native
             )
             if last and density_head is not None:
                 grads[density_slot] = head_grad
@@ -325,44 +318,43 @@ class _FusedNeRF(torch.autograd.Function):
         params = [g if g is None else g.float() for g in grads]
         params = [
             g if g is None else g.reshape(p.shape)
-            for g, p in zip(params, _parameters(field), strict=True)
+            for g, p in zip(params, parameters(field), strict=True)
         ]
-        return (None, None, None, None, *params)
+        return (None, None, None, None, None, *params)
 
 
 def fused_forward(
-    field: NeRFField, positions: torch.Tensor, directions: torch.Tensor
+    field: NeRFField, positions: torch.Tensor, directions: torch.Tensor, use_native: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``field(positions, directions)`` through the fused kernels: ``(rgb, sigma)`` in float32.
+    """``field(positions, directions)`` through the fused pass, layer by layer: ``(rgb, sigma)``
+    in float32.
 
     Args:
-        field: a :class:`~nerf.fields.NeRFField`.
+        field: a :class:`~nerf.fields.NeRFField` (:func:`fused_available`).
         positions: ``(..., 3)`` points (no gradient).
         directions: ``(..., 3)`` unit view directions (no gradient).
+        use_native: run the elementwise passes as native kernels where they compiled (else
+            PyTorch ops only).
     """
-    dtype = compute_dtype()
-    if dtype == torch.bfloat16 and tiled.tiled_available(field):
-        return tiled.tiled_forward(field, positions, directions)
     shape = positions.shape[:-1]
     rgb, sigma = _FusedNeRF.apply(
         positions.reshape(-1, 3).float(),
         directions.reshape(-1, 3).float(),
         field,
-        dtype,
-        *_parameters(field),
+        compute_dtype(),
+        use_native,
+        *parameters(field),
     )
     return rgb.reshape(*shape, 3), sigma.reshape(shape)
 
 
-def fused_density(field: NeRFField, positions: torch.Tensor) -> torch.Tensor:
-    """``field.density(positions)`` through the fused kernels, without gradients."""
+def fused_density(field: NeRFField, positions: torch.Tensor, use_native: bool) -> torch.Tensor:
+    """``field.density(positions)`` ``(...)`` through the fused pass, layer by layer, without
+    gradients (``use_native`` as for :func:`fused_forward`)."""
     dtype = compute_dtype()
-    if dtype == torch.bfloat16 and tiled.tiled_available(field):
-        sigma = tiled.tiled_density(field, positions)
-        if sigma is not None:
-            return sigma
     with torch.no_grad(), torch.autocast("cpu", enabled=False):
         weights = _Weights(field, dtype)
-        encoded = _encode(field.position_encoding, positions.reshape(-1, 3).float(), dtype)
-        raw = _raw_density(weights, _trunk(field, weights, encoded)[-1])
+        x = positions.reshape(-1, 3).float()
+        encoded = _encode(field.position_encoding, x, dtype, use_native)
+        raw = _raw_density(weights, _trunk(weights, encoded, use_native)[-1], use_native)
         return field.activate_density(raw).reshape(positions.shape[:-1])

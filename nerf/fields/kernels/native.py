@@ -1,215 +1,61 @@
-"""Native CPU kernels for the fused MLP, compiled from C on first use.
+"""Native CPU kernels for the fused MLP: the Python side of ``csrc/mlp_kernels.c``.
 
-The fused NeRF MLP (:mod:`nerf.fused`) spends its time outside the matrix products in a few
-elementwise passes that PyTorch runs slowly in bfloat16 (measured on 65,536 x 128, 2 cores: 2.6 ms
-for ``threshold_backward`` in isolation, 4-8 ms inside a training step, against 0.75 ms to copy
-the same tensor). ``csrc/mlp_kernels.c`` does that work in one pass each:
+The fused NeRF MLP (:mod:`nerf.fields.kernels.fused`) spends its time outside the matrix
+products in a few elementwise passes that PyTorch runs as several passes over memory in bfloat16
+(a threshold, a cast, a reduction). The C file does that work in one pass each:
 
 * :func:`relu_grad_colsum`: the ReLU backward, in place, and the bias gradient (column sums),
   optionally with a one-output head's gradient folded in;
 * :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix;
 * :func:`relu_` and :func:`row_dot`: an in-place bfloat16 ReLU and a one-output linear layer;
-* :func:`amx_run`: a whole MLP, forward or backward, tile by tile on AMX (:mod:`nerf.tiled`),
-  where the CPU has AMX-BF16 (``NERF_AMX=0`` switches it off).
+* :func:`amx_run`: a whole MLP, forward or backward, tile by tile on AMX
+  (:mod:`nerf.fields.kernels.tiled`), where the CPU has AMX-BF16.
 
-The C file is compiled once per machine (C compiler, flags, CPU and source hash) into a cache
-folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
-``-O3 -march=native`` (AVX-512 where the CPU has it) and GCC's OpenMP, whose runtime (libgomp)
-resolves to the one PyTorch already loaded, so both share one thread pool. Where there is no GCC
-(clang links a second OpenMP runtime, whose spinning workers would compete with PyTorch's), no
-OpenMP PyTorch, or ``NERF_NATIVE=0`` is set, :func:`available` is false and callers use PyTorch
-ops, which compute the same values (``tests/test_native.py``).
+The library is compiled on first use (:mod:`nerf.fields.kernels.build`) and its ABI checked
+against the C file's own declaration (:mod:`nerf.fields.kernels.abi`). Where it is not available
+(:func:`available` is false) every function here returns ``None`` or does the work with PyTorch
+ops, which compute the same values (``tests/test_native.py``). Which pass of the MLP uses these
+kernels is ``field.mlp.kernel`` (:class:`~nerf.fields.NeRFFieldOptions`), not a switch here.
 """
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
-import hashlib
-import os
-import platform
-import shlex
-import shutil
-import subprocess
-import tempfile
 import threading
-import warnings
-from pathlib import Path
 
 import torch
 
+from nerf.fields.kernels import abi, build
+from nerf.fields.kernels.abi import AmxBuffer, AmxLayer
+
 __all__ = [
+    "AMX_BAD_TABLE",
+    "AMX_OUT_OF_MEMORY",
     "AmxBuffer",
     "AmxLayer",
     "amx_available",
-    "amx_enabled",
     "amx_library",
     "amx_run",
     "available",
-    "enabled",
     "frequency_encode",
     "relu_",
     "relu_grad_colsum",
     "row_dot",
 ]
 
-_SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _tried = False
 
 
-def _cache_dir() -> Path:
-    if os.environ.get("NERF_CACHE_DIR"):
-        return Path(os.environ["NERF_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"  # RuntimeError: no home
-    return Path(base) / "nerf"
-
-
-def _cpu_flags() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _openmp_pytorch() -> bool:
-    return "OpenMP" in torch.__config__.parallel_info().split("ATen parallel backend:")[-1]
-
-
-def _compile_flags() -> list[str]:
-    # On x86, -march=native brings AVX-512 where the CPU has it; GCC then still prefers 256-bit
-    # vectors unless told otherwise.
-    x86 = platform.machine() in ("x86_64", "AMD64")
-    arch = ["-march=native", "-mprefer-vector-width=512"] if x86 else []
-    return ["-O3", *arch, "-fopenmp", "-fPIC", "-ffast-math"]
-
-
-_LINK_FLAGS = ["-shared", "-fopenmp", "-lm"]
-
-
-def _compile(compiler: list[str], target: Path) -> None:
-    """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
-    the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
-    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
-        subprocess.run(
-            [*compiler, *_compile_flags(), "-c", str(_SOURCE), "-o", str(obj)],
-            check=True,
-            capture_output=True,
-        )
-        subprocess.run(
-            [*compiler, str(obj), "-o", str(lib), *_LINK_FLAGS], check=True, capture_output=True
-        )
-        os.replace(lib, target)  # atomic: concurrent processes never load a half-written file
-
-
-def _warn(reason: str) -> None:
-    warnings.warn(
-        f"native MLP kernels unavailable ({reason}); using PyTorch ops",
-        RuntimeWarning,
-        stacklevel=4,
-    )
-
-
-def _compiler() -> tuple[list[str], str] | None:
-    """The C compiler's command (``$CC`` may carry arguments, e.g. ``ccache gcc``) and its
-    ``--version`` text; ``None`` where there is none that works."""
-    command = shlex.split(os.environ.get("CC", ""))
-    if not command:
-        found = shutil.which("gcc") or shutil.which("cc")
-        if found is None:
-            return None
-        command = [found]
-    try:
-        version = subprocess.run(
-            [*command, "--version"], capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError) as error:
-        _warn(f"C compiler {' '.join(command)!r} does not run: {error}")
-        return None
-    return command, version
-
-
-def _load() -> ctypes.CDLL | None:
-    if os.environ.get("NERF_NATIVE", "1") == "0" or not _openmp_pytorch():
-        return None
-    found = _compiler()
-    if found is None or not _SOURCE.exists():
-        return None
-    compiler, version = found
-    if "clang" in version.lower():
-        _warn(f"{' '.join(compiler)} is clang, whose OpenMP runtime is not PyTorch's; set CC=gcc")
-        return None
-    key = hashlib.sha256(
-        "\0".join(
-            [_SOURCE.read_text(), *compiler, version, *_compile_flags(), *_LINK_FLAGS, _cpu_flags()]
-        ).encode()
-    ).hexdigest()[:16]
-    try:
-        target = _cache_dir() / f"mlp_kernels-{key}.so"
-    except RuntimeError as error:  # no home directory and no cache variable
-        _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
-        return None
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        if not target.exists():
-            _compile(compiler, target)
-        try:
-            library = ctypes.CDLL(str(target))
-        except OSError:  # a damaged cache entry: build it once more
-            _compile(compiler, target)
-            library = ctypes.CDLL(str(target))
-    except (OSError, subprocess.CalledProcessError) as error:
-        detail = getattr(error, "stderr", b"") or b""
-        detail = detail.decode(errors="replace").strip().splitlines()
-        _warn(detail[-1] if detail else str(error))
-        return None
-    i64, i32, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_void_p
-    for name in ("nerf_relu_grad_colsum_bf16", "nerf_relu_grad_colsum_f32"):
-        getattr(library, name).argtypes = [ptr, ptr, ptr, i64, i64, i32, ptr, ptr, ptr]
-        getattr(library, name).restype = i32
-    library.nerf_relu_bf16.argtypes = [ptr, i64, i32]
-    library.nerf_row_dot_bf16.argtypes = [ptr, ptr, ctypes.c_float, ptr, i64, i64, i32]
-    library.nerf_frequency_encode.argtypes = [ptr, ptr, ptr, i64, i64, i64, i32, i32, i64, i32]
-    library.nerf_frequency_encode.restype = i32
-    library.nerf_amx_init.restype = i32
-    for name in ("nerf_amx_forward", "nerf_amx_backward"):
-        getattr(library, name).argtypes = [ptr, i32, ptr, i32, i64, i64, i32]
-        getattr(library, name).restype = i32
-    return library
-
-
 def _get() -> ctypes.CDLL | None:
     global _library, _tried
-    if _off["native"]:
-        return None
     if not _tried:
         with _lock:
             if not _tried:
-                _library = _load()
+                _library = build.load()
                 _tried = True
     return _library
-
-
-_off = {"native": False, "amx": False}  # switched off by enabled() / amx_enabled()
-
-
-@contextlib.contextmanager
-def _switch(name: str, flag: bool):
-    before, _off[name] = _off[name], not flag
-    try:
-        yield
-    finally:
-        _off[name] = before
-
-
-def enabled(flag: bool):
-    """Use the native kernels (where available) inside the block, or PyTorch ops only."""
-    return _switch("native", flag)
 
 
 def available() -> bool:
@@ -259,12 +105,15 @@ def relu_grad_colsum(
         return None
     n, c = grad.shape
     threads = torch.get_num_threads()
-    partial = torch.zeros(threads, c)
+    floats = library.nerf_relu_grad_colsum_partial_floats(c, threads)  # the kernel's layout
+    if floats < 0:
+        return None
+    partial = torch.zeros(floats)
     r = w = head_partial = None
     if head is not None:
         r = head[0].detach().float().reshape(n).contiguous()
         w = head[1].detach().float().reshape(c).contiguous()
-        head_partial = torch.zeros(threads, c)
+        head_partial = torch.zeros(floats)
     kernel = (
         library.nerf_relu_grad_colsum_bf16
         if dtype == torch.bfloat16
@@ -283,7 +132,9 @@ def relu_grad_colsum(
     )
     if status != 0:  # out of memory for the scratch rows, before anything was written
         return None
-    return grad, partial.sum(0), None if head_partial is None else head_partial.sum(0)
+    # (threads, c) per-thread sums, added here in the order PyTorch adds rows.
+    bias = partial.view(-1, c).sum(0)
+    return grad, bias, None if head_partial is None else head_partial.view(-1, c).sum(0)
 
 
 def relu_(x: torch.Tensor) -> torch.Tensor:
@@ -325,7 +176,7 @@ def frequency_encode(
     columns: int | None = None,
 ) -> torch.Tensor | None:
     """NeRF's positional encoding of ``(n, d)`` float32 points as an ``(n, d (i + 2 L))`` matrix
-    of ``dtype`` (``i = include_input``; layout of :class:`~nerf.encoding.PositionalEncoding`),
+    of ``dtype`` (``i = include_input``; layout of :class:`~nerf.fields.encoding.PositionalEncoding`),
     followed by zero columns up to ``columns`` where given, or ``None`` where the native kernel
     does not apply."""
     library = _get()
@@ -358,49 +209,16 @@ def frequency_encode(
     return out if status == 0 else None  # out of memory for the kernel's tiles
 
 
-class AmxBuffer(ctypes.Structure):
-    """One matrix of a tiled network (``nerf_amx_buffer`` in ``csrc/mlp_kernels.c``)."""
-
-    _fields_ = [
-        ("width", ctypes.c_int32),
-        ("is_f32", ctypes.c_int32),
-        ("data", ctypes.c_void_p),
-        ("grad", ctypes.c_void_p),
-    ]
-
-
-class AmxLayer(ctypes.Structure):
-    """One linear layer of a tiled network (``nerf_amx_layer`` in ``csrc/mlp_kernels.c``)."""
-
-    _fields_ = [
-        ("out", ctypes.c_int32),
-        ("n_out", ctypes.c_int32),
-        ("relu", ctypes.c_int32),
-        ("n_in", ctypes.c_int32),
-        ("inputs", ctypes.c_int32 * 2),
-        ("wf", ctypes.c_void_p * 2),
-        ("wb", ctypes.c_void_p * 2),
-        ("bias", ctypes.c_void_p),
-        ("grad_w", ctypes.c_void_p * 2),
-        ("grad_b", ctypes.c_void_p),
-    ]
-
-
 _amx_ready: bool | None = None
 
 
-def amx_enabled(flag: bool):
-    """Use the tiled AMX pass (where available) inside the block, or the layer-at-a-time one."""
-    return _switch("amx", flag)
-
-
 def amx_available() -> bool:
-    """Whether the tiled AMX network pass (:mod:`nerf.tiled`) can run: the kernels are loaded,
-    were compiled for a CPU with AMX-BF16, the Linux kernel grants the tile state, and
-    ``NERF_AMX`` is not ``0``."""
+    """Whether the tiled AMX network pass (:mod:`nerf.fields.kernels.tiled`) can run: the
+    kernels are loaded, were compiled for a CPU with AMX-BF16, and the Linux kernel grants the
+    tile state."""
     global _amx_ready
     library = _get()
-    if library is None or _off["amx"] or os.environ.get("NERF_AMX", "1") == "0":
+    if library is None:
         return False
     if _amx_ready is None:
         with _lock:
@@ -415,7 +233,10 @@ def amx_library() -> ctypes.CDLL | None:
     return _get() if amx_available() else None
 
 
-AMX_OUT_OF_MEMORY, AMX_BAD_TABLE = -1, -2
+AMX_OUT_OF_MEMORY = abi.CONSTANTS["AMX_OUT_OF_MEMORY"]
+"""Status of :func:`amx_run`: out of memory for its scratch, nothing written."""
+AMX_BAD_TABLE = abi.CONSTANTS["AMX_BAD_TABLE"]
+"""Status of :func:`amx_run`: the buffer / layer table was declined."""
 
 
 def amx_run(

@@ -1,22 +1,23 @@
 """The NeRF MLP tile by tile on AMX: the whole network, forward and backward, in two native calls.
 
-The layer-at-a-time pass (:mod:`nerf.fused`) runs each product at oneDNN's rate for its shape,
-but at NeRF's widths every product reads and writes a matrix far larger than the caches (the
-4 x 128 MLP's training pass on 65,536 points moves some 400 MiB through memory for 26 GFLOP), so
-memory, not the matrix units, sets its speed. ``nerf_amx_forward`` / ``nerf_amx_backward``
-(``csrc/mlp_kernels.c``) instead take 128 rows at a time through every layer while they sit in
-L2, on the CPU's AMX tiles. The forward pass writes only the network's outputs; the backward pass
-recomputes a tile's hidden activations where it needs them, then takes its gradients from the
-outputs down to the encoding without leaving L2. The matrix units have time to spare (measured:
-5.4 TFLOP/s peak on this machine's two cores), memory has not: recomputing the forward pass costs
-about 7 ms per 65,536 points, storing and re-reading the activations about 20.
+The layer-at-a-time pass (:mod:`~nerf.fields.kernels.fused`) runs each product at oneDNN's rate
+for its shape, but at NeRF's widths every product reads and writes a matrix far larger than the
+caches, so memory traffic, not the matrix units, sets its speed. ``nerf_amx_forward`` /
+``nerf_amx_backward`` (``csrc/mlp_kernels.c``) instead take :data:`TILE_ROWS` rows at a time
+through every layer while they sit in L2, on the CPU's AMX tiles. The forward pass writes only the
+network's outputs; the backward pass recomputes a tile's hidden activations where it needs them,
+then takes its gradients from the outputs down to the encoding without leaving L2. The trade:
+the matrix units have arithmetic to spare, memory bandwidth has not, so recomputing the forward
+pass costs less than storing and re-reading the activations for narrow networks (for wide ones
+the recomputation dominates; :data:`~nerf.fields.kernels.dispatch.AUTO_MAX_WIDTH`).
 
-It computes what :mod:`nerf.fused` computes under bf16 autocast -- bf16 products accumulated in
+It computes what the fused pass computes under bf16 autocast -- bf16 products accumulated in
 float32, activations and gradients rounded to bf16 between layers, the density head and the
 colour logits in float32 -- for any width, depth and skip layers (widths are zero-padded to
-multiples of 32 inside, rows to a multiple of 32). :func:`nerf.fused.fused_forward` hands its
-bf16 calls here where :func:`nerf.native.amx_available` (an AMX-BF16 CPU, the native kernels
-compiled, ``NERF_AMX`` not ``0``); ``tests/test_tiled.py`` checks it against float64 module code.
+multiples of 32 inside, rows to a multiple of 32). :class:`~nerf.fields.NeRFField` runs it for
+``field.mlp.kernel`` ``amx`` / ``auto`` (:mod:`~nerf.fields.kernels.dispatch`) where
+:func:`~nerf.fields.kernels.native.amx_available` (an AMX-BF16 CPU, the native kernels
+compiled); ``tests/test_tiled.py`` checks it against float64 module code.
 """
 
 from __future__ import annotations
@@ -27,16 +28,17 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from nerf.fields.kernels import native
+from nerf.fields.kernels.layers import density_derivative, linear_layers, parameters
 
 if TYPE_CHECKING:
     from nerf.fields.mlp import NeRFField
 
-__all__ = ["tiled_available", "tiled_density", "tiled_forward"]
+__all__ = ["TILE_ROWS", "tiled_density", "tiled_forward"]
 
 TILE_ROWS = 128
-"""Rows per tile (a multiple of 32). The activations, gradients and weight-gradient partials of
-one tile of the 4 x 128 network take about 1 MiB of a core's 2 MiB L2; measured on 65,536
-points, 128 to 512 rows run within 10 % of each other, 1,024 twice as slow."""
+"""Rows per tile (a multiple of 32): small enough that one tile's activations, gradients and
+weight-gradient partials of a CPU-sized network stay in a core's L2, large enough that the
+matrix units see long products (``nerf-bench`` measures the choice)."""
 
 _ALIGN = 32  # AMX tiles: 16 rows x 32 bf16; two tiles per block of output columns
 
@@ -205,23 +207,6 @@ class _Network:
         return out
 
 
-AUTO_MAX_WIDTH = 128
-"""``tiled: auto`` takes networks whose widest layer is at most this wide (see
-:attr:`~nerf.fields.NeRFFieldOptions.tiled`)."""
-
-
-def tiled_available(field: NeRFField) -> bool:
-    """Whether a fused bf16 call of ``field`` goes through :func:`tiled_forward`: its
-    ``tiled`` option asks for it and the pass can run here
-    (:func:`nerf.native.amx_available`)."""
-    mode = field.options.tiled
-    if mode == "never" or (
-        mode == "auto" and max(field.options.width, field.options.head_width) > AUTO_MAX_WIDTH
-    ):
-        return False
-    return native.amx_available()
-
-
 def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     x = x.reshape(-1, 3).float().contiguous()
     if x.shape[0] == rows:
@@ -250,19 +235,19 @@ class _TiledNeRF(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_rgb, grad_sigma):
-        from nerf.fields.kernels.fused import _parameters, _sigma_derivative
-
         field, net = ctx.field, ctx.net
         raw, rgb = ctx.saved_tensors
         if grad_rgb is None and grad_sigma is None:
-            return (None, None, None, *[None] * len(_parameters(field)))
+            return (None, None, None, *[None] * len(parameters(field)))
         n = raw.shape[0]
         grads = {"density": torch.zeros(net.rows, 1), "logits": torch.zeros(net.rows, 3)}
         unused = set()  # parameters that feed only an output nobody reads get no gradient
         if grad_sigma is None:
             unused.add(field.density_head)
         else:
-            grads["density"][:n, 0] = grad_sigma * _sigma_derivative(field, raw)
+            grads["density"][:n, 0] = grad_sigma * density_derivative(
+                raw, field.options.density_bias, field.options.density_activation
+            )
         color = [field.feature, field.color_hidden] if field.options.view_dependent else []
         color.append(field.color_out)
         if grad_rgb is None:
@@ -271,7 +256,7 @@ class _TiledNeRF(torch.autograd.Function):
             grads["logits"][:n] = grad_rgb * rgb * (1.0 - rgb)
         by_module = net.backward(grads)
         params = []
-        for module in [*field.trunk, field.density_head, *color]:  # _parameters' order
+        for module in linear_layers(field):  # the order of parameters(field)
             params += [None, None] if module in unused else list(by_module[module])
         return (None, None, None, *params)
 
@@ -287,8 +272,6 @@ def tiled_forward(
         positions: ``(..., 3)`` points.
         directions: ``(..., 3)`` unit view directions, one per point.
     """
-    from nerf.fields.kernels.fused import _parameters
-
     if positions.shape[-1:] != (3,) or directions.shape != positions.shape:
         raise ValueError(
             f"positions and directions must both be (..., 3) of one shape, got "
@@ -298,7 +281,7 @@ def tiled_forward(
         raise ValueError("the tiled pass gives no gradient for its inputs; use the module code")
     shape = positions.shape[:-1]
     rgb, sigma = _TiledNeRF.apply(
-        positions.reshape(-1, 3), directions.reshape(-1, 3), field, *_parameters(field)
+        positions.reshape(-1, 3), directions.reshape(-1, 3), field, *parameters(field)
     )
     return rgb.reshape(*shape, 3), sigma.reshape(shape)
 

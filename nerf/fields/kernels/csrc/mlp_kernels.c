@@ -1,5 +1,5 @@
 /*
- * Native CPU kernels for the fused NeRF MLP (nerf/fused.py): the elementwise work between its
+ * Native CPU kernels for the fused NeRF MLP (nerf/fields/kernels/fused.py): the elementwise work between its
  * matrix products, done in one pass over memory where PyTorch needs several.
  *
  * - nerf_relu_grad_colsum_*: the ReLU backward (grad = out > 0 ? grad : 0, in place) and the
@@ -21,6 +21,7 @@
  * library), sized by the caller to torch.get_num_threads().
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -31,6 +32,126 @@
 #include <immintrin.h>
 #define HAVE_AVX512_BF16 1
 #endif
+
+/*
+ * The ABI: the one declaration of everything Python calls or fills in
+ * (nerf/fields/kernels/abi.py reads it from the built library and declares nothing itself).
+ *
+ * - NERF_EXPORTS lists every exported function: return type, name, argument types. It declares
+ *   the prototypes below, so a definition that drifts from the table does not compile, and
+ *   nerf_abi_functions() exports it as text, one "return|name|(arguments)" line per function,
+ *   from which Python builds every ctypes restype and argtypes.
+ * - NERF_STRUCTS / NERF_FIELDS list the structures Python fills in and their fields, in order;
+ *   NERF_CONSTANTS the status codes Python tells apart. nerf_abi_layout() exports each
+ *   structure's sizeof, each field's offsetof and size, and each constant's value; Python checks
+ *   its ctypes mirrors against them when it loads the library and does not use a library that
+ *   disagrees.
+ * - NERF_ABI_VERSION changes whenever the meaning of an export changes without its types or
+ *   layout changing (Python refuses any other version). nerf_abi_version and nerf_abi_functions
+ *   keep their signatures in every version: Python calls them before it has read the table.
+ *
+ * Scratch that Python allocates for a kernel is sized by the kernel's own *_floats export.
+ */
+#define NERF_ABI_VERSION 1
+
+#define AMX_MAX_INPUTS 2
+#define AMX_OUT_OF_MEMORY (-1)
+#define AMX_BAD_TABLE (-2)
+
+/* One matrix of a tiled network (see the AMX section below). */
+typedef struct {
+    int32_t width;     /* columns */
+    int32_t is_f32;    /* 1: float32 network output, 0: bf16 */
+    void *data;        /* (rows, width), or NULL: per-thread tile scratch */
+    const float *grad; /* float32 outputs: (rows, width) gradient, for the backward pass */
+} nerf_amx_buffer;
+
+/* One linear layer of a tiled network (see the AMX section below). */
+typedef struct {
+    int32_t out, n_out, relu, n_in;
+    int32_t in[AMX_MAX_INPUTS];
+    const uint16_t *wf[AMX_MAX_INPUTS];
+    const uint16_t *wb[AMX_MAX_INPUTS];
+    const float *bias;
+    float *grad_w[AMX_MAX_INPUTS];
+    float *grad_b;
+} nerf_amx_layer;
+
+#define NERF_EXPORTS(X)                                                                           \
+    X(int, nerf_abi_version, (void))                                                              \
+    X(const char *, nerf_abi_functions, (void))                                                   \
+    X(int, nerf_abi_layout, (int, const char **, const char **, int64_t *, int64_t *))            \
+    X(int64_t, nerf_relu_grad_colsum_partial_floats, (int64_t, int))                              \
+    X(int, nerf_relu_grad_colsum_bf16,                                                            \
+      (uint16_t *, const uint16_t *, float *, int64_t, int64_t, int, const float *,              \
+       const float *, float *))                                                                   \
+    X(int, nerf_relu_grad_colsum_f32,                                                             \
+      (float *, const float *, float *, int64_t, int64_t, int, const float *, const float *,      \
+       float *))                                                                                  \
+    X(int, nerf_relu_bf16, (uint16_t *, int64_t, int))                                            \
+    X(int, nerf_row_dot_bf16, (const uint16_t *, const float *, float, float *, int64_t, int64_t, \
+                               int))                                                              \
+    X(int, nerf_frequency_encode, (const float *, void *, const float *, int64_t, int64_t,        \
+                                   int64_t, int, int, int64_t, int))                              \
+    X(int, nerf_amx_init, (void))                                                                 \
+    X(int, nerf_amx_forward, (const nerf_amx_buffer *, int, const nerf_amx_layer *, int, int64_t, \
+                              int64_t, int))                                                      \
+    X(int, nerf_amx_backward,                                                                     \
+      (const nerf_amx_buffer *, int, nerf_amx_layer *, int, int64_t, int64_t, int))
+
+#define NERF_STRUCTS(X) X(nerf_amx_buffer) X(nerf_amx_layer)
+
+#define NERF_FIELDS(X)                                                                            \
+    X(nerf_amx_buffer, width)                                                                     \
+    X(nerf_amx_buffer, is_f32)                                                                    \
+    X(nerf_amx_buffer, data)                                                                      \
+    X(nerf_amx_buffer, grad)                                                                      \
+    X(nerf_amx_layer, out)                                                                        \
+    X(nerf_amx_layer, n_out)                                                                      \
+    X(nerf_amx_layer, relu)                                                                       \
+    X(nerf_amx_layer, n_in)                                                                       \
+    X(nerf_amx_layer, in)                                                                         \
+    X(nerf_amx_layer, wf)                                                                         \
+    X(nerf_amx_layer, wb)                                                                         \
+    X(nerf_amx_layer, bias)                                                                       \
+    X(nerf_amx_layer, grad_w)                                                                     \
+    X(nerf_amx_layer, grad_b)
+
+#define NERF_CONSTANTS(X) X(AMX_MAX_INPUTS) X(AMX_OUT_OF_MEMORY) X(AMX_BAD_TABLE)
+
+#define NERF_DECLARE(ret, name, args) ret name args;
+NERF_EXPORTS(NERF_DECLARE)
+
+int nerf_abi_version(void) { return NERF_ABI_VERSION; }
+
+#define NERF_DESCRIBE(ret, name, args) #ret "|" #name "|" #args "\n"
+static const char abi_functions[] = NERF_EXPORTS(NERF_DESCRIBE);
+
+const char *nerf_abi_functions(void) { return abi_functions; }
+
+typedef struct {
+    const char *group, *name; /* structure and field ("" for the structure), or "constant" */
+    int64_t value, size;      /* offsetof and size; sizeof; the constant's value */
+} abi_entry;
+
+#define NERF_STRUCT_ENTRY(T) {#T, "", (int64_t)sizeof(T), (int64_t)sizeof(T)},
+#define NERF_FIELD_ENTRY(T, F) {#T, #F, (int64_t)offsetof(T, F), (int64_t)sizeof(((T *)0)->F)},
+#define NERF_CONSTANT_ENTRY(C) {"constant", #C, (int64_t)(C), 0},
+static const abi_entry abi_layout[] = {NERF_STRUCTS(NERF_STRUCT_ENTRY) NERF_FIELDS(
+    NERF_FIELD_ENTRY) NERF_CONSTANTS(NERF_CONSTANT_ENTRY)};
+
+/* Entry `index` of the layout table: 0, or -1 past its end. */
+int nerf_abi_layout(int index, const char **group, const char **name, int64_t *value,
+                    int64_t *size)
+{
+    if (index < 0 || (size_t)index >= sizeof abi_layout / sizeof abi_layout[0])
+        return -1;
+    *group = abi_layout[index].group;
+    *name = abi_layout[index].name;
+    *value = abi_layout[index].value;
+    *size = abi_layout[index].size;
+    return 0;
+}
 
 #define ROW_BLOCK 256
 
@@ -102,12 +223,28 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
  *     grad[i, c] = out[i, c] > 0 ? grad[i, c] + r[i] w[c] : 0,   partial[t, c] += grad[i, c]
  *
  * (out > 0 here includes NaN: see KEEP below.)
- * grad, out: (rows, cols) row-major; partial: (threads, cols) float32, zeroed. out == NULL: no
+ * grad, out: (rows, cols) row-major; partial: (threads, cols) float32, zeroed, of
+ * nerf_relu_grad_colsum_partial_floats(cols, threads) floats (the caller sums its rows; so does
+ * wpartial's). out == NULL: no
  * ReLU (only the column sums). r, w (optional, float32, rows and cols long): a rank-one term
  * added first -- the gradient that a one-output head (NeRF's density) sends back into this
  * layer's output -- and then wpartial[t, c] += r[i] out[i, c], that head's weight gradient, read
  * from the same pass over out.
  */
+/* The row of a (threads, cols) partial-sum array that thread t accumulates into. */
+static inline float *partial_row(float *partial, int t, int64_t cols)
+{
+    return partial + (int64_t)t * cols;
+}
+
+/* Floats of each partial-sum array of nerf_relu_grad_colsum_*, or -1 for invalid sizes. */
+int64_t nerf_relu_grad_colsum_partial_floats(int64_t cols, int threads)
+{
+    if (cols < 1 || threads < 1)
+        return -1;
+    return (int64_t)threads * cols;
+}
+
 #define RELU_GRAD_COLSUM(NAME, T, LOAD, KEEP, ZERO, STORE_ROW)                                   \
     int NAME(T *grad, const T *out, float *partial, int64_t rows, int64_t cols, int threads,     \
              const float *r, const float *w, float *wpartial)                                  \
@@ -122,8 +259,8 @@ static inline void thread_rows(int64_t rows, int64_t *lo, int64_t *hi, int *thre
             int64_t lo, hi;                                                                    \
             int t;                                                                             \
             thread_rows(rows, &lo, &hi, &t);                                                   \
-            float *total = partial + (int64_t)t * cols;                                        \
-            float *wtotal = wpartial ? wpartial + (int64_t)t * cols : NULL;                    \
+            float *total = partial_row(partial, t, cols);                                      \
+            float *wtotal = wpartial ? partial_row(wpartial, t, cols) : NULL;                  \
             float *block = scratch + (int64_t)t * 3 * cols, *wblock = block + cols;            \
             float *row = wblock + cols;                                                        \
             for (int64_t r0 = lo; r0 < hi; r0 += ROW_BLOCK) {                                  \
@@ -293,7 +430,7 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
 /*
  * A whole MLP, forward and backward, tile by tile on AMX (Intel's bf16 matrix units).
  *
- * The layer-at-a-time pass (nerf/fused.py) streams every activation through memory between
+ * The layer-at-a-time pass (nerf/fields/kernels/fused.py) streams every activation through memory between
  * products; at NeRF's widths (128) that traffic, not the arithmetic, sets its speed. Here a tile
  * of `tile_rows` rows goes through every layer while it sits in L2: each product reads the
  * previous layer's output where it was just written. Hidden activations live in per-thread tile
@@ -335,25 +472,6 @@ int nerf_frequency_encode(const float *x, void *out, const float *freqs, int64_t
 #include <sys/syscall.h>
 #include <unistd.h>
 #endif
-
-#define AMX_MAX_INPUTS 2
-
-typedef struct {
-    int32_t width;   /* columns */
-    int32_t is_f32;  /* 1: float32 network output, 0: bf16 */
-    void *data;      /* (rows, width), or NULL: per-thread tile scratch */
-    const float *grad; /* float32 outputs: (rows, width) gradient, for the backward pass */
-} nerf_amx_buffer;
-
-typedef struct {
-    int32_t out, n_out, relu, n_in;
-    int32_t in[AMX_MAX_INPUTS];
-    const uint16_t *wf[AMX_MAX_INPUTS];
-    const uint16_t *wb[AMX_MAX_INPUTS];
-    const float *bias;
-    float *grad_w[AMX_MAX_INPUTS];
-    float *grad_b;
-} nerf_amx_layer;
 
 #ifdef HAVE_AMX
 #define ARCH_REQ_XCOMP_PERM 0x1023
@@ -659,7 +777,6 @@ static void amx_layer_backward(const amx_view *v, const nerf_amx_layer *L, int64
 
 /* 0 for a valid table, else AMX_BAD_TABLE. Walks the layers in order: every input must be
    the caller's data or an earlier layer's output, and no buffer is written twice. */
-#define AMX_BAD_TABLE (-2)
 static int amx_check(const nerf_amx_buffer *bufs, int n_bufs, const nerf_amx_layer *layers,
                      int n_layers, int64_t rows, int64_t tile_rows, int threads, int backward)
 {

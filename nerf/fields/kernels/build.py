@@ -1,0 +1,147 @@
+"""Compiling and loading the native kernels (``csrc/mlp_kernels.c``).
+
+The C file is compiled once per machine (C compiler, flags, CPU features and source hash) into a
+cache folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
+``-O3 -march=native`` (AVX-512 where the CPU has it) and GCC's OpenMP, whose runtime (libgomp)
+resolves to the one PyTorch already loaded, so both share one thread pool. The compiled library
+is written atomically, and a cache entry that does not load is built again. Before anything
+calls it, :func:`nerf.fields.kernels.abi.bind` checks its ABI against the Python side.
+
+Where there is no GCC (clang links a second OpenMP runtime, whose spinning workers would compete
+with PyTorch's), no OpenMP PyTorch, the compilation fails or the ABI disagrees, :func:`load`
+returns ``None`` with a one-line :class:`RuntimeWarning` saying why, and callers use PyTorch ops.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+
+from nerf.fields.kernels import abi
+from nerf.runtime import cpu_flags
+
+__all__ = ["SOURCE", "load"]
+
+SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
+"""The C source of the kernels."""
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("NERF_CACHE_DIR"):
+        return Path(os.environ["NERF_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"  # RuntimeError: no home
+    return Path(base) / "nerf"
+
+
+def _openmp_pytorch() -> bool:
+    return "OpenMP" in torch.__config__.parallel_info().split("ATen parallel backend:")[-1]
+
+
+def _compile_flags() -> list[str]:
+    # On x86, -march=native brings AVX-512 where the CPU has it; GCC then still prefers 256-bit
+    # vectors unless told otherwise.
+    x86 = platform.machine() in ("x86_64", "AMD64")
+    arch = ["-march=native", "-mprefer-vector-width=512"] if x86 else []
+    return ["-O3", *arch, "-fopenmp", "-fPIC", "-ffast-math"]
+
+
+_LINK_FLAGS = ["-shared", "-fopenmp", "-lm"]
+
+
+def _compile(compiler: list[str], target: Path) -> None:
+    """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
+    the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
+        subprocess.run(
+            [*compiler, *_compile_flags(), "-c", str(SOURCE), "-o", str(obj)],
+            check=True,
+            capture_output=True,
+        )
+        subprocess.run(
+            [*compiler, str(obj), "-o", str(lib), *_LINK_FLAGS], check=True, capture_output=True
+        )
+        os.replace(lib, target)  # atomic: concurrent processes never load a half-written file
+
+
+def _warn(reason: str) -> None:
+    warnings.warn(
+        f"native MLP kernels unavailable ({reason}); using PyTorch ops",
+        RuntimeWarning,
+        stacklevel=5,
+    )
+
+
+def _compiler() -> tuple[list[str], str] | None:
+    """The C compiler's command (``$CC`` may carry arguments, e.g. ``ccache gcc``) and its
+    ``--version`` text; ``None`` where there is none that works."""
+    command = shlex.split(os.environ.get("CC", ""))
+    if not command:
+        found = shutil.which("gcc") or shutil.which("cc")
+        if found is None:
+            return None
+        command = [found]
+    try:
+        version = subprocess.run(
+            [*command, "--version"], capture_output=True, text=True, check=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        _warn(f"C compiler {' '.join(command)!r} does not run: {error}")
+        return None
+    return command, version
+
+
+def _cache_key(compiler: list[str], version: str) -> str:
+    flags = " ".join(sorted(cpu_flags())) or platform.processor()
+    parts = [SOURCE.read_text(), *compiler, version, *_compile_flags(), *_LINK_FLAGS, flags]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+
+
+def load() -> ctypes.CDLL | None:
+    """Compile (once per cache key) and load the kernels, their ABI checked and their functions
+    declared; ``None`` (with a one-line warning where something is wrong) where they cannot be
+    used."""
+    if not _openmp_pytorch():
+        return None
+    found = _compiler()
+    if found is None or not SOURCE.exists():
+        return None
+    compiler, version = found
+    if "clang" in version.lower():
+        _warn(f"{' '.join(compiler)} is clang, whose OpenMP runtime is not PyTorch's; set CC=gcc")
+        return None
+    try:
+        target = _cache_dir() / f"mlp_kernels-{_cache_key(compiler, version)}.so"
+    except RuntimeError as error:  # no home directory and no cache variable
+        _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
+        return None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not target.exists():
+            _compile(compiler, target)
+        try:
+            library = ctypes.CDLL(str(target))
+        except OSError:  # a damaged cache entry: build it once more
+            _compile(compiler, target)
+            library = ctypes.CDLL(str(target))
+    except (OSError, subprocess.CalledProcessError) as error:
+        detail = getattr(error, "stderr", b"") or b""
+        detail = detail.decode(errors="replace").strip().splitlines()
+        _warn(detail[-1] if detail else str(error))
+        return None
+    try:
+        abi.bind(library)
+    except RuntimeError as error:
+        _warn(f"ABI mismatch with {target.name}: {error}")
+        return None
+    return library
