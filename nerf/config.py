@@ -8,7 +8,7 @@ literal under it), which is the reference documentation of the YAML key of the s
     sampling    SamplingConfig    how training rays are drawn from the images
     field       FieldConfig       which radiance field (``kind``) and its options
     render      RenderOptions     samples per ray, near/far, background (nerf.render)
-    occupancy   OccupancyConfig   empty-space skipping with an occupancy grid (nerf.occupancy)
+    occupancy   OccupancyConfig   empty-space skipping with an occupancy grid (nerf.render.occupancy)
     optimiser   OptimiserConfig   Adam and gradient clipping
     schedule    ScheduleConfig    the learning-rate curve over the run
     train       TrainLoopConfig   when to stop (steps and/or seconds), losses, bf16, threads
@@ -130,17 +130,17 @@ class SamplingConfig:
 
 @dataclass
 class FieldConfig:
-    """The radiance field(s). ``kind`` picks a builder from ``nerf.models``; each kind reads its
+    """The radiance field(s). ``kind`` picks a builder from ``nerf.fields.registry``; each kind reads its
     own options section (``mlp`` for ``kind: mlp``)."""
 
     kind: str = "mlp"
-    """Registered field kind (see ``nerf.models.field_kinds()``); ``mlp`` is the NeRF MLP."""
+    """Registered field kind (see ``nerf.fields.registry.field_kinds()``); ``mlp`` is the NeRF MLP."""
     separate_fine: bool = True
     """Train a second network for the fine pass (the paper); ``false`` shares one network."""
     mlp: NeRFFieldOptions = field(default_factory=NeRFFieldOptions)
-    """Options of the NeRF MLP (``nerf.fields.NeRFFieldOptions``)."""
+    """Options of the NeRF MLP (``nerf.fields.mlp.NeRFFieldOptions``)."""
     grid: GridFieldOptions = field(default_factory=GridFieldOptions)
-    """Options of the voxel-grid field for ``kind: grid`` (``nerf.grid_fields.GridFieldOptions``);
+    """Options of the voxel-grid field for ``kind: grid`` (``nerf.fields.grid.GridFieldOptions``);
     its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
 
 
@@ -313,7 +313,7 @@ class Config:
     render: RenderOptions = dataclasses.field(
         default_factory=lambda: RenderOptions(background="random")
     )
-    """Sampling along rays and compositing during training (``nerf.render.RenderOptions``);
+    """Sampling along rays and compositing during training (``nerf.render.dense.RenderOptions``);
     ``background: random`` composites each ray and its ground truth over one random colour."""
     occupancy: OccupancyConfig = dataclasses.field(default_factory=OccupancyConfig)
     """Empty-space skipping (off by default: the paper's sampling)."""

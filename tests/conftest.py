@@ -1,7 +1,7 @@
 """Shared fixtures: a tiny Blender-layout dataset rendered from an analytic emissive blob.
 
 The blob is a Gaussian density ``sigma(x) = s exp(-|x|^2 / (2 r^2))`` with a colour that varies
-smoothly over space, rendered by :func:`nerf.render.render_rays` with many samples and written as
+smoothly over space, rendered by :func:`nerf.render.dense.render_rays` with many samples and written as
 RGBA PNGs (straight alpha = the ray's opacity) plus ``transforms_{split}.json`` files, exactly as
 the Blender synthetic scenes are laid out.
 """

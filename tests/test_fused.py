@@ -44,7 +44,7 @@ def _inputs(n: int, seed: int = 0):
 
 def _fused_node(output: torch.Tensor) -> str | None:
     """The fused autograd node ``output`` came out of (through reshape / view nodes):
-    ``"layers"`` (nerf.fused), ``"tiles"`` (nerf.tiled) or ``None``."""
+    ``"layers"`` (nerf.fields.kernels.fused), ``"tiles"`` (nerf.fields.kernels.tiled) or ``None``."""
     node, seen = output.grad_fn, 0
     names = {"_FusedNeRFBackward": "layers", "_TiledNeRFBackward": "tiles"}
     while node is not None and seen < 4:
@@ -82,7 +82,7 @@ def _run(field: NeRFField, kernel: str, bf16: bool, n: int = 700):
     ],
     ids=["skip-softplus", "two-skips-relu-no-view", "no-skip-no-encoding"],
 )
-# 20,000 points: the weight gradients are summed over blocks of rows (nerf.fused._weight_grad).
+# 20,000 points: the weight gradients are summed over blocks of rows (nerf.fields.kernels.fused._weight_grad).
 @pytest.mark.parametrize("n", [700, 20_000])
 def test_fused_float32_equals_module_code(options, n, kernel):
     torch.manual_seed(0)

@@ -6,9 +6,9 @@
 # density_grid.npz). 100x100 pixels, 60/5/10 train/val/test views: the reference's exact
 # quadrature costs ~1-3 s per 100x100 view on this machine, so 60 training views keep the
 # dataset within a few minutes (a smooth blob needs no more). For a ~1 minute quick start:
-#   nerf-make-scene configs/scenes/blob.yaml data/blob --resolution 64 --train-views 40
+#   nerf-make-scene blob data/blob --resolution 64 --train-views 40
 #
-#   nerf-make-scene configs/scenes/blob.yaml data/blob
+#   nerf-make-scene blob data/blob
 seed: 0
 volumes:
   - type: gaussians

@@ -8,7 +8,7 @@
 # the preset renders 40/4/6 views at 8 spp, so its images carry Monte Carlo noise (~35 %
 # per pixel); raise --spp / --train-views when time allows.
 #
-#   nerf-make-scene configs/scenes/cloud.yaml data/cloud
+#   nerf-make-scene cloud data/cloud
 seed: 0
 volumes:
   - type: fbm_cloud

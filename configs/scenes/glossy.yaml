@@ -5,7 +5,7 @@
 # uniform environment; path traced. The highlights move with the camera, so a NeRF must use the
 # view direction to fit them.
 #
-#   nerf-make-scene configs/scenes/glossy.yaml data/glossy
+#   nerf-make-scene glossy data/glossy
 seed: 0
 surfaces:
   - shape: box

@@ -5,7 +5,7 @@
 # background) and a directional light; path traced with next-event estimation. Hard edges and
 # high-frequency texture: harder than the blob for a NeRF. 100x100, 100/10/20 views.
 #
-#   nerf-make-scene configs/scenes/solids.yaml data/solids
+#   nerf-make-scene solids data/solids
 seed: 0
 surfaces:
   - shape: box

@@ -7,7 +7,7 @@
 # z = -1, so every camera sees the core's centre unoccluded and tests can check alpha and depth
 # there against the analytic density written to gaussians.json.
 #
-#   nerf-make-scene configs/scenes/tiny.yaml data/tiny
+#   nerf-make-scene tiny data/tiny
 seed: 0
 volumes:
   - type: gaussians

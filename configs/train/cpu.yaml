@@ -3,15 +3,13 @@
 # Adam with an exponential decay -- shrunk to fit a few minutes on two cores: 4x128 MLPs with
 # L = 6 position octaves (enough for 100x100 images), 32 + 64 samples per ray, bf16 autocast, a
 # higher learning rate, and a wall-clock budget that the learning-rate schedule follows.
-# Measured on the blob preset with fixed step counts: 6x128 at lr 2e-3 reached a validation PSNR of
-# 18 dB after 240 steps, this config 22.7 dB after 160 steps.
 # Speed levers, all on by default: bf16 autocast (train.bf16), the MLP's fast passes
 # (field.mlp.kernel: auto = the fused pass with the native C kernels where GCC is present, and on
 # CPUs with AMX the whole MLP tile by tile on the matrix units; module | torch | native | amx
 # force one), fused Adam (optimiser.fused) and memory retention (train.retain_memory); README,
 # Performance, gives the steps per second with and without them.
 #
-#   nerf-train configs/train/cpu.yaml data.path=data/blob train.max_seconds=240
+#   nerf-train cpu data.path=data/blob train.max_seconds=240
 seed: 0
 data:
   path: data/blob

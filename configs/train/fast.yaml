@@ -1,8 +1,8 @@
-# Fast CPU config: a voxel-grid radiance field (nerf.grid_fields) trained with empty-space
-# skipping (an occupancy grid marched with the packed renderer, nerf.occupancy) -- the CPU-speed
-# levers, for 100x100 Blender-layout scenes on two cores within a wall-clock budget.
+# Fast CPU config: a voxel-grid radiance field (nerf.fields.grid) trained with empty-space
+# skipping (an occupancy grid marched with the packed renderer, nerf.render.marching) -- the
+# CPU-speed levers, for 100x100 Blender-layout scenes on two cores within a wall-clock budget.
 #
-#   nerf-train configs/train/fast.yaml data.path=data/solids
+#   nerf-train fast data.path=data/solids
 seed: 0
 data:
   path: data/blob

@@ -5,7 +5,7 @@
 # learning rate decaying exponentially from 5e-4 to 5e-5, a 500-step centre-crop warm-up,
 # compositing over white. Far too slow for a CPU (days); it documents the reference point.
 #
-#   nerf-train configs/train/paper.yaml data.path=/path/to/nerf_synthetic/lego
+#   nerf-train paper data.path=/path/to/nerf_synthetic/lego
 seed: 0
 data:
   path: data/nerf_synthetic/lego

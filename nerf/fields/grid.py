@@ -90,8 +90,8 @@ class GridFieldOptions:
     tv_features: float = 1e-6
     """Weight of the total variation of the feature grid."""
     sparse_updates: bool = True
-    """Row-sparse grids (:mod:`nerf.optim`): backward passes accumulate into a persistent
-    gradient and mark the vertices they touch, and :class:`nerf.optim.RowSparseAdam` updates
+    """Row-sparse grids (:mod:`nerf.train.optim`): backward passes accumulate into a persistent
+    gradient and mark the vertices they touch, and :class:`nerf.train.optim.RowSparseAdam` updates
     only those (lazy Adam). Off: dense gradients and dense Adam."""
 
     def __post_init__(self) -> None:
@@ -181,7 +181,7 @@ class _Trilinear(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             channels = ctx.table_shape[1]
             src = (weights[..., None] * grad_out[:, None, :]).reshape(-1, channels)
-            if ctx.table is not None:  # straight into the persistent .grad (nerf.optim)
+            if ctx.table is not None:  # straight into the persistent .grad (nerf.train.optim)
                 accumulate_rows_(ctx.table, indices.reshape(-1), src)
                 return None, None, None
             grad_table = grad_out.new_zeros(ctx.table_shape)
@@ -378,7 +378,7 @@ class GridField(FieldBase):
     def color(self, positions: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Colour alone, ``rgb (..., 3)`` in ``(0, 1)``, at ``positions`` seen along unit
         ``directions`` (both ``(..., 3)``): for renderers that decode colour only where the
-        weight is non-negligible (:func:`nerf.packed.render_packed_deferred`)."""
+        weight is non-negligible (:func:`nerf.render.packed.render_packed_deferred`)."""
         indices, weights, _ = self._corners(positions)
         return self._rgb(indices, weights, directions).reshape(*positions.shape[:-1], 3)
 
@@ -457,7 +457,7 @@ class GridField(FieldBase):
     @torch.no_grad()
     def vertices_where(self, inside: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         """Flat indices of the grid vertices at which ``inside(points (N, 3)) -> (N,) bool`` is
-        true, e.g. :meth:`nerf.occupancy.OccupancyGrid.is_occupied` (the region to regularise)."""
+        true, e.g. :meth:`nerf.render.occupancy.OccupancyGrid.is_occupied` (the region to regularise)."""
         res = self.resolution
         axes = [torch.linspace(float(self.aabb[i]), float(self.aabb[i + 3]), res) for i in range(3)]
         points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)

@@ -16,7 +16,7 @@ __all__ = ["accumulate_rows_", "is_row_sparse", "mark_row_sparse"]
 def mark_row_sparse(param: torch.Tensor) -> torch.Tensor:
     """Give a 2-D table parameter a ``touched_rows`` mask (``(rows,)`` bool, all False).
 
-    Custom backward passes that know which rows they touch (:mod:`nerf.grid_fields`) then add
+    Custom backward passes that know which rows they touch (:mod:`nerf.fields.grid`) then add
     their gradient into ``param.grad`` in place and set those rows; :class:`RowSparseAdam`
     updates and re-zeroes only them. Returns ``param``.
     """

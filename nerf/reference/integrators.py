@@ -7,7 +7,7 @@
 with ``source = sigma_a L_e``. When every medium has a closed-form optical depth (Gaussian
 mixtures via ``erf``, homogeneous boxes and ellipsoids) ``T`` is exact and the smooth colour
 integral uses composite 8-point Gauss–Legendre rules; otherwise interval midpoints with the exact
-piecewise-constant compositing of :mod:`nerf.render`. Either way the number of panels is doubled
+piecewise-constant compositing of :mod:`nerf.render.dense`. Either way the number of panels is doubled
 per ray until two successive estimates agree within ``tol`` (max over channels, absolute); the
 returned ``rgb_error`` is that last difference, an estimate of (for the O(h^2) midpoint rule,
 about three times) the error of the returned value.

@@ -68,16 +68,16 @@ def render_rays_occupancy(
         density_fn: ``positions -> sigma`` for early termination (e.g. ``field.density``);
             ``None`` keeps every marched sample.
         color_fn: ``(positions (M, 3), directions (M, 3)) -> rgb (M, 3)`` (e.g. ``field.color``);
-            with ``density_fn`` it selects :func:`nerf.packed.render_packed_deferred`: colour only
+            with ``density_fn`` it selects :func:`nerf.render.packed.render_packed_deferred`: colour only
             at intervals of weight above ``weight_threshold``.
         weight_threshold: see ``color_fn``.
-        background: as in :func:`nerf.render.background_color`.
+        background: as in :func:`nerf.render.dense.background_color`.
         generator: randomness of the marching offsets and of a random background; ``None`` is
             deterministic (evaluation).
         autocast: context-manager factory around field evaluations (e.g. bf16 autocast).
 
     Returns:
-        A :class:`nerf.packed.PackedRenderOutput`; ``depth`` is ``far`` on empty rays.
+        A :class:`nerf.render.packed.PackedRenderOutput`; ``depth`` is ``far`` on empty rays.
     """
     bg = background_color(background, len(rays), generator=generator, dtype=rays.origins.dtype)
     samples = grid.sample(

@@ -11,7 +11,7 @@ density seen in it or at any corner of it, or of one of its 26 neighbours, excee
 the density whose interval of one marching step has opacity ``alpha_threshold``. Rays are then
 marched with a constant step ``step_size = |aabb diagonal| / n_steps`` (one random offset per ray
 from a ``torch.Generator``), and only intervals whose midpoint lies in an occupied cell are kept:
-packed samples for :mod:`nerf.packed`.
+packed samples for :mod:`nerf.render.packed`.
 
 Marching is vectorised and two-level: candidate intervals of ``coarse_steps`` fine steps are first
 tested against a max-pooled, dilated copy of the grid that is conservative for every fine midpoint

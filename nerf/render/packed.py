@@ -3,7 +3,7 @@
 After empty-space skipping every ray keeps a different number of intervals, so the samples of a
 batch are stored *packed* (nerfacc's layout): ``t_starts, t_ends`` of shape ``(n_samples,)`` and
 ``ray_indices (n_samples,)`` telling which ray each interval belongs to, sorted by ray and, within a
-ray, by distance. The quadrature is the one of :mod:`nerf.render`,
+ray, by distance. The quadrature is the one of :mod:`nerf.render.dense`,
 
     alpha_i = 1 - exp(-sigma_i delta_i),   T_i = exp(-sum_{j<i, same ray} sigma_j delta_j),
     w_i = T_i alpha_i,                       C_r = sum_{i in r} w_i c_i + T_r C_bg,

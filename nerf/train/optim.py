@@ -125,7 +125,7 @@ def make_optimizer(
         for group in module.param_groups(opt.lr):
             groups.append({**group, "lr_scale": group["lr"] / opt.lr})
     if any(is_row_sparse(p) for group in groups for p in group["params"]):
-        # Voxel-grid tables: update only the rows a step touched (nerf.optim).
+        # Voxel-grid tables: update only the rows a step touched (nerf.train.optim).
         return RowSparseAdam(
             groups, lr=opt.lr, betas=tuple(opt.betas), eps=opt.eps, weight_decay=opt.weight_decay
         )

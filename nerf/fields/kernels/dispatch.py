@@ -1,6 +1,6 @@
 """Which pass of the NeRF MLP a call runs: the one switch ``field.mlp.kernel``.
 
-``kernel`` (:attr:`~nerf.fields.NeRFFieldOptions.kernel`) is one of :data:`KERNELS`; a call
+``kernel`` (:attr:`~nerf.fields.mlp.NeRFFieldOptions.kernel`) is one of :data:`KERNELS`; a call
 runs one of four passes:
 
 * ``module``: the field's plain ``nn.Module`` code (autograd through every op);

@@ -20,7 +20,7 @@ This module computes the same function with the same parameters, but:
   (``use_native``) and they compiled, else as PyTorch ops;
 * ``sigma`` and ``rgb`` are returned in float32 (their activations run in float32).
 
-:class:`~nerf.fields.NeRFField` runs it for ``field.mlp.kernel`` ``torch`` (``use_native``
+:class:`~nerf.fields.mlp.NeRFField` runs it for ``field.mlp.kernel`` ``torch`` (``use_native``
 false) and ``native`` (true), and for ``auto`` / ``amx`` where the AMX tiles do not run
 (:mod:`~nerf.fields.kernels.dispatch`), when the inputs need no gradient and the tensors live on
 the CPU; otherwise it runs its module code. In float32 the two agree to rounding
@@ -330,7 +330,7 @@ def fused_forward(
     in float32.
 
     Args:
-        field: a :class:`~nerf.fields.NeRFField` (:func:`fused_available`).
+        field: a :class:`~nerf.fields.mlp.NeRFField` (:func:`fused_available`).
         positions: ``(..., 3)`` points (no gradient).
         directions: ``(..., 3)`` unit view directions (no gradient).
         use_native: run the elementwise passes as native kernels where they compiled (else

@@ -3,7 +3,7 @@
 The passes (:mod:`~nerf.fields.kernels.fused`, :mod:`~nerf.fields.kernels.tiled`) are
 ``torch.autograd.Function`` nodes that return the gradients of the field's parameters as one
 flat list; :func:`parameters` is that list's order, and :func:`linear_layers` the layers it comes
-from. They take the field (a :class:`~nerf.fields.NeRFField`: its ``options``, ``trunk``,
+from. They take the field (a :class:`~nerf.fields.mlp.NeRFField`: its ``options``, ``trunk``,
 ``density_head``, ``feature``, ``color_hidden``, ``color_out`` modules) as an argument and never
 import the module that defines it.
 """

@@ -15,7 +15,7 @@ The library is compiled on first use (:mod:`nerf.fields.kernels.build`) and its 
 against the C file's own declaration (:mod:`nerf.fields.kernels.abi`). Where it is not available
 (:func:`available` is false) every function here returns ``None`` or does the work with PyTorch
 ops, which compute the same values (``tests/test_native.py``). Which pass of the MLP uses these
-kernels is ``field.mlp.kernel`` (:class:`~nerf.fields.NeRFFieldOptions`), not a switch here.
+kernels is ``field.mlp.kernel`` (:class:`~nerf.fields.mlp.NeRFFieldOptions`), not a switch here.
 """
 
 from __future__ import annotations

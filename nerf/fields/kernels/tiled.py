@@ -14,7 +14,7 @@ the recomputation dominates; :data:`~nerf.fields.kernels.dispatch.AUTO_MAX_WIDTH
 It computes what the fused pass computes under bf16 autocast -- bf16 products accumulated in
 float32, activations and gradients rounded to bf16 between layers, the density head and the
 colour logits in float32 -- for any width, depth and skip layers (widths are zero-padded to
-multiples of 32 inside, rows to a multiple of 32). :class:`~nerf.fields.NeRFField` runs it for
+multiples of 32 inside, rows to a multiple of 32). :class:`~nerf.fields.mlp.NeRFField` runs it for
 ``field.mlp.kernel`` ``amx`` / ``auto`` (:mod:`~nerf.fields.kernels.dispatch`) where
 :func:`~nerf.fields.kernels.native.amx_available` (an AMX-BF16 CPU, the native kernels
 compiled); ``tests/test_tiled.py`` checks it against float64 module code.
@@ -268,7 +268,7 @@ def tiled_forward(
     gradients for the field's parameters (none for the inputs, which must not need them).
 
     Args:
-        field: a float32 :class:`~nerf.fields.NeRFField` on the CPU.
+        field: a float32 :class:`~nerf.fields.mlp.NeRFField` on the CPU.
         positions: ``(..., 3)`` points.
         directions: ``(..., 3)`` unit view directions, one per point.
     """
