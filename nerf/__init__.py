@@ -23,7 +23,9 @@ from nerf.errors import (
     UserError,
 )
 from nerf.fields.encoding import PositionalEncoding
+from nerf.fields.grid import GridField, GridFieldOptions
 from nerf.fields.mlp import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
+from nerf.fields.protocol import FieldBase, RadianceField
 from nerf.io import (
     ImageReadError,
     ImageWriteError,

@@ -31,12 +31,11 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from nerf import schema
-from nerf.data import Dataset
 from nerf.errors import ConfigError
 from nerf.fields.grid import GridFieldOptions
 from nerf.fields.mlp import NeRFFieldOptions
@@ -44,7 +43,10 @@ from nerf.fields.registry import field_kinds
 from nerf.io.atomic import atomic_write_text
 from nerf.render.dense import RenderOptions
 from nerf.render.marching import OccupancyConfig
-from nerf.resources import find_preset, missing_file_message
+from nerf.resources import read_preset_yaml
+
+if TYPE_CHECKING:
+    from nerf.data import Dataset
 
 __all__ = [
     "Config",
@@ -344,7 +346,32 @@ def config_from_dict(data: Mapping[str, Any] | None, source: str = "<config>") -
     Raises:
         ConfigError: unknown key, wrong type or invalid value.
     """
-    return schema.load(Config, {} if data is None else data, source=source, error=ConfigError)
+    data = _upgrade_kernel_keys({} if data is None else data)
+    return schema.load(Config, data, source=source, error=ConfigError)
+
+
+_LEGACY_TILED = {"auto": "auto", "always": "amx", "never": "native"}
+"""``field.mlp.tiled`` of configs written before ``field.mlp.kernel`` -> the kernel it meant."""
+
+
+def _upgrade_kernel_keys(data: Any) -> Any:
+    """Run folders written before ``field.mlp.kernel`` hold ``field.mlp.fused`` (bool) and
+    ``field.mlp.tiled`` (``auto | always | never``): the same choice in two keys. They are read
+    as the kernel they selected (``fused: false`` -> ``module``), so old runs still evaluate and
+    resume; a config that also sets ``kernel`` keeps it. Anything else is left to the loader."""
+    field_section = data.get("field") if isinstance(data, Mapping) else None
+    mlp = field_section.get("mlp") if isinstance(field_section, Mapping) else None
+    if not isinstance(mlp, Mapping) or not ({"fused", "tiled"} & set(mlp)):
+        return data
+    mlp = dict(mlp)
+    fused, tiled = mlp.pop("fused", True), mlp.pop("tiled", "auto")
+    if fused not in (True, False) or tiled not in _LEGACY_TILED:
+        raise ConfigError(
+            "field.mlp.fused / field.mlp.tiled (old configs) must be true/false and "
+            f"auto/always/never, got {fused!r} / {tiled!r}; use field.mlp.kernel"
+        )
+    mlp.setdefault("kernel", _LEGACY_TILED[tiled] if fused else "module")
+    return {**data, "field": {**field_section, "mlp": mlp}}
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
@@ -373,11 +400,7 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
         ConfigError: missing or malformed file, unknown key, wrong type or invalid value; the
             message names the file (or the override) and the key.
     """
-    path = find_preset(path, "train")
-    missing = missing_file_message(path, "train", "config")
-    if missing:
-        raise ConfigError(missing)
-    data = schema.read_yaml(path, what="config", error=ConfigError)
+    path, data = read_preset_yaml(path, "train", "config", ConfigError)
     config = config_from_dict(data, str(path))  # errors of the file itself name the file
     source = str(path)
     if overrides:

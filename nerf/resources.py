@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
-__all__ = ["PRESET_KINDS", "find_preset", "missing_file_message", "preset_names", "presets_root"]
+from nerf import schema
+from nerf.errors import UserError
+
+__all__ = ["PRESET_KINDS", "find_preset", "preset_names", "presets_root", "read_preset_yaml"]
 
 PRESET_KINDS = ("train", "scenes")
 """The preset folders: training configs and scene descriptions."""
@@ -50,13 +54,26 @@ def find_preset(name_or_path: str | os.PathLike, kind: str) -> Path:
     return candidate if candidate.is_file() else path
 
 
-def missing_file_message(path: str | os.PathLike, kind: str, what: str) -> str | None:
-    """The one-line complaint about a ``what`` file (``config``, ``scene``) that does not exist,
-    naming the presets when ``path`` looks like a preset name; ``None`` when it exists."""
-    path = Path(path)
-    if path.exists():
-        return None
-    if len(path.parts) == 1 and path.suffix in ("", ".yaml"):
-        names = ", ".join(preset_names(kind))
-        return f"{path}: no such {what} file or {what} preset (presets: {names})"
-    return f"{path}: no such {what} file"
+def read_preset_yaml(
+    name_or_path: str | os.PathLike, kind: str, what: str, error: type[UserError]
+) -> tuple[Path, Any]:
+    """The file a preset name or path means (:func:`find_preset`) and its parsed YAML.
+
+    Args:
+        name_or_path: a preset name of ``kind`` or a path.
+        kind: ``train`` or ``scenes``.
+        what: what the file is, for messages (``config``, ``scene``).
+        error: the :class:`~nerf.errors.UserError` subclass to raise.
+
+    Raises:
+        error: no such file (naming the presets when it looks like a preset name), a folder, an
+            unreadable file or malformed YAML.
+    """
+    path = find_preset(name_or_path, kind)
+    if not path.exists():
+        message = f"{path}: no such {what} file"
+        if len(path.parts) == 1 and path.suffix in ("", ".yaml"):
+            names = ", ".join(preset_names(kind))
+            message += f" or {what} preset (presets: {names})"
+        raise error(message)
+    return path, schema.read_yaml(path, what=what, error=error)

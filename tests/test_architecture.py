@@ -166,3 +166,14 @@ def test_the_rules_see_real_imports():
     assert "nerf.render.dense" in GRAPH["nerf.render.image"]
     assert "nerf.train.checkpoint" in GRAPH["nerf.evaluate"]
     assert "nerf.train.state" in _reaches("nerf.train.loop")
+
+
+@pytest.mark.parametrize(
+    "name", sorted(n for n, p in MODULES.items() if "__all__" in p.read_text())
+)
+def test_every_exported_name_exists(name):
+    import importlib
+
+    module = importlib.import_module(name)
+    missing = [n for n in module.__all__ if not hasattr(module, n)]
+    assert not missing, f"{name}.__all__ names {missing}, which it does not define"

@@ -227,3 +227,29 @@ def test_resolved_config_round_trips_exactly(tmp_path):
     assert again == config
     assert config_to_dict(again)["eval"]["background"] == [0.0, 0.0, 1.0]
     assert not list(tmp_path.glob(".*tmp"))  # no temporary left by the atomic write
+
+
+@pytest.mark.parametrize(
+    ("legacy", "kernel"),
+    [
+        ("fused: false", "module"),
+        ("fused: true\n    tiled: always", "amx"),
+        ("tiled: never", "native"),
+        ("fused: true\n    tiled: auto", "auto"),
+        ("fused: false\n    kernel: torch", "torch"),
+    ],
+)
+def test_configs_of_older_runs_load_with_the_kernel_they_selected(tmp_path, legacy, kernel):
+    """Run folders written before field.mlp.kernel hold fused / tiled: they still load."""
+    path = tmp_path / "config.yaml"
+    path.write_text(f"field:\n  mlp:\n    {legacy}\n    width: 64\n")
+    config = load_config(path)
+    assert config.field.mlp.kernel == kernel and config.field.mlp.width == 64
+    assert "fused" not in config_to_dict(config)["field"]["mlp"]
+
+
+def test_old_kernel_keys_with_bad_values_are_errors(tmp_path):
+    path = tmp_path / "config.yaml"
+    path.write_text("field:\n  mlp:\n    tiled: sometimes\n")
+    with pytest.raises(ConfigError, match=r"field\.mlp\.kernel"):
+        load_config(path)

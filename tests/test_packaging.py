@@ -11,7 +11,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-import tomllib
 from conftest import REPO
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -56,6 +55,7 @@ def test_wheel_carries_every_preset_the_c_source_and_every_module(wheel):
 
 
 def test_pyproject_lists_every_package_folder():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     listed = set(
         tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
     )

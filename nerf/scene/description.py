@@ -45,7 +45,7 @@ import yaml
 
 from nerf import schema
 from nerf.errors import SceneError
-from nerf.resources import find_preset, missing_file_message
+from nerf.resources import read_preset_yaml
 
 from .lights import (
     DirectionalLightSpec,
@@ -252,11 +252,7 @@ def load_scene_description(
         SceneError: the file is missing, unreadable, not valid YAML, or fails validation. The
             message is one line naming the file (or the override) and the key.
     """
-    path = find_preset(path, "scenes")
-    missing = missing_file_message(path, "scenes", "scene")
-    if missing:
-        raise SceneError(missing)
-    data = schema.read_yaml(path, what="scene", error=SceneError)
+    path, data = read_preset_yaml(path, "scenes", "scene", SceneError)
     scene = parse_scene_description(data, str(path))  # errors of the file itself name the file
     if overrides:
         tree = schema.apply_overrides(dict(data), overrides, SceneDescription, error=SceneError)

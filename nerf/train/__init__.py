@@ -26,6 +26,11 @@ _EXPORTS = {
     "next_batch": "state",
     "run_progress": "state",
     "train_step": "state",
+    # Names the package exported before it was split into stages, at their new homes.
+    "RunFolderError": "nerf.errors",
+    "environment_info": "nerf.runtime",
+    "render_image": "nerf.render.image",
+    "resolve_config": "nerf.config",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -35,4 +40,6 @@ def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'nerf.train' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"nerf.train.{module}"), name)
+    if "." not in module:
+        module = f"nerf.train.{module}"
+    return getattr(importlib.import_module(module), name)
