@@ -7,8 +7,8 @@ literal under it), which is the reference documentation of the YAML key of the s
     data        DataConfig        where the Blender-layout dataset is and how to load it
     sampling    SamplingConfig    how training rays are drawn from the images
     field       FieldConfig       which radiance field (``kind``) and its options
-    render      RenderOptions     samples per ray, near/far, background (nerf.render)
-    occupancy   OccupancyConfig   empty-space skipping with an occupancy grid (nerf.render.occupancy)
+    render      RenderOptions     samples per ray, near/far, background (nerf.render.dense)
+    occupancy   OccupancyConfig   empty-space skipping through an occupancy grid (render.marching)
     optimiser   OptimiserConfig   Adam and gradient clipping
     schedule    ScheduleConfig    the learning-rate curve over the run
     train       TrainLoopConfig   when to stop (steps and/or seconds), losses, bf16, threads
@@ -132,11 +132,11 @@ class SamplingConfig:
 
 @dataclass
 class FieldConfig:
-    """The radiance field(s). ``kind`` picks a builder from ``nerf.fields.registry``; each kind reads its
-    own options section (``mlp`` for ``kind: mlp``)."""
+    """The radiance field(s). ``kind`` picks a builder from ``nerf.fields.registry``; each kind
+    reads its own options section (``mlp`` for ``kind: mlp``)."""
 
     kind: str = "mlp"
-    """Registered field kind (see ``nerf.fields.registry.field_kinds()``); ``mlp`` is the NeRF MLP."""
+    """Registered field kind (``nerf.fields.registry.field_kinds()``); ``mlp`` is the NeRF MLP."""
     separate_fine: bool = True
     """Train a second network for the fine pass (the paper); ``false`` shares one network."""
     mlp: NeRFFieldOptions = field(default_factory=NeRFFieldOptions)

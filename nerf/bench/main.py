@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -19,7 +18,7 @@ from nerf.bench.micro import micro_benchmarks
 from nerf.bench.quality import measure
 from nerf.bench.report import markdown, plot_curves
 from nerf.errors import DatasetError, UserError
-from nerf.io import atomic_write_text
+from nerf.io import atomic_write_json, atomic_write_text
 from nerf.runtime import set_memory_retention
 
 __all__ = ["main"]
@@ -201,7 +200,7 @@ def _run_isolated(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write(report: dict[str, Any], out: Path) -> None:
-    atomic_write_text(out / "bench.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_json(out / "bench.json", report)
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -5,8 +5,8 @@ and record its test PSNR against training wall time.
 :func:`~nerf.train.state.load_training_data`, :func:`~nerf.train.state.trainer_settings` and
 :func:`~nerf.train.state.create_state`), and :meth:`QualityRun.step` is one iteration of its
 loop, :func:`nerf.train.state.loop_step` (the batch the loop draws, pre-crop and hull pixels
-included, the scheduled learning rate, :func:`~nerf.train.state.train_step`). The one difference is the clock: the benchmark's
-evaluations are not training time, where the loop counts its validations and checkpoints in
+included, the scheduled learning rate, :func:`~nerf.train.state.train_step`). The one
+difference is the clock: the benchmark's evaluations are not training time, where the loop counts its validations and checkpoints in
 ``state.elapsed``. Logging, validation and checkpoints change nothing in the state and are not
 run.
 """

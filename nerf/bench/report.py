@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from nerf.bench.quality import THRESHOLDS_DB
+from nerf.io.atomic import atomic_write
 
 __all__ = ["lever_speedups", "markdown", "plot_curves", "psnr_at"]
 
@@ -209,15 +210,12 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def plot_curves(report: dict[str, Any], path: Path) -> Path | None:
-    """The PSNR-vs-time curves of every run, on a log time axis, as a PNG; ``None`` without
-    matplotlib."""
-    try:
-        import matplotlib
+    """The PSNR-vs-time curves of every run, on a log time axis, as a PNG (written atomically)."""
+    import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for run in report["runs"]:
         curve = run["curve"]
@@ -235,6 +233,7 @@ def plot_curves(report: dict[str, Any], path: Path) -> Path | None:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    try:
+        return atomic_write(path, lambda temp: fig.savefig(temp, dpi=120))
+    finally:
+        plt.close(fig)

@@ -457,7 +457,8 @@ class GridField(FieldBase):
     @torch.no_grad()
     def vertices_where(self, inside: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         """Flat indices of the grid vertices at which ``inside(points (N, 3)) -> (N,) bool`` is
-        true, e.g. :meth:`nerf.render.occupancy.OccupancyGrid.is_occupied` (the region to regularise)."""
+        true, e.g. :meth:`nerf.render.occupancy.OccupancyGrid.is_occupied` (the region to
+        regularise)."""
         res = self.resolution
         axes = [torch.linspace(float(self.aabb[i]), float(self.aabb[i + 3]), res) for i in range(3)]
         points = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)

@@ -56,8 +56,8 @@ def save_video_or_gif(
 ) -> Path:
     """Writes an animation atomically: an animated GIF, or an MP4 when an encoder exists.
 
-    A ``.gif`` path is written with Pillow (a 256-colour palette). A ``.mp4`` path is written with imageio + ffmpeg when the
-    ``imageio-ffmpeg`` package is installed; otherwise a GIF is written next to it (same name,
+    A ``.gif`` path is written with Pillow (a 256-colour palette). A ``.mp4`` path is written
+    with imageio + ffmpeg when the ``imageio-ffmpeg`` package is installed; otherwise a GIF is written next to it (same name,
     ``.gif`` suffix) with a warning. GIF delays are whole centiseconds and most viewers slow down
     delays under 2 cs, so keep ``fps <= 50``.
 

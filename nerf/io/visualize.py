@@ -26,7 +26,7 @@ def apply_colormap(
     vmin: float | None = None,
     vmax: float | None = None,
 ) -> torch.Tensor:
-    """Maps scalars (depth, error) to colours with ``"turbo"`` or ``"inferno"``.
+    """Maps scalars (depth, error) to colours with one of matplotlib's :data:`COLORMAPS`.
 
     With ``normalize``, ``u = (x - vmin) / (vmax - vmin)``, where a missing bound is the min/max
     of the finite values of ``x``; without it ``u = x``. Then ``u`` is clipped to ``[0, 1]``.

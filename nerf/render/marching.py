@@ -24,15 +24,16 @@ __all__ = ["OccupancyConfig", "render_rays_occupancy"]
 @dataclass
 class OccupancyConfig:
     """Empty-space skipping: rays are marched only through the occupied cells of a grid that is
-    kept up to date from the field's density during training . When enabled it
-    replaces the coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
+    kept up to date from the field's density during training. When enabled it replaces the
+    coarse/fine sampling of ``render`` (only ``near``, ``far``, ``scene_aabb`` and
     ``background`` are used) and one field is trained."""
 
     enabled: bool = False
     """March rays through the occupancy grid with the packed renderer."""
     deferred_color: bool = True
     """Evaluate colour only at samples whose rendering weight is above ``weight_threshold``
-    (density first, then colour where it matters); needs a field with ``color``."""
+    (density first, then colour where it matters); needs a field whose colour is separable
+    (:attr:`~nerf.fields.protocol.RadianceField.has_separable_color`), else it is ignored."""
     weight_threshold: float = 1e-4
     """Weight below which a sample's colour is not evaluated (``deferred_color``)."""
     grid: OccupancyOptions = field(default_factory=OccupancyOptions)
@@ -68,8 +69,8 @@ def render_rays_occupancy(
         density_fn: ``positions -> sigma`` for early termination (e.g. ``field.density``);
             ``None`` keeps every marched sample.
         color_fn: ``(positions (M, 3), directions (M, 3)) -> rgb (M, 3)`` (e.g. ``field.color``);
-            with ``density_fn`` it selects :func:`nerf.render.packed.render_packed_deferred`: colour only
-            at intervals of weight above ``weight_threshold``.
+            with ``density_fn`` it selects :func:`nerf.render.packed.render_packed_deferred`:
+            colour only at intervals of weight above ``weight_threshold``.
         weight_threshold: see ``color_fn``.
         background: as in :func:`nerf.render.dense.background_color`.
         generator: randomness of the marching offsets and of a random background; ``None`` is

@@ -47,7 +47,7 @@ DensityFn = Callable[[torch.Tensor], torch.Tensor]
 
 @dataclass
 class OccupancyOptions:
-    """The occupancy-grid estimator (the ``render.occupancy`` section of a config)."""
+    """The occupancy-grid estimator (the ``occupancy.grid`` section of a config)."""
 
     resolution: int = 128
     """Cells per side of the grid over the scene box."""

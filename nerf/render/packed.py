@@ -196,7 +196,7 @@ def weights_from_density_packed(
 
     Returns:
         ``(weights, transmittance, alpha)``, each ``(n_samples,)``; equal to
-        :func:`nerf.render.weights_from_density` on the padded layout.
+        :func:`nerf.render.dense.weights_from_density` on the padded layout.
     """
     _check_sigma(sigma, samples)
     tau = _optical_depth(sigma, samples)
@@ -304,8 +304,8 @@ def render_packed(
 ) -> PackedRenderOutput:
     """Evaluate a field at packed interval midpoints and composite per ray.
 
-    The packed counterpart of :func:`nerf.render.render_from_samples`: on the same intervals the
-    two agree to rounding (float32), values and gradients.
+    The packed counterpart of :func:`nerf.render.dense.render_from_samples`: on the same
+    intervals the two agree to rounding (float32), values and gradients.
 
     Args:
         field_fn: ``(positions (N, 3), directions (N, 3)) -> (rgb (N, 3), sigma (N,))``.

@@ -3,8 +3,8 @@
 A training step of a voxel-grid field touches the vertices around a few tens of thousands of
 samples -- a few per cent of a ``96^3`` table. Dense Adam reads and writes every row of the
 parameter and of both moments each step, and a dense gradient is allocated and zeroed each
-step; on a CPU with two cores that can cost more than the samples themselves. Here the grid's backward passes accumulate straight
-into a persistent ``.grad`` and mark the rows they touch (``param.touched_rows``, see
+step; on a CPU with two cores that can cost more than the samples themselves. Here the grid's
+backward passes accumulate straight into a persistent ``.grad`` and mark the rows they touch (``param.touched_rows``, see
 :func:`mark_row_sparse`), and the optimiser updates only those rows:
 
     m_r = b1 m_r + (1 - b1) g_r,   v_r = b2 v_r + (1 - b2) g_r^2,
