@@ -44,6 +44,7 @@ from nerf.io.atomic import atomic_write_text
 from nerf.render.dense import RenderOptions
 from nerf.render.marching import OccupancyConfig
 from nerf.resources import read_preset_yaml
+from nerf.runtime import native_bf16
 
 if TYPE_CHECKING:
     from nerf.data import Dataset
@@ -209,8 +210,11 @@ class TrainLoopConfig:
     """Photometric loss: ``mse`` (the paper), ``huber`` or ``charbonnier``."""
     coarse_loss_weight: float = 1.0
     """Weight of the coarse pass's loss (the paper sums both; 0 trains the coarse net not at all)."""
-    bf16: bool = False
-    """Evaluate the fields under bfloat16 autocast (AMX/AVX-512 CPUs); compositing stays float32."""
+    bf16: bool | str = False
+    """Evaluate the fields under bfloat16 autocast; compositing stays float32. ``auto``: where
+    the CPU multiplies bf16 natively (AVX512-BF16, AMX; :func:`nerf.runtime.native_bf16`) --
+    elsewhere bf16 is emulated and several times slower than float32. ``auto`` is resolved when
+    the config is built, so a run's ``config.yaml`` records what it ran."""
     threads: int | None = None
     """``torch.set_num_threads`` for the run; ``null`` keeps PyTorch's default (physical cores)."""
     retain_memory: bool = True
@@ -220,6 +224,10 @@ class TrainLoopConfig:
     """``torch.use_deterministic_algorithms`` (warn-only): same seed and threads, same result."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.bf16, str):
+            if self.bf16 != "auto":
+                raise ValueError(f"bf16 must be true, false or auto, got {self.bf16!r}")
+            self.bf16 = native_bf16()
         if self.max_steps is None and self.max_seconds is None:
             raise ValueError("set max_steps or max_seconds (or both)")
         if self.max_steps is not None and self.max_steps < 0:

@@ -25,7 +25,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["cpu_flags", "cpu_model", "environment_info", "package_version", "set_memory_retention"]
+__all__ = [
+    "cpu_flags",
+    "cpu_model",
+    "environment_info",
+    "native_bf16",
+    "package_version",
+    "set_memory_retention",
+]
 
 
 @functools.cache
@@ -53,6 +60,17 @@ def cpu_model() -> str:
     return _cpuinfo()[0]
 
 
+@functools.cache
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (oneDNN's own test: AVX512-BF16 or AMX on
+    x86, the BF16 extension on ARM); elsewhere PyTorch emulates bf16 products, several times
+    slower than float32."""
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    if probe is not None and torch.backends.mkldnn.is_available():
+        return bool(probe())
+    return bool({"avx512_bf16", "amx_bf16", "bf16"} & cpu_flags())
+
+
 def package_version() -> str:
     """The installed version of this package (its metadata; ``0+unknown`` run from a bare
     source tree)."""
@@ -72,6 +90,7 @@ def environment_info() -> dict[str, Any]:
         "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "native_bf16": native_bf16(),
         "torch_threads": torch.get_num_threads(),
         "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
     }

@@ -126,7 +126,8 @@ def test_quality_bench_draws_the_training_loops_batches(tmp_path, blob_dataset, 
     from nerf.config import load_config
     from nerf.train.state import create_state, next_batch
 
-    precrop = ["sampling.precrop_steps=2", "sampling.precrop_fraction=0.5"]
+    # bf16 off: what is compared is the set-up and the draws, and bf16 is slow without AMX.
+    precrop = ["sampling.precrop_steps=2", "sampling.precrop_fraction=0.5", "train.bf16=false"]
     config = quality.bench_training_config(
         "cpu", precrop, blob_dataset, budget=60.0, seed=3, quick=True
     )

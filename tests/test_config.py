@@ -253,3 +253,17 @@ def test_old_kernel_keys_with_bad_values_are_errors(tmp_path):
     path.write_text("field:\n  mlp:\n    tiled: sometimes\n")
     with pytest.raises(ConfigError, match=r"field\.mlp\.kernel"):
         load_config(path)
+
+
+def test_bf16_auto_means_where_the_cpu_multiplies_bf16_natively(tmp_path):
+    from nerf.runtime import native_bf16
+
+    assert load_config("cpu").train.bf16 is native_bf16()  # the preset says auto
+    path = tmp_path / "config.yaml"
+    path.write_text("train: {bf16: auto, max_steps: 1}\n")
+    config = load_config(path)
+    assert config.train.bf16 is native_bf16()
+    assert config_to_dict(config)["train"]["bf16"] is native_bf16()  # the run records a bool
+    path.write_text("train: {bf16: sometimes}\n")
+    with pytest.raises(ConfigError, match="bf16 must be true, false or auto"):
+        load_config(path)

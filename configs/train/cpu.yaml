@@ -3,7 +3,8 @@
 # Adam with an exponential decay -- shrunk to fit a few minutes on two cores: 4x128 MLPs with
 # L = 6 position octaves (enough for 100x100 images), 32 + 64 samples per ray, bf16 autocast, a
 # higher learning rate, and a wall-clock budget that the learning-rate schedule follows.
-# Speed levers, all on by default: bf16 autocast (train.bf16), the MLP's fast passes
+# Speed levers, all on by default: bf16 autocast where the CPU multiplies bf16 natively
+# (train.bf16: auto; elsewhere bf16 is emulated and slower than float32), the MLP's fast passes
 # (field.mlp.kernel: auto = the fused pass with the native C kernels where GCC is present, and on
 # CPUs with AMX the whole MLP tile by tile on the matrix units; module | torch | native | amx
 # force one), fused Adam (optimiser.fused) and memory retention (train.retain_memory); README,
@@ -53,7 +54,7 @@ train:
   max_seconds: 240
   loss: mse
   coarse_loss_weight: 1.0
-  bf16: true
+  bf16: auto
 logging:
   every_steps: 10
   val_every_steps: 200

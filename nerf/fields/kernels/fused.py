@@ -36,6 +36,7 @@ from torch.autograd.function import once_differentiable
 
 from nerf.fields.kernels import native
 from nerf.fields.kernels.layers import density_derivative, parameters
+from nerf.runtime import native_bf16
 
 if TYPE_CHECKING:
     from nerf.fields.mlp import NeRFField
@@ -47,9 +48,7 @@ _HAS_LINEAR_POINTWISE = torch.backends.mkldnn.is_available() and hasattr(
 )
 # oneDNN's bf16 inner product needs AVX-512 (or AMX) on x86: on an AVX2-only CPU it refuses to
 # create the primitive, so bf16 products go through addmm there.
-_BF16_LINEAR_POINTWISE = _HAS_LINEAR_POINTWISE and bool(
-    getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()
-)
+_BF16_LINEAR_POINTWISE = _HAS_LINEAR_POINTWISE and native_bf16()
 
 
 def fused_available(
