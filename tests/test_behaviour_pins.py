@@ -59,22 +59,29 @@ def drift(recorded: dict, measured: dict) -> float:
 
 TRAINING = {
     "smoke": ("smoke", ["train.max_steps=30"]),
+    # A grid field marched through a carved occupancy grid, two upsamplings and two updates.
     "fast": (
         "fast",
         [
             "train.max_seconds=null",
-            "train.max_steps=20",
+            "train.max_steps=12",
             "sampling.rays_per_batch=512",
+            "field.grid.resolution=48",
+            "field.grid.initial_resolution=24",
             "field.grid.upsample_progress=[0.3,0.6]",
+            "occupancy.grid.resolution=32",
+            "occupancy.grid.first_update=4",
+            "occupancy.grid.update_every=4",
         ],
     ),
+    # The CPU-sized coarse + fine MLPs through the fused float32 pass.
     "cpu_fp32": (
         "cpu",
         [
             "train.max_seconds=null",
-            "train.max_steps=8",
+            "train.max_steps=6",
             "train.bf16=false",
-            "sampling.rays_per_batch=256",
+            "sampling.rays_per_batch=192",
         ],
     ),
 }
