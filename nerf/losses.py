@@ -98,7 +98,7 @@ def nerf_loss(
         :class:`LossTerms`.
     """
     fine = photometric_loss(output.rgb, target, kind)
-    coarse_pass = getattr(output, "coarse", None)  # packed (occupancy) renders have one pass
+    coarse_pass = output.coarse  # None: one pass (no fine pass, or marched through the grid)
     if coarse_pass is None:
         coarse, total = fine, fine
     else:

@@ -283,6 +283,8 @@ class PackedRenderOutput:
         weights: ``(n_samples,)`` packed rendering weights.
         samples: the packed intervals that were evaluated.
         background: ``(n_rays, 3)``.
+        coarse: always ``None``: marching renders one pass (the same attribute as
+            :class:`nerf.render.dense.RenderOutput`'s, so losses treat both alike).
     """
 
     rgb: torch.Tensor
@@ -291,6 +293,7 @@ class PackedRenderOutput:
     weights: torch.Tensor
     samples: PackedSamples
     background: torch.Tensor
+    coarse: None = None
 
 
 def render_packed(
