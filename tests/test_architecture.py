@@ -102,8 +102,7 @@ def _stage(name: str) -> int:
 
 
 def test_every_module_belongs_to_a_stage():
-    for name in MODULES:
-        _stage(name)
+    assert all(0 <= _stage(name) <= len(STAGES) for name in MODULES)
 
 
 def test_imports_only_go_down_the_pipeline():

@@ -96,7 +96,7 @@ def load(data: Any, source: str = "file.yaml") -> Root:
     return schema.load(Root, data, source=source, error=LoadError)
 
 
-def fails(data: Any, *fragments: str) -> str:
+def assert_load_fails(data: Any, *fragments: str) -> str:
     with pytest.raises(LoadError) as info:
         load(data)
     message = str(info.value)
@@ -152,7 +152,7 @@ def test_defaults_and_every_plain_type():
     ],
 )
 def test_wrong_types_name_the_key_and_the_type(data, fragment):
-    fails(data, fragment)
+    assert_load_fails(data, fragment)
 
 
 def test_floats_take_numeric_strings_and_must_be_finite():
@@ -160,22 +160,24 @@ def test_floats_take_numeric_strings_and_must_be_finite():
     assert load({"rate": "5e-4"}).rate == 5e-4
     assert load({"many": ["1e3", 2]}).many == (1000.0, 2.0)
     for bad in (math.inf, -math.inf, math.nan, "inf", "nan"):
-        fails({"rate": bad}, "key 'rate' expects a finite number")
-    fails({"scale": math.inf}, "key 'scale' expects a finite number")
+        assert_load_fails({"rate": bad}, "key 'rate' expects a finite number")
+    assert_load_fails({"scale": math.inf}, "key 'scale' expects a finite number")
 
 
 def test_literal_suggests_the_nearest_value():
-    fails({"mode": "slwo"}, "key 'mode' has unknown value 'slwo'; did you mean 'slow'?")
-    fails({"mode": 3}, "key 'mode' has unknown value 3 (one of 'fast', 'slow')")
+    assert_load_fails({"mode": "slwo"}, "key 'mode' has unknown value 'slwo'; did you mean 'slow'?")
+    assert_load_fails({"mode": 3}, "key 'mode' has unknown value 3 (one of 'fast', 'slow')")
 
 
 def test_plain_union_reports_the_alternative_of_the_values_kind():
     # A list goes to the 3-vector: its item error is reported, not "expects float or ...".
-    fails({"scale": [1, "a", 3]}, "key 'scale[1]' expects float, got str 'a'")
+    assert_load_fails({"scale": [1, "a", 3]}, "key 'scale[1]' expects float, got str 'a'")
     # A wrong-length list is a mismatch of the whole union.
-    fails({"scale": [1, 2]}, "key 'scale' expects float or [float, float, float], got list")
-    fails({"colour": ["r", 0, 0]}, "key 'colour[0]' expects float, got str 'r'")
-    fails({"colour": 3}, "key 'colour' expects str or a list of float, got int 3")
+    assert_load_fails(
+        {"scale": [1, 2]}, "key 'scale' expects float or [float, float, float], got list"
+    )
+    assert_load_fails({"colour": ["r", 0, 0]}, "key 'colour[0]' expects float, got str 'r'")
+    assert_load_fails({"colour": 3}, "key 'colour' expects str or a list of float, got int 3")
     assert load({"colour": "black"}).colour == "black"
 
 
@@ -188,40 +190,50 @@ def test_tagged_unions_choose_by_the_tag():
     )
     assert root.light == Point(position=(0.0, 0.0, 1.0))
     assert root.lights == [Sun(power=2.0), Point(position=(1.0, 1.0, 1.0))]
-    fails({"light": {"power": 1}}, "key 'light' needs 'type' (one of 'point', 'sun')")
-    fails({"light": {"type": "sn"}}, "key 'light.type' has unknown value 'sn'; did you mean 'sun'?")
-    fails({"light": {"type": ["sun"]}}, "key 'light.type' has unknown value ['sun']")
-    fails({"light": "sun"}, "key 'light' expects a mapping with type: point|sun, got str 'sun'")
-    fails({"lights": [{"type": "point"}]}, "missing required key 'lights[0].position'")
-    fails({"lights": [{"type": "sun", "powr": 1}]}, "unknown key 'lights[0].powr'")
+    assert_load_fails({"light": {"power": 1}}, "key 'light' needs 'type' (one of 'point', 'sun')")
+    assert_load_fails(
+        {"light": {"type": "sn"}}, "key 'light.type' has unknown value 'sn'; did you mean 'sun'?"
+    )
+    assert_load_fails({"light": {"type": ["sun"]}}, "key 'light.type' has unknown value ['sun']")
+    assert_load_fails(
+        {"light": "sun"}, "key 'light' expects a mapping with type: point|sun, got str 'sun'"
+    )
+    assert_load_fails({"lights": [{"type": "point"}]}, "missing required key 'lights[0].position'")
+    assert_load_fails({"lights": [{"type": "sun", "powr": 1}]}, "unknown key 'lights[0].powr'")
 
 
 def test_inline_union_takes_the_holders_other_keys():
     root = load({"placed": [{"type": "sun", "power": 3, "label": "a"}]})
     assert root.placed == [Placed(shape=Sun(power=3.0), label="a")]
     assert schema.dump(root)["placed"] == [{"type": "sun", "power": 3.0, "label": "a"}]
-    fails({"placed": [{"label": "a"}]}, "key 'placed[0]' needs 'type'")
-    fails(
+    assert_load_fails({"placed": [{"label": "a"}]}, "key 'placed[0]' needs 'type'")
+    assert_load_fails(
         {"placed": [{"type": "sun", "lable": "a"}]},
         "unknown key 'placed[0].lable'; did you mean 'placed[0].label'?",
     )
 
 
 def test_post_init_errors_name_the_section_and_the_file():
-    fails({"light": {"type": "sun", "power": -1}}, "invalid value in 'light': power must be > 0")
+    assert_load_fails(
+        {"light": {"type": "sun", "power": -1}}, "invalid value in 'light': power must be > 0"
+    )
 
 
 def test_unknown_keys_suggest_a_sibling_or_a_clearly_better_key_elsewhere():
-    fails({"cuont": 1}, "unknown key 'cuont'; did you mean 'count'?")
-    fails({"inner": {"widht": 1}}, "unknown key 'inner.widht'; did you mean 'inner.width'?")
-    fails({"inner": {"learnin": 1}}, "unknown key 'inner.learnin'; did you mean 'learning'?")
-    message = fails({"zzzzzz": 1}, "unknown key 'zzzzzz'; valid keys: count, rate")
+    assert_load_fails({"cuont": 1}, "unknown key 'cuont'; did you mean 'count'?")
+    assert_load_fails(
+        {"inner": {"widht": 1}}, "unknown key 'inner.widht'; did you mean 'inner.width'?"
+    )
+    assert_load_fails(
+        {"inner": {"learnin": 1}}, "unknown key 'inner.learnin'; did you mean 'learning'?"
+    )
+    message = assert_load_fails({"zzzzzz": 1}, "unknown key 'zzzzzz'; valid keys: count, rate")
     assert "did you mean" not in message
-    fails({1: 2}, "unknown key '1'")
+    assert_load_fails({1: 2}, "unknown key '1'")
 
 
 def test_the_top_level_must_be_a_mapping():
-    fails([1, 2], "the top level must be a mapping, got list [1, 2]")
+    assert_load_fails([1, 2], "the top level must be a mapping, got list [1, 2]")
 
 
 def test_unsupported_annotations_are_schema_bugs():
