@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
+from nerf.distortion import distort, undistort
+
 __all__ = [
     "Intrinsics",
     "Rays",
@@ -35,12 +37,14 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics in pixels.
+    """Pinhole intrinsics in pixels, optionally with OpenCV lens distortion.
 
     Attributes:
         fx, fy: focal lengths in pixels.
         cx, cy: principal point in pixels (image coordinates, origin at the top-left corner).
         width, height: image size in pixels.
+        distortion: ``(k1, k2, p1, p2, k3)`` of the OpenCV model (:mod:`nerf.distortion`), or
+            ``None`` for an ideal pinhole.
     """
 
     fx: float
@@ -49,6 +53,7 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    distortion: tuple[float, float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if not (self.fx > 0 and self.fy > 0):
@@ -87,7 +92,15 @@ class Intrinsics:
         width = max(1, round(self.width * factor))
         height = max(1, round(self.height * factor))
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
+        return Intrinsics(
+            self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height, self.distortion
+        )
+
+    def camera_vector(self) -> list[float]:
+        """``fx, fy, cx, cy`` and, with distortion, ``k1, k2, p1, p2, k3`` (see
+        :func:`rays_for_pixels`)."""
+        base = [self.fx, self.fy, self.cx, self.cy]
+        return base if self.distortion is None else base + list(self.distortion)
 
     def matrix(self) -> torch.Tensor:
         """The 3x3 calibration matrix ``K`` (for a camera looking down +Z, OpenCV style)."""
@@ -185,14 +198,11 @@ def pixel_rays(
             )
         uu = uu - offset + offsets[..., 0].to(torch.float64)
         vv = vv - offset + offsets[..., 1].to(torch.float64)
-    dirs_cam = torch.stack(
-        [
-            (uu - intrinsics.cx) / intrinsics.fx,
-            -(vv - intrinsics.cy) / intrinsics.fy,
-            -torch.ones_like(uu),
-        ],
-        dim=-1,
-    )  # (H, W, 3)
+    x = (uu - intrinsics.cx) / intrinsics.fx
+    y = (vv - intrinsics.cy) / intrinsics.fy  # OpenCV's normalised coordinates (+y down)
+    if intrinsics.distortion is not None:
+        x, y = undistort(x, y, torch.tensor(intrinsics.distortion, dtype=torch.float64))
+    dirs_cam = torch.stack([x, -y, -torch.ones_like(uu)], dim=-1)  # (H, W, 3)
     dirs = dirs_cam @ c2w[:3, :3].T
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
     origins = c2w[:3, 3].expand_as(dirs)
@@ -217,8 +227,13 @@ def project_points(
     rotation, position = c2w[:3, :3], c2w[:3, 3]
     p_cam = (points - position) @ rotation  # R^T (p - o), (..., 3)
     z = -p_cam[..., 2]
-    u = intrinsics.fx * p_cam[..., 0] / z + intrinsics.cx
-    v = -intrinsics.fy * p_cam[..., 1] / z + intrinsics.cy
+    if intrinsics.distortion is None:
+        u = intrinsics.fx * p_cam[..., 0] / z + intrinsics.cx
+        v = -intrinsics.fy * p_cam[..., 1] / z + intrinsics.cy
+    else:
+        x, y = p_cam[..., 0] / z, -p_cam[..., 1] / z  # OpenCV's normalised coordinates
+        x, y = distort(x, y, torch.tensor(intrinsics.distortion, dtype=points.dtype))
+        u, v = intrinsics.fx * x + intrinsics.cx, intrinsics.fy * y + intrinsics.cy
     return torch.stack([u, v], dim=-1), z
 
 
@@ -375,7 +390,8 @@ def rays_for_pixels(
 
     Args:
         c2w: ``(n_rays, 4, 4)`` (or ``(n_rays, 3, 4)``) camera-to-world poses.
-        cameras: ``(n_rays, 4)`` ``fx, fy, cx, cy``.
+        cameras: ``(n_rays, 4)`` ``fx, fy, cx, cy``, or ``(n_rays, 9)`` with the distortion
+            ``k1, k2, p1, p2, k3`` after them (:meth:`Intrinsics.camera_vector`).
         rows, cols: ``(n_rays,)`` integer pixel indices.
         offsets: optional ``(n_rays, 2)`` positions inside the pixels, ``(du, dv)`` in
             ``[0, 1)`` (default: the centre, 0.5).
@@ -389,8 +405,13 @@ def rays_for_pixels(
     else:
         u = cols.to(c2w.dtype) + offsets[:, 0].to(c2w.dtype)
         v = rows.to(c2w.dtype) + offsets[:, 1].to(c2w.dtype)
-    fx, fy, cx, cy = cameras.to(c2w.dtype).unbind(-1)
-    dirs_cam = torch.stack([(u - cx) / fx, -(v - cy) / fy, -torch.ones_like(u)], dim=-1)
+    cameras = cameras.to(c2w.dtype)
+    fx, fy, cx, cy = cameras[:, :4].unbind(-1)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    if cameras.shape[-1] == 9:  # with k1, k2, p1, p2, k3
+        x, y = undistort(x.double(), y.double(), cameras[:, 4:].double())
+        x, y = x.to(c2w.dtype), y.to(c2w.dtype)
+    dirs_cam = torch.stack([x, -y, -torch.ones_like(u)], dim=-1)
     dirs = torch.einsum("nij,nj->ni", c2w[:, :3, :3], dirs_cam)  # (n_rays, 3)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
     return Rays(c2w[:, :3, 3].contiguous(), dirs)

@@ -286,6 +286,13 @@ def _make_scene_parser() -> argparse.ArgumentParser:
         )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     parser.add_argument(
+        "--layout",
+        choices=("blender", "nerfstudio"),
+        default="blender",
+        help="camera files: transforms_{train,val,test}.json (blender, default) or one "
+        "nerfstudio transforms.json with the splits listed in it",
+    )
+    parser.add_argument(
         "--threads", type=int, metavar="N", help="torch CPU threads (default: torch's choice)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -323,6 +330,7 @@ def make_scene_main(argv: Sequence[str] | None = None) -> int:
             views=views or None,
             overwrite=args.overwrite,
             progress=not args.quiet,
+            layout=args.layout,
         )
         if not args.quiet:
             print(

@@ -99,12 +99,18 @@ class DataConfig:
     max_memory_gb: float = 8.0
     """Refuse to load a dataset whose in-memory tensors (16 bytes per pixel) need more than this
     many GiB, or more than the memory available."""
+    split_every: int = 8
+    """A nerfstudio ``transforms.json`` without ``train_filenames`` / ``test_filenames`` holds
+    out every ``split_every``-th frame (0, 8, 16, ...) for test and validation; the rule used is
+    recorded in ``run.json`` (``dataset.notes``)."""
 
     def __post_init__(self) -> None:
         if not self.downscale > 0:
             raise ValueError(f"downscale must be > 0, got {self.downscale}")
         if not self.max_memory_gb > 0:
             raise ValueError(f"max_memory_gb must be > 0, got {self.max_memory_gb}")
+        if self.split_every < 2:
+            raise ValueError(f"split_every must be >= 2, got {self.split_every}")
 
 
 @dataclass

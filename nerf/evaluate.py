@@ -22,7 +22,6 @@ ceiling its own Monte Carlo noise puts on any model (:func:`noise_psnr_ceiling`)
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -36,7 +35,8 @@ import torch
 from nerf.cameras import orbit_poses, pixel_rays
 from nerf.config import Config, config_to_dict, load_config
 from nerf.data import ImageSet, load_split
-from nerf.errors import RunFolderError
+from nerf.data.layouts import IMAGE_SUFFIXES, split_source
+from nerf.errors import DatasetError, RunFolderError
 from nerf.io import (
     apply_colormap,
     atomic_write_json,
@@ -82,6 +82,7 @@ def noise_psnr_ceiling(
     split: str = "test",
     background: float | torch.Tensor = 1.0,
     max_views: int | None = None,
+    split_every: int = 8,
 ) -> float | None:
     """The PSNR a perfect model would score against a Monte Carlo rendered split, or ``None``.
 
@@ -96,14 +97,15 @@ def noise_psnr_ceiling(
     average to the first views (as an evaluation of fewer views does).
     """
     root = Path(root)
-    path = root / f"transforms_{split}.json"
-    if not path.is_file():
+    try:
+        frames = split_source(root, split, split_every=split_every).frames[:max_views]
+    except DatasetError:
         return None
-    frames = json.loads(path.read_text()).get("frames", [])[:max_views]
     background = torch.as_tensor(background, dtype=torch.float64)
     ceilings = []
     for frame in frames:
         stem = root / frame.get("file_path", "")
+        stem = stem.with_suffix("") if stem.suffix.lower() in IMAGE_SUFFIXES else stem
         error_file, exr_file = Path(f"{stem}_stderr.exr"), Path(f"{stem}.exr")
         if not (error_file.is_file() and exr_file.is_file()):
             return None
@@ -175,6 +177,7 @@ def evaluate_run(
         split,
         downscale=config.data.downscale,
         max_memory_gb=config.data.max_memory_gb,
+        split_every=config.data.split_every,
     )
     coarse, fine, occupancy, step = load_trained(run_dir, config)
     eval_cfg = config.eval
@@ -270,7 +273,9 @@ def evaluate_run(
         # What a perfect model would score against Monte Carlo ground truth (None: no stderr
         # images, or downscaled images whose noise the full-size stderr does not describe).
         "noise_ceiling_psnr": (
-            noise_psnr_ceiling(config.data.path, split, background, n_views)
+            noise_psnr_ceiling(
+                config.data.path, split, background, n_views, config.data.split_every
+            )
             if config.data.downscale == 1
             else None
         ),

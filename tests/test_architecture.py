@@ -17,7 +17,7 @@ PACKAGE = REPO / "nerf"
 
 STAGES = [
     ("nerf.errors", "nerf.runtime", "nerf.resources", "nerf.schema"),
-    ("nerf.io", "nerf.cameras", "nerf.metrics"),
+    ("nerf.io", "nerf.cameras", "nerf.distortion", "nerf.metrics"),
     ("nerf.fields", "nerf.reference"),
     ("nerf.render", "nerf.scene"),
     ("nerf.data", "nerf.losses"),

@@ -275,18 +275,23 @@ def test_tensorboard_without_the_package_is_a_config_error(blob_dataset, tmp_pat
 
 @pytest.fixture(scope="module")
 def tiny_preset(tmp_path_factory):
-    """The real CI scene preset, rendered by nerf.scene (``configs/scenes/tiny.yaml``)."""
-    scene = pytest.importorskip("nerf.scene")
+    """The real CI scene preset (``configs/scenes/tiny.yaml``), written in the nerfstudio layout:
+    the Blender layout of the same dataset loads the same rays and pixels
+    (``tests/test_layouts.py``), and the blob fixture trains through the Blender one."""
+    from nerf.scene import make_dataset
+
     preset = REPO / "configs" / "scenes" / "tiny.yaml"
-    if not preset.is_file():
-        pytest.skip("configs/scenes/tiny.yaml is not there")
-    return scene.make_dataset(preset, tmp_path_factory.mktemp("tiny") / "tiny", progress=False)
+    out = tmp_path_factory.mktemp("tiny") / "tiny"
+    return make_dataset(preset, out, progress=False, layout="nerfstudio")
 
 
 def test_smoke_training_on_the_tiny_preset(tiny_preset, tmp_path):
-    """CI smoke training on the procedural tiny scene: real learning within a bounded run."""
+    """CI smoke training on the procedural tiny scene (one nerfstudio transforms.json): real
+    learning within a bounded run, and the run records the layout and its split rule."""
     result = train(_smoke(tiny_preset), tmp_path / "run", echo=_quiet)
     assert result.step == 150
+    dataset = json.loads((tmp_path / "run" / "run.json").read_text())["dataset"]
+    assert dataset["layout"] == "nerfstudio" and dataset["notes"]["split"] == "train_filenames"
     report = evaluate_run(tmp_path / "run", progress=False, video_frames=0)
     baseline = report["baseline_constant_colour_psnr"]
     assert report["mean"]["psnr"] > baseline + 8.0, (report["mean"], baseline)

@@ -262,7 +262,11 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
         run = prepare_run(config)
         data = run.config.data
         test = load_split(
-            data.path, data.test_split, downscale=data.downscale, max_memory_gb=data.max_memory_gb
+            data.path,
+            data.test_split,
+            downscale=data.downscale,
+            max_memory_gb=data.max_memory_gb,
+            split_every=data.split_every,
         )
         setup = run.state.elapsed
         every = job["eval_every"] or (1.0 if job["quick"] else max(budget / 12, 5.0))

@@ -51,6 +51,7 @@ from .procedural import derive_seed
 from .rig import SPLITS, Rig
 
 __all__ = [
+    "LAYOUTS",
     "DatasetError",
     "RayRender",
     "RenderFn",
@@ -280,6 +281,33 @@ def _transforms(rig: Rig, split: str, aabb: Any) -> dict[str, Any]:
     }
 
 
+LAYOUTS = ("blender", "nerfstudio")
+"""The layouts a dataset can be written in (:mod:`nerf.data.layouts` reads both)."""
+
+
+def _layout_files(transforms: dict[str, dict[str, Any]], layout: str) -> dict[str, Any]:
+    """The camera files of a dataset: one ``transforms_{split}.json`` per split (Blender), or one
+    nerfstudio ``transforms.json``: the same intrinsics and bounds at the top level, a
+    ``PINHOLE`` camera model, every frame with its image's extension, and the splits as
+    ``{split}_filenames``."""
+    if layout == "blender":
+        return {f"transforms_{split}.json": content for split, content in transforms.items()}
+    first = next(iter(transforms.values()))
+    single: dict[str, Any] = {"camera_model": "PINHOLE"}
+    single.update({k: v for k, v in first.items() if k != "frames"})
+    single["frames"] = []
+    for split, content in transforms.items():
+        # A split whose camera differs from the first one's carries it per frame.
+        own = {k: v for k, v in content.items() if k != "frames" and single.get(k) != v}
+        names = []
+        for frame in content["frames"]:
+            name = frame["file_path"].removeprefix("./") + ".png"
+            single["frames"].append({**own, **frame, "file_path": name})
+            names.append(name)
+        single[f"{split}_filenames"] = names
+    return {"transforms.json": single}
+
+
 def _check_destination(out_dir: Path, overwrite: bool) -> None:
     if not out_dir.exists() and not out_dir.is_symlink():
         if out_dir.parent.exists() and not out_dir.parent.is_dir():
@@ -336,6 +364,7 @@ def write_dataset(
     overwrite: bool = False,
     progress: bool = True,
     pixel_samples: int | Mapping[str, int] = 1,
+    layout: str = "blender",
 ) -> Path:
     """Renders every view of ``rig`` and writes the dataset to ``out_dir`` atomically.
 
@@ -353,6 +382,8 @@ def write_dataset(
         progress: show a tqdm bar over views on stderr.
         pixel_samples: rays per pixel through random points of it (see :func:`render_view`),
             or one count per split.
+        layout: ``blender`` (``transforms_{split}.json``) or ``nerfstudio`` (one
+            ``transforms.json`` listing the splits; :func:`_layout_files`).
 
     Returns:
         ``out_dir`` as a Path.
@@ -369,7 +400,10 @@ def write_dataset(
     except OSError as error:
         raise DatasetError(f"{out_dir}: cannot create its parent folder: {error}") from None
     start = time.perf_counter()
+    if layout not in LAYOUTS:
+        raise DatasetError(f"{out_dir}: layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     split_times: dict[str, float] = {}
+    transforms: dict[str, dict[str, Any]] = {}
     total_views = sum(len(rig.splits[s]) for s in SPLITS)
     with _atomic_folder(out_dir) as temp:
         bar = tqdm(total=total_views, unit="view", disable=not progress, dynamic_ncols=True)
@@ -396,13 +430,14 @@ def write_dataset(
                     elapsed = max(time.perf_counter() - start, 1e-9)
                     bar.set_postfix_str(f"{n_rays / elapsed:,.0f} rays/s")
                     bar.update(1)
-                text = json.dumps(_transforms(rig, split, aabb), indent=2)
-                (temp / f"transforms_{split}.json").write_text(text + "\n")
+                transforms[split] = _transforms(rig, split, aabb)
                 split_times[split] = time.perf_counter() - split_start
+        for name, content in _layout_files(transforms, layout).items():
+            (temp / name).write_text(json.dumps(content, indent=2) + "\n")
         if write_extras is not None:
             write_extras(temp)
         manifest = {
-            "format": "blender_synthetic",
+            "format": "blender_synthetic" if layout == "blender" else "nerfstudio",
             "generator": "nerf.scene",
             "render_seed": int(seed),
             "views": {s: len(rig.splits[s]) for s in SPLITS},

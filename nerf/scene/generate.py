@@ -110,6 +110,7 @@ def make_dataset(
     overwrite: bool = False,
     progress: bool = True,
     render_fn: Callable[[BuiltScene], RenderFn] | None = None,
+    layout: str = "blender",
 ) -> Path:
     """Renders the dataset of a scene file into ``out_dir`` (atomically).
 
@@ -121,6 +122,7 @@ def make_dataset(
         progress: show a progress bar.
         render_fn: builds the renderer callable from the built scene (default
             :func:`nerf.scene.build.make_render_fn`); for tests.
+        layout: ``blender`` or ``nerfstudio`` (:func:`nerf.scene.dataset.write_dataset`).
 
     Returns:
         The dataset folder.
@@ -182,4 +184,5 @@ def make_dataset(
         overwrite=overwrite,
         progress=progress,
         pixel_samples=samples if render_fn is None else max(pixel_samples, 1),
+        layout=layout,
     )

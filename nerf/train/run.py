@@ -194,6 +194,11 @@ def dataset_summary(dataset: Dataset) -> dict[str, Any]:
         "width": train.width,
         "height": train.height,
         "has_alpha": train.has_alpha,
+        "layout": train.layout,
+        "notes": train.notes,
+        "near": train.near,
+        "far": train.far,
+        "aabb": train.aabb,
     }
 
 

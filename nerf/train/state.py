@@ -274,6 +274,7 @@ def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
         fallback_val_split=data.test_split if validation else None,
         downscale=data.downscale,
         max_memory_gb=data.max_memory_gb,
+        split_every=data.split_every,
     )
 
 

@@ -1,0 +1,278 @@
+"""Datasets held in memory: the images and cameras of a split, in either layout on disk.
+
+:mod:`nerf.data.layouts` says which frames, cameras and bounds a split has (the Blender
+``transforms_{split}.json`` files, or one nerfstudio ``transforms.json``); this module reads the
+images. They are kept as *premultiplied* colour ``rgb = alpha * colour`` plus ``alpha``.
+Compositing on a background ``b`` is then ``rgb + (1 - alpha) b`` -- the same formula the
+renderer uses -- and downscaling by area averaging commutes with compositing, so it is exact for
+any background. PNG values are used as stored (sRGB-encoded, as NeRF does), EXR values as stored
+(linear).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from nerf.cameras import Intrinsics, Rays, pixel_rays
+from nerf.data.layouts import (
+    camera_bounds,
+    detect_layout,
+    frame_intrinsics,
+    frame_pose,
+    has_split,
+    image_file,
+    json_bounds,
+    split_source,
+)
+from nerf.errors import DatasetError
+from nerf.io import read_image
+from nerf.render.dense import composite_background
+
+__all__ = ["BYTES_PER_PIXEL", "Dataset", "ImageSet", "composite", "load_dataset", "load_split"]
+
+BYTES_PER_PIXEL = 16
+"""In-memory cost of one pixel: float32 premultiplied RGB plus float32 alpha."""
+
+
+@dataclass
+class ImageSet:
+    """The images and cameras of one split, all of one size.
+
+    Attributes:
+        name: split name (``train``, ``val``, ``test``).
+        rgb: ``(n_images, H, W, 3)`` premultiplied colour, float32.
+        alpha: ``(n_images, H, W)`` opacity in ``[0, 1]`` (ones for RGB images).
+        c2w: ``(n_images, 4, 4)`` camera-to-world poses, float32.
+        intrinsics: one :class:`Intrinsics` per image, all ``W x H``.
+        files: the image files, for messages and reports.
+        near, far: bounds from the json (``None`` when absent).
+        aabb: ``[xmin, ymin, zmin, xmax, ymax, zmax]`` from the json, or ``None``.
+        layout: ``blender`` or ``nerfstudio`` (:mod:`nerf.data.layouts`).
+        notes: what the layout reader decided (split rule, origin of the bounds).
+    """
+
+    name: str
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    c2w: torch.Tensor
+    intrinsics: list[Intrinsics]
+    files: list[str]
+    near: float | None = None
+    far: float | None = None
+    aabb: list[float] | None = None
+    layout: str = "blender"
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return self.rgb.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.rgb.shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.rgb.shape[2]
+
+    @property
+    def has_alpha(self) -> bool:
+        return bool((self.alpha < 1).any())
+
+    def image(self, index: int, background: torch.Tensor) -> torch.Tensor:
+        """Image ``index`` composited over ``background`` ``(3,)``: ``(H, W, 3)``."""
+        return composite(self.rgb[index], self.alpha[index], background)
+
+    def rays(self, index: int) -> Rays:
+        """Rays through the pixel centres of image ``index``, shape ``(H, W)``."""
+        return pixel_rays(self.intrinsics[index], self.c2w[index])
+
+    def camera_tensor(self) -> torch.Tensor:
+        """``(n_images, 4)`` ``fx, fy, cx, cy`` in pixels, float32; ``(n_images, 9)`` with the
+        distortion ``k1, k2, p1, p2, k3`` when a camera has one (see
+        :func:`nerf.cameras.rays_for_pixels`)."""
+        if all(k.distortion is None for k in self.intrinsics):
+            return torch.tensor([[k.fx, k.fy, k.cx, k.cy] for k in self.intrinsics])
+        zero = (0.0,) * 5
+        return torch.tensor(
+            [[k.fx, k.fy, k.cx, k.cy, *(k.distortion or zero)] for k in self.intrinsics],
+            dtype=torch.float64,
+        )
+
+
+@dataclass
+class Dataset:
+    """The splits a run uses; ``val`` may be the test split or ``None`` (see ``DataConfig``)."""
+
+    root: Path
+    train: ImageSet
+    val: ImageSet | None
+
+
+def composite(rgb: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """Premultiplied colour over a background, ``rgb + (1 - alpha) background``.
+
+    Args:
+        rgb: ``(..., 3)`` premultiplied colour.
+        alpha: ``(...)`` opacity.
+        background: ``(..., 3)`` or ``(3,)``.
+    """
+    return composite_background(rgb, alpha, background)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+
+def _downscaled(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Area average of ``(H, W, C)`` to ``(height, width, C)``."""
+    if image.shape[:2] == (height, width):
+        return image
+    planes = image.permute(2, 0, 1)[None]
+    return F.interpolate(planes, size=(height, width), mode="area")[0].permute(1, 2, 0)
+
+
+def _available_memory_bytes() -> int | None:
+    try:
+        with open("/proc/meminfo", encoding="ascii") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _human(n_bytes: float) -> str:
+    return f"{n_bytes / 2**30:.2f} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:.1f} MiB"
+
+
+def _check_memory(n_images: int, height: int, width: int, max_gb: float, root: Path) -> None:
+    need = n_images * height * width * BYTES_PER_PIXEL
+    limit = max_gb * 2**30
+    available = _available_memory_bytes()
+    what = f"{n_images} images of {width}x{height} at {BYTES_PER_PIXEL} bytes/pixel"
+    if need > limit:
+        raise DatasetError(
+            f"{root}: the dataset needs {_human(need)} in memory ({what}), over "
+            f"data.max_memory_gb={max_gb:g}; set data.downscale (e.g. 2) or raise the limit"
+        )
+    if available is not None and need > 0.8 * available:
+        raise DatasetError(
+            f"{root}: the dataset needs {_human(need)} in memory ({what}) but only "
+            f"{_human(available)} is available; set data.downscale (e.g. 2)"
+        )
+
+
+def load_split(
+    root: str | os.PathLike,
+    split: str,
+    *,
+    downscale: float = 1.0,
+    max_memory_gb: float = 8.0,
+    extra_images: int = 0,
+    split_every: int = 8,
+) -> ImageSet:
+    """Loads one split and its images, in either layout (:mod:`nerf.data.layouts`).
+
+    Args:
+        root: the dataset folder.
+        split: split name.
+        downscale: divide the image size by this factor (area averaging).
+        max_memory_gb: refuse datasets whose tensors exceed this.
+        extra_images: images of other splits to be loaded too, counted in the memory check.
+        split_every: the hold-out rule of a nerfstudio file without split lists.
+
+    Raises:
+        DatasetError: a missing folder or json, malformed json, missing keys, an unsupported
+            camera model, a bad or non-invertible pose, images of mixed sizes, or too little
+            memory.
+        nerf.io.ImageReadError: a missing or corrupt image (the message names it).
+    """
+    root = Path(root)
+    source = split_source(root, split, split_every=split_every)
+    path, meta, frames = source.json_path, source.meta, source.frames
+    poses = [frame_pose(frame, i, path) for i, frame in enumerate(frames)]
+    near, far, aabb = json_bounds(meta, path)
+    notes = dict(source.notes)
+    if source.layout == "nerfstudio" and near is None and far is None and aabb is None:
+        near, far, aabb = camera_bounds(torch.stack(poses))
+        notes["bounds"] = "from the camera positions (no near, far or aabb in the file)"
+
+    rgb = alpha = None
+    intrinsics: list[Intrinsics] = []
+    files: list[str] = []
+    first_size = None
+    for i, frame in enumerate(frames):
+        file = image_file(root, frame.get("file_path"), path, i)
+        image = read_image(file)  # (H, W, 3 or 4)
+        size = tuple(image.shape[:2])
+        k = frame_intrinsics(meta, frame, size[1], size[0], path).scaled(1.0 / downscale)
+        if first_size is None:
+            first_size = size
+            height, width = k.height, k.width
+            _check_memory(len(frames) + extra_images, height, width, max_memory_gb, root)
+            rgb = torch.empty(len(frames), height, width, 3)
+            alpha = torch.empty(len(frames), height, width)
+        elif size != first_size:
+            raise DatasetError(
+                f"{path}: images of mixed sizes: {files[0]} is {first_size[1]}x{first_size[0]}, "
+                f"{file.relative_to(root)} is {size[1]}x{size[0]}"
+            )
+        if image.shape[-1] == 4:
+            a = image[..., 3:].clamp(0.0, 1.0)
+            premultiplied = torch.cat([image[..., :3] * a, a], dim=-1)
+        else:
+            premultiplied = torch.cat([image, torch.ones_like(image[..., :1])], dim=-1)
+        small = _downscaled(premultiplied, height, width)
+        rgb[i], alpha[i] = small[..., :3], small[..., 3]
+        intrinsics.append(k)
+        files.append(str(file.relative_to(root)))
+    c2w = torch.stack(poses).to(torch.float32)
+    return ImageSet(
+        split, rgb, alpha, c2w, intrinsics, files, near, far, aabb, source.layout, notes
+    )
+
+
+def load_dataset(
+    root: str | os.PathLike,
+    *,
+    train_split: str = "train",
+    val_split: str | None = "val",
+    fallback_val_split: str | None = "test",
+    downscale: float = 1.0,
+    max_memory_gb: float = 8.0,
+    split_every: int = 8,
+) -> Dataset:
+    """The training split and a validation split (``val_split``, else ``fallback_val_split``
+    when the dataset has it, else none). Errors as :func:`load_split`."""
+    root = Path(root)
+    detect_layout(root)  # a missing folder or layout is reported as such
+    val_name = None
+    for name in (val_split, fallback_val_split):
+        if name and has_split(root, name, split_every=split_every):
+            val_name = name
+            break
+    n_val = 0
+    if val_name is not None:
+        n_val = len(split_source(root, val_name, split_every=split_every).frames)
+    options = {"downscale": downscale, "max_memory_gb": max_memory_gb, "split_every": split_every}
+    train = load_split(root, train_split, extra_images=n_val, **options)
+    val = None
+    if val_name is not None:
+        val = load_split(root, val_name, extra_images=len(train), **options)
+        if (val.height, val.width) != (train.height, train.width):
+            raise DatasetError(
+                f"{root}: the {val_name} images are {val.width}x{val.height} but the "
+                f"training images are {train.width}x{train.height}"
+            )
+    return Dataset(root, train, val)
