@@ -147,6 +147,7 @@ def test_without_split_lists_every_eighth_frame_is_held_out(both_layouts, tmp_pa
     def unlisted(meta):
         for key in ("train_filenames", "val_filenames", "test_filenames", "near", "far", "aabb"):
             meta.pop(key)
+        meta["aabb_scale"] = 4
 
     root = _edit(nerfstudio, unlisted, tmp_path)
     frames = [f["file_path"] for f in json.loads((root / "transforms.json").read_text())["frames"]]
@@ -156,6 +157,7 @@ def test_without_split_lists_every_eighth_frame_is_held_out(both_layouts, tmp_pa
     assert "every 4th frame" in dataset.train.notes["split"]
     # Bounds from the cameras (they all look at the origin): the box holds the scene.
     assert "camera positions" in dataset.train.notes["bounds"]
+    assert dataset.train.notes["aabb_scale"] == 4 and "aabb_scale_note" in dataset.train.notes
     aabb = torch.tensor(dataset.train.aabb)
     assert (aabb[:3] < -0.5).all() and (aabb[3:] > 0.5).all()
     distances = dataset.train.c2w[:, :3, 3].norm(dim=-1)

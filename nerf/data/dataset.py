@@ -207,6 +207,12 @@ def load_split(
     if source.layout == "nerfstudio" and near is None and far is None and aabb is None:
         near, far, aabb = camera_bounds(torch.stack(poses))
         notes["bounds"] = "from the camera positions (no near, far or aabb in the file)"
+        if meta.get("aabb_scale") is not None:
+            notes["aabb_scale"] = meta["aabb_scale"]
+            notes["aabb_scale_note"] = (
+                "instant-ngp's scale of its own normalised unit cube; not a box in these poses' "
+                "units, so the bounds come from the cameras"
+            )
 
     rgb = alpha = None
     intrinsics: list[Intrinsics] = []
