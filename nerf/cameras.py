@@ -408,6 +408,8 @@ def rays_for_pixels(
     cameras = cameras.to(c2w.dtype)
     fx, fy, cx, cy = cameras[:, :4].unbind(-1)
     x, y = (u - cx) / fx, (v - cy) / fy
+    if cameras.shape[-1] not in (4, 9):
+        raise ValueError(f"cameras must be (n_rays, 4) or (n_rays, 9), got {tuple(cameras.shape)}")
     if cameras.shape[-1] == 9:  # with k1, k2, p1, p2, k3
         x, y = undistort(x.double(), y.double(), cameras[:, 4:].double())
         x, y = x.to(c2w.dtype), y.to(c2w.dtype)

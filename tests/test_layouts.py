@@ -150,11 +150,12 @@ def test_without_split_lists_every_eighth_frame_is_held_out(both_layouts, tmp_pa
         meta["aabb_scale"] = 4
 
     root = _edit(nerfstudio, unlisted, tmp_path)
-    frames = [f["file_path"] for f in json.loads((root / "transforms.json").read_text())["frames"]]
+    meta = json.loads((root / "transforms.json").read_text())
+    frames = sorted(f["file_path"] for f in meta["frames"])  # held out by file_path order
     dataset = load_dataset(root, split_every=4)
     assert dataset.train.files == [f for i, f in enumerate(frames) if i % 4]
     assert dataset.val.files == frames[::4]
-    assert "every 4th frame" in dataset.train.notes["split"]
+    assert "every 4th frame by file_path" in dataset.train.notes["split"]
     # Bounds from the cameras (they all look at the origin): the box holds the scene.
     assert "camera positions" in dataset.train.notes["bounds"]
     assert dataset.train.notes["aabb_scale"] == 4 and "aabb_scale_note" in dataset.train.notes
@@ -201,3 +202,47 @@ def test_the_distortion_helpers_are_finite_at_the_centre():
     expected = 0.1 * (1 + 0.08 * 0.01 - 0.02 * 1e-4 + 0.004 * 1e-6) - 0.0015 * 0.03
     assert math.isclose(float(xd), expected, rel_tol=1e-14)
     assert math.isclose(float(yd), 0.001 * 0.01, rel_tol=1e-12)  # p1 (r^2 + 2 y^2)
+
+
+def test_partial_split_lists_fill_in_and_overlaps_are_refused(both_layouts, tmp_path):
+    _, nerfstudio = both_layouts
+    meta = json.loads((nerfstudio / "transforms.json").read_text())
+
+    def no_val(m):
+        m.pop("val_filenames")
+
+    dataset = load_dataset(_edit(nerfstudio, no_val, tmp_path))
+    assert dataset.val.name == "val" and dataset.val.files == meta["test_filenames"]
+    assert "test_filenames (no val list)" in dataset.val.notes["split"]
+    assert not set(dataset.train.files) & set(dataset.val.files)
+
+    def overlap(m):
+        m["test_filenames"].append(m["train_filenames"][0])
+
+    with pytest.raises(DatasetError, match="listed for training and for evaluation"):
+        load_dataset(_edit(nerfstudio, overlap, tmp_path / "b"))
+
+
+def test_bounds_need_cameras_that_look_in_at_a_centre(both_layouts, tmp_path):
+    _, nerfstudio = both_layouts
+
+    def forward_facing(m):
+        for key in ("near", "far", "aabb"):
+            m.pop(key)
+        for i, frame in enumerate(m["frames"]):
+            pose = torch.eye(4, dtype=torch.float64)
+            pose[:3, 3] = torch.tensor([0.1 * (i % 3), 0.05 * i, 0.0])
+            frame["transform_matrix"] = pose.tolist()
+
+    with pytest.raises(DatasetError, match="do not look in at a common centre"):
+        load_split(_edit(nerfstudio, forward_facing, tmp_path), "train")
+
+
+def test_a_distortion_that_folds_back_inside_the_image_is_refused(both_layouts, tmp_path):
+    _, nerfstudio = both_layouts
+
+    def folding(m):
+        m.update(camera_model="OPENCV", k1=-0.9, k2=0.0, fl_x=10.0, fl_y=10.0)
+
+    with pytest.raises(DatasetError, match="cannot be undone over the whole image"):
+        load_split(_edit(nerfstudio, folding, tmp_path), "test")

@@ -205,7 +205,13 @@ def load_split(
     near, far, aabb = json_bounds(meta, path)
     notes = dict(source.notes)
     if source.layout == "nerfstudio" and near is None and far is None and aabb is None:
-        near, far, aabb = camera_bounds(torch.stack(poses))
+        bounds = camera_bounds(torch.stack(poses))
+        if bounds is None:
+            raise DatasetError(
+                f"{path}: no near, far or aabb, and the cameras do not look in at a common "
+                "centre to take bounds from; add them to the file"
+            )
+        near, far, aabb = bounds
         notes["bounds"] = "from the camera positions (no near, far or aabb in the file)"
         if meta.get("aabb_scale") is not None:
             notes["aabb_scale"] = meta["aabb_scale"]
@@ -232,7 +238,7 @@ def load_split(
         elif size != first_size:
             raise DatasetError(
                 f"{path}: images of mixed sizes: {files[0]} is {first_size[1]}x{first_size[0]}, "
-                f"{file.relative_to(root)} is {size[1]}x{size[0]}"
+                f"{os.path.relpath(file, root)} is {size[1]}x{size[0]}"
             )
         if image.shape[-1] == 4:
             a = image[..., 3:].clamp(0.0, 1.0)
@@ -242,7 +248,7 @@ def load_split(
         small = _downscaled(premultiplied, height, width)
         rgb[i], alpha[i] = small[..., :3], small[..., 3]
         intrinsics.append(k)
-        files.append(str(file.relative_to(root)))
+        files.append(os.path.relpath(file, root))
     c2w = torch.stack(poses).to(torch.float32)
     return ImageSet(
         split, rgb, alpha, c2w, intrinsics, files, near, far, aabb, source.layout, notes

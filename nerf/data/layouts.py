@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from nerf.cameras import Intrinsics
+from nerf.distortion import distort, undistort
 from nerf.errors import DatasetError
 
 __all__ = [
@@ -144,8 +145,12 @@ def frame_intrinsics(meta: dict, frame: dict, width: int, height: int, path: Pat
             f"{', '.join(CAMERA_MODELS)}; fisheye and equirectangular cameras are not)"
         )
     coefficients = [get(key) for key in ("k1", "k2", "p1", "p2", "k3")]
-    if get("k4") not in (None, 0, 0.0):
-        raise DatasetError(f"{path}: k4 is a fisheye coefficient; camera_model {model} has none")
+    extra = [key for key in ("k4", "k5", "k6") if get(key) not in (None, 0, 0.0)]
+    if extra:
+        raise DatasetError(
+            f"{path}: distortion coefficient {extra[0]} is not supported (the OPENCV model here "
+            "has k1 k2 k3 p1 p2)"
+        )
     distortion = None
     if any(c not in (None, 0, 0.0) for c in coefficients):
         if model == "PINHOLE":
@@ -159,14 +164,16 @@ def frame_intrinsics(meta: dict, frame: dict, width: int, height: int, path: Pat
         cx = number(get("cx"), "cx", path) if get("cx") is not None else 0.5 * width
         cy = number(get("cy"), "cy", path) if get("cy") is not None else 0.5 * height
         for key, size in (("w", width), ("h", height)):
-            if get(key) is not None and int(get(key)) != size:
+            if get(key) is not None and number(get(key), key, path) != size:
                 raise DatasetError(
                     f"{path}: {key}={get(key)} does not match the image size {width}x{height}"
                 )
         try:
-            return Intrinsics(fx, fy, cx, cy, width, height, distortion)
+            camera = Intrinsics(fx, fy, cx, cy, width, height, distortion)
         except ValueError as error:
             raise DatasetError(f"{path}: {error}") from None
+        _check_invertible(camera, path)
+        return camera
     if get("camera_angle_x") is None:
         raise DatasetError(f"{path}: no camera_angle_x and no fl_x: cannot tell the focal length")
     angle_x = number(get("camera_angle_x"), "camera_angle_x", path)
@@ -177,6 +184,27 @@ def frame_intrinsics(meta: dict, frame: dict, width: int, height: int, path: Pat
     except ValueError as error:
         raise DatasetError(f"{path}: {error}") from None
     return k if distortion is None else dataclasses.replace(k, distortion=distortion)
+
+
+def _check_invertible(camera: Intrinsics, path: Path) -> None:
+    """Refuses a distortion that cannot be undone over the image: along the image's border (where
+    distortion is largest), undistorting and distorting again must return the pixel."""
+    if camera.distortion is None:
+        return
+    w, h = camera.width, camera.height
+    u = torch.cat([torch.linspace(0, w, 65), torch.full((65,), float(w)), torch.zeros(65)])
+    v = torch.cat([torch.zeros(65), torch.linspace(0, h, 65), torch.linspace(0, h, 65)])
+    u, v = u.double(), v.double()
+    xd, yd = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    coefficients = torch.tensor(camera.distortion, dtype=torch.float64)
+    x, y = undistort(xd, yd, coefficients)
+    xr, yr = distort(x, y, coefficients)
+    error = torch.maximum((xr - xd).abs() * camera.fx, (yr - yd).abs() * camera.fy)
+    if not bool(torch.isfinite(error).all()) or float(error.max()) > 1e-3:
+        raise DatasetError(
+            f"{path}: the distortion {list(camera.distortion)} (k1 k2 p1 p2 k3) cannot be undone "
+            "over the whole image (it folds back inside it)"
+        )
 
 
 def image_file(root: Path, file_path: str, json_path: Path, index: int) -> Path:
@@ -299,52 +327,94 @@ def split_source(root: Path, split: str, *, split_every: int = 8) -> SplitSource
         raise DatasetError(
             f"{path}: a nerfstudio file has the splits train, val and test, not {split!r}"
         )
-    listed = meta.get(f"{split}_filenames")
-    if listed is not None:
-        if not isinstance(listed, list):
-            raise DatasetError(f"{path}: {split}_filenames must be a list of file paths")
-        by_name = {_name(f.get("file_path")): f for f in frames}
-        missing = [name for name in listed if _name(name) not in by_name]
-        if missing:
-            raise DatasetError(
-                f"{path}: {split}_filenames lists {missing[0]!r}, which no frame has"
-            )
-        chosen = [by_name[_name(name)] for name in listed]
-        notes["split"] = f"{split}_filenames"
-    else:
-        if split_every < 2:
-            raise DatasetError(f"{path}: data.split_every must be >= 2, got {split_every}")
-        held_out = [i % split_every == 0 for i in range(len(frames))]
-        keep = [not h for h in held_out] if split == "train" else held_out
-        chosen = [f for f, k in zip(frames, keep, strict=True) if k]
-        notes["split"] = (
-            f"every {split_every}th frame (0, {split_every}, ...) held out for test and val"
-        )
+    chosen, notes["split"] = _split_frames(meta, frames, split, split_every, path)
     if not chosen:
         raise DatasetError(f"{path}: the {split} split has no frames")
     return SplitSource("nerfstudio", path, meta, chosen, notes)
 
 
-def camera_bounds(c2w: torch.Tensor) -> tuple[float, float, list[float]]:
-    """Bounds of a captured scene from its cameras: ``(near, far, aabb)``.
+def _listed(meta: dict, frames: list[dict], split: str, path: Path) -> list[dict] | None:
+    names = meta.get(f"{split}_filenames")
+    if names is None:
+        return None
+    if not isinstance(names, list):
+        raise DatasetError(f"{path}: {split}_filenames must be a list of file paths")
+    by_name = {_name(f.get("file_path")): f for f in frames}
+    missing = [name for name in names if _name(name) not in by_name]
+    if missing:
+        raise DatasetError(f"{path}: {split}_filenames lists {missing[0]!r}, which no frame has")
+    return [by_name[_name(name)] for name in names]
+
+
+def _split_frames(
+    meta: dict, frames: list[dict], split: str, split_every: int, path: Path
+) -> tuple[list[dict], str]:
+    """The frames of ``split`` and the rule that chose them.
+
+    With split lists in the file: a split without its own list takes the other held-out list
+    (val <-> test), and the training split without a list takes every frame not held out; a
+    frame listed for training and for evaluation is an error. Without lists: frames sorted by
+    ``file_path`` (as nerfstudio sorts them), every ``split_every``-th held out for both.
+    """
+    lists = {s: _listed(meta, frames, s, path) for s in ("train", "val", "test")}
+    if any(v is not None for v in lists.values()):
+        held = lists["val"] if lists["val"] is not None else lists["test"]
+        other = lists["test"] if lists["test"] is not None else lists["val"]
+        evaluation = {id(f) for f in (held or []) + (other or [])}
+        train = lists["train"]
+        if train is None:
+            train = [f for f in frames if id(f) not in evaluation]
+        if not evaluation:
+            training = {id(f) for f in train}
+            evaluation = {id(f) for f in frames if id(f) not in training}
+            held = other = [f for f in frames if id(f) in evaluation]
+        overlap = [f for f in train if id(f) in evaluation]
+        if overlap:
+            raise DatasetError(
+                f"{path}: {overlap[0].get('file_path')!r} is listed for training and for evaluation"
+            )
+        chosen = {"train": train, "val": held, "test": other}[split]
+        own = lists[split] is not None
+        rule = f"{split}_filenames" if own else f"{split}: frames not listed for the other splits"
+        if not own and split in ("val", "test") and lists["val" if split == "test" else "test"]:
+            rule = f"{split}: {'test' if split == 'val' else 'val'}_filenames (no {split} list)"
+        return chosen, rule
+    if split_every < 2:
+        raise DatasetError(f"{path}: data.split_every must be >= 2, got {split_every}")
+    ordered = sorted(frames, key=lambda f: _name(f.get("file_path")))
+    held_out = [i % split_every == 0 for i in range(len(ordered))]
+    keep = [not h for h in held_out] if split == "train" else held_out
+    chosen = [f for f, k in zip(ordered, keep, strict=True) if k]
+    rule = (
+        f"every {split_every}th frame by file_path (0, {split_every}, ...) held out for test "
+        "and val"
+    )
+    return chosen, rule
+
+
+def camera_bounds(c2w: torch.Tensor) -> tuple[float, float, list[float]] | None:
+    """Bounds of a captured scene from its cameras: ``(near, far, aabb)``, or ``None`` when the
+    cameras do not look in at a common centre.
 
     The scene centre is the point closest (least squares) to every camera's optical axis; the
     cameras' median distance ``R`` to it is the scene's radius. The box is the centre +- ``R``,
-    ``near = 0.02 R`` and ``far`` the largest camera distance plus ``R``: every point of the box
-    lies within ``[near, far]`` of every camera that can see it. Cameras that all look the same
-    way (no finite crossing point) centre the box ``R`` in front of their mean position.
+    ``near = 0.02 R`` and ``far`` the largest camera distance plus the box's half-diagonal
+    ``sqrt(3) R``: every point of the box lies within ``[near, far]`` of every camera. The
+    centre must lie in front of at least 80 % of the cameras; forward-facing or inside-out
+    captures (no such centre) get ``None``, and need bounds in the file.
     """
     c2w = c2w.to(torch.float64)
     origins, axes = c2w[:, :3, 3], -c2w[:, :3, 2]
     axes = axes / axes.norm(dim=-1, keepdim=True)
     projector = torch.eye(3, dtype=torch.float64) - axes[:, :, None] * axes[:, None, :]
     a, b = projector.sum(0), (projector @ origins[:, :, None]).sum(0)[:, 0]
-    if torch.linalg.cond(a) < 1e8:
-        centre = torch.linalg.solve(a, b)
-    else:
-        spread = (origins - origins.mean(0)).norm(dim=-1).max().clamp_min(1.0)
-        centre = origins.mean(0) + axes.mean(0) * spread
+    if torch.linalg.cond(a) > 1e8:
+        return None
+    centre = torch.linalg.solve(a, b)
+    in_front = (((centre - origins) * axes).sum(-1) > 0).double().mean()
+    if float(in_front) < 0.8:
+        return None
     distances = (origins - centre).norm(dim=-1)
     radius = float(distances.median().clamp_min(1e-6))
     aabb = [*(centre - radius).tolist(), *(centre + radius).tolist()]
-    return 0.02 * radius, float(distances.max()) + radius, aabb
+    return 0.02 * radius, float(distances.max()) + math.sqrt(3.0) * radius, aabb
