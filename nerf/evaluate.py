@@ -46,7 +46,7 @@ from nerf.io import (
     write_depth_exr,
     write_image,
 )
-from nerf.metrics import psnr, ssim
+from nerf.metrics import psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
@@ -74,6 +74,17 @@ def constant_colour_psnr(images: torch.Tensor) -> float:
     """Mean over images ``(N, H, W, 3)`` of the PSNR of each image's mean colour: the best a
     prediction that is one colour per view can do."""
     values = [float(psnr(img.mean(dim=(0, 1)).expand_as(img).contiguous(), img)) for img in images]
+    return sum(values) / len(values)
+
+
+def _masked_constant_colour_psnr(images: ImageSet, n_views: int, background) -> float:
+    """:func:`constant_colour_psnr` over the pixels the masks keep: each view's best constant
+    colour is its mean over them."""
+    values = []
+    for index in range(n_views):
+        truth = images.image(index, background)
+        mean = truth[images.valid[index]].mean(dim=0)
+        values.append(images.psnr(index, mean.expand_as(truth).contiguous(), background))
     return sum(values) / len(values)
 
 
@@ -212,8 +223,8 @@ def evaluate_run(
         out = render_image(coarse, fine, images.rays(index), config.render, **render_opts)
         truth = images.image(index, background)
         pred = out["rgb"]
-        value_psnr = float(psnr(pred, truth))
-        value_ssim = float(ssim(pred.double(), truth.double()))
+        value_psnr = images.psnr(index, pred, background)
+        value_ssim = images.ssim(index, pred, background)
         views.append(
             {"index": index, "file": images.files[index], "psnr": value_psnr, "ssim": value_ssim}
         )
@@ -269,7 +280,11 @@ def evaluate_run(
         "checkpoint_step": step,
         "n_views": n_views,
         "mean": {"psnr": sum(psnrs) / n_views, "ssim": sum(ssims) / n_views},
-        "baseline_constant_colour_psnr": constant_colour_psnr(torch.stack(truths)),
+        "baseline_constant_colour_psnr": (
+            constant_colour_psnr(torch.stack(truths))
+            if images.valid is None
+            else _masked_constant_colour_psnr(images, n_views, background)
+        ),
         # What a perfect model would score against Monte Carlo ground truth (None: no stderr
         # images, or downscaled images whose noise the full-size stderr does not describe).
         "noise_ceiling_psnr": (

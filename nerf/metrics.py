@@ -20,7 +20,14 @@ import math
 import torch
 import torch.nn.functional as F
 
-__all__ = ["kornia_ssim", "mse_to_psnr", "psnr", "ssim"]
+__all__ = [
+    "kornia_ssim",
+    "masked_psnr",
+    "masked_ssim",
+    "mse_to_psnr",
+    "psnr",
+    "ssim",
+]
 
 
 def mse_to_psnr(mse: torch.Tensor | float, data_range: float = 1.0) -> torch.Tensor | float:
@@ -220,3 +227,40 @@ def kornia_ssim(
     ssim_map = kornia.metrics.ssim(x, y, window_size, max_val=float(data_range), padding=padding)
     score = ssim_map.mean(dim=(1, 2, 3))
     return score if batched else score[0]
+
+
+def masked_psnr(
+    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, *, data_range: float = 1.0
+) -> torch.Tensor:
+    """PSNR of one image over its ``valid`` pixels only (e.g. a capture's mask).
+
+    Args:
+        pred, target: ``(H, W, C)`` images.
+        valid: ``(H, W)`` bool, the pixels that count (at least one).
+    """
+    _check_image_pair(pred, target, "masked_psnr")
+    if valid.shape != pred.shape[:2] or not bool(valid.any()):
+        raise ValueError(
+            f"masked_psnr: valid must be a non-empty (H, W) mask, got {tuple(valid.shape)}"
+        )
+    mse = (pred - target)[valid].square().mean()
+    return mse_to_psnr(mse, data_range)
+
+
+def masked_ssim(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    window_size: int = 11,
+    **kwargs,
+) -> torch.Tensor:
+    """Mean SSIM of one image over the windows centred on ``valid`` pixels (:func:`ssim`'s map,
+    whose entry ``(i, j)`` is the window centred on pixel ``(i + r, j + r)``, ``r`` the window's
+    half-width); all windows when none is."""
+    _, ssim_map = ssim(pred, target, window_size=window_size, return_map=True, **kwargs)
+    r = window_size // 2
+    centres = valid[r : valid.shape[0] - r, r : valid.shape[1] - r]
+    if not bool(centres.any()):
+        return ssim_map.mean()
+    return ssim_map[centres].mean()

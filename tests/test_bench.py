@@ -261,6 +261,11 @@ def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():
         def image(self, i, background):
             return torch.zeros(2, 2, 3)
 
+        def psnr(self, i, pred, background):  # as nerf.data.ImageSet.psnr without masks
+            from nerf.metrics import psnr
+
+            return float(psnr(pred, self.image(i, background)))
+
     given = []
 
     def step(elapsed):

@@ -178,7 +178,10 @@ def test_without_split_lists_every_eighth_frame_is_held_out(both_layouts, tmp_pa
             "train_filenames lists 'train/r_99.png'",
         ),
         (lambda m: m.update(orientation_override="none"), "orientation_override is not supported"),
-        (lambda m: m["frames"][0].update(mask_path="masks/0.png"), "masks are not supported"),
+        (
+            lambda m: m["frames"][0].update(mask_path="train/r_0.png"),
+            "have a mask_path: all or none",
+        ),
     ],
 )
 def test_bad_nerfstudio_files_exit_2_with_one_line(both_layouts, tmp_path, capsys, change, message):
@@ -246,3 +249,57 @@ def test_a_distortion_that_folds_back_inside_the_image_is_refused(both_layouts, 
 
     with pytest.raises(DatasetError, match="cannot be undone over the whole image"):
         load_split(_edit(nerfstudio, folding, tmp_path), "test")
+
+
+def _with_masks(root, tmp_path, keep_left: bool):
+    """A copy of the nerfstudio dataset with a mask per frame: all ones, or only the right half
+    kept (0 = leave the pixel out, as nerfstudio reads masks)."""
+    from nerf.io import write_image
+
+    def masks(meta):
+        (tmp_path / "edited" / "masks").mkdir()
+        for i, frame in enumerate(meta["frames"]):
+            mask = torch.ones(32, 32)
+            if not keep_left:
+                mask[:, :16] = 0.0
+            write_image(tmp_path / "edited" / "masks" / f"{i}.png", mask)
+            frame["mask_path"] = f"masks/{i}.png"
+
+    return _edit(root, masks, tmp_path)
+
+
+def test_masks_keep_pixels_out_of_training_draws_and_scores(both_layouts, tmp_path):
+    from nerf.config import load_config
+    from nerf.metrics import psnr
+    from nerf.train.state import create_state, next_batch
+
+    _, nerfstudio = both_layouts
+    full = load_split(nerfstudio, "train")
+    ones = load_split(_with_masks(nerfstudio, tmp_path / "a", keep_left=True), "train")
+    assert ones.valid is not None and bool(ones.valid.all()) and "masks" in ones.notes
+    white = torch.ones(3)
+    error = torch.full((32, 32, 3), 0.02)
+    error[:, :16] = 0.1  # larger errors on the left half
+    pred = full.image(0, white) + error
+    assert (
+        ones.psnr(0, pred, white)
+        == full.psnr(0, pred, white)
+        == float(psnr(pred, full.image(0, white)))
+    )
+
+    root = _with_masks(nerfstudio, tmp_path / "b", keep_left=False)
+    half = load_split(root, "train")
+    assert not bool(half.valid[:, :, :16].any()) and bool(half.valid[:, :, 16:].all())
+    truth = half.image(0, white)
+    expected = float(psnr(pred[:, 16:].contiguous(), truth[:, 16:].contiguous()))
+    assert math.isclose(half.psnr(0, pred, white), expected, rel_tol=1e-6)
+    assert half.psnr(0, pred, white) != full.psnr(0, pred, white)
+
+    config = load_config("smoke", [f"data.path={root}"])
+    state = create_state(config, half)
+    for _ in range(3):
+        batch = next_batch(state, half)
+        # Rays through the kept half only: every direction matches a kept pixel's.
+        kept = torch.cat([half.rays(i)[:, 16:].reshape(-1).directions for i in range(len(half))])
+        distance = torch.cdist(batch.rays.directions.double(), kept.double()).min(dim=1).values
+        assert float(distance.max()) < 1e-6

@@ -24,7 +24,6 @@ import torch
 from nerf.config import Config, load_config, resolve_config
 from nerf.data import ImageSet, load_split
 from nerf.losses import LossTerms
-from nerf.metrics import psnr
 from nerf.render.image import render_image
 from nerf.train.state import (
     TrainState,
@@ -155,7 +154,7 @@ def _test_psnr(render_fn, test_images, max_views: int | None) -> float:
     values = []
     for i in range(n):
         pred = render_fn(test_images.rays(i))
-        values.append(float(psnr(pred, test_images.image(i, white).clamp(0, 1))))
+        values.append(test_images.psnr(i, pred, white))
     return sum(values) / len(values)
 
 

@@ -31,7 +31,8 @@ from nerf.data.layouts import (
     split_source,
 )
 from nerf.errors import DatasetError
-from nerf.io import read_image
+from nerf.io import read_image, read_mask
+from nerf.metrics import masked_psnr, masked_ssim, psnr, ssim
 from nerf.render.dense import composite_background
 
 __all__ = ["BYTES_PER_PIXEL", "Dataset", "ImageSet", "composite", "load_dataset", "load_split"]
@@ -55,6 +56,8 @@ class ImageSet:
         aabb: ``[xmin, ymin, zmin, xmax, ymax, zmax]`` from the json, or ``None``.
         layout: ``blender`` or ``nerfstudio`` (:mod:`nerf.data.layouts`).
         notes: what the layout reader decided (split rule, origin of the bounds).
+        valid: ``(n_images, H, W)`` bool, the pixels a capture's masks keep (training draws and
+            scores use only these), or ``None``: every pixel counts.
     """
 
     name: str
@@ -68,6 +71,7 @@ class ImageSet:
     aabb: list[float] | None = None
     layout: str = "blender"
     notes: dict[str, Any] = field(default_factory=dict)
+    valid: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.rgb.shape[0]
@@ -87,6 +91,22 @@ class ImageSet:
     def image(self, index: int, background: torch.Tensor) -> torch.Tensor:
         """Image ``index`` composited over ``background`` ``(3,)``: ``(H, W, 3)``."""
         return composite(self.rgb[index], self.alpha[index], background)
+
+    def psnr(self, index: int, pred: torch.Tensor, background: torch.Tensor) -> float:
+        """PSNR (dB) of ``pred`` ``(H, W, 3)`` against image ``index`` over ``background``,
+        over the pixels its mask keeps (all without masks)."""
+        truth = self.image(index, background)
+        if self.valid is None:
+            return float(psnr(pred, truth))
+        return float(masked_psnr(pred, truth, self.valid[index]))
+
+    def ssim(self, index: int, pred: torch.Tensor, background: torch.Tensor) -> float:
+        """SSIM of ``pred`` against image ``index`` (float64), over the windows centred on the
+        pixels its mask keeps (all without masks)."""
+        truth = self.image(index, background).double()
+        if self.valid is None:
+            return float(ssim(pred.double(), truth))
+        return float(masked_ssim(pred.double(), truth, self.valid[index]))
 
     def rays(self, index: int) -> Rays:
         """Rays through the pixel centres of image ``index``, shape ``(H, W)``."""
@@ -220,7 +240,7 @@ def load_split(
                 "units, so the bounds come from the cameras"
             )
 
-    rgb = alpha = None
+    rgb = alpha = valid = None
     intrinsics: list[Intrinsics] = []
     files: list[str] = []
     first_size = None
@@ -247,11 +267,23 @@ def load_split(
             premultiplied = torch.cat([image, torch.ones_like(image[..., :1])], dim=-1)
         small = _downscaled(premultiplied, height, width)
         rgb[i], alpha[i] = small[..., :3], small[..., 3]
+        if frame.get("mask_path"):
+            mask = read_mask(image_file(root, frame["mask_path"], path, i))
+            if tuple(mask.shape) != size:
+                raise DatasetError(
+                    f"{path}: mask {frame['mask_path']!r} is {mask.shape[1]}x{mask.shape[0]}, its "
+                    f"image {size[1]}x{size[0]}"
+                )
+            valid = (
+                torch.ones(len(frames), height, width, dtype=torch.bool) if valid is None else valid
+            )
+            # A pixel counts only where its whole area is kept.
+            valid[i] = _downscaled(mask[..., None], height, width)[..., 0] > 0.999
         intrinsics.append(k)
         files.append(os.path.relpath(file, root))
     c2w = torch.stack(poses).to(torch.float32)
     return ImageSet(
-        split, rgb, alpha, c2w, intrinsics, files, near, far, aabb, source.layout, notes
+        split, rgb, alpha, c2w, intrinsics, files, near, far, aabb, source.layout, notes, valid
     )
 
 

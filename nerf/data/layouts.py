@@ -12,7 +12,8 @@ Two layouts are read (and written by ``nerf-make-scene --layout``):
   the file lists them, else every ``split_every``-th frame (0, 8, 16, ... by default) is held
   out as the test and validation split and the rest trains. ``applied_transform`` (what
   ns-process-data applied to the poses: they already include it) is recorded;
-  ``orientation_override`` and per-frame masks are refused with a message.
+  ``orientation_override`` is refused with a message. Per-frame ``mask_path`` images (0:
+leave the pixel out, as nerfstudio reads them) exclude pixels from training and from the scores.
 
 Both use OpenGL / Blender camera axes (+X right, +Y up, looking down -Z) and camera-to-world
 ``transform_matrix``. Optional ``near``, ``far`` and ``aabb`` bound the scene; a nerfstudio file
@@ -317,12 +318,13 @@ def split_source(root: Path, split: str, *, split_every: int = 8) -> SplitSource
     if meta.get("applied_transform") is not None:
         notes["applied_transform"] = meta["applied_transform"]
         notes["applied_transform_note"] = "already part of every transform_matrix (nerfstudio)"
-    masked = [i for i, f in enumerate(frames) if f.get("mask_path")]
-    if masked:
+    masked = sum(1 for f in frames if f.get("mask_path"))
+    if masked and masked != len(frames):
         raise DatasetError(
-            f"{path}: frame {masked[0]} has a mask_path; per-frame masks are not supported yet "
-            "(write the mask into the image's alpha channel instead)"
+            f"{path}: {masked} of {len(frames)} frames have a mask_path: all or none"
         )
+    if masked:
+        notes["masks"] = "mask_path: pixels where the mask is 0 are left out of training and scores"
     if split not in ("train", "val", "test"):
         raise DatasetError(
             f"{path}: a nerfstudio file has the splits train, val and test, not {split!r}"

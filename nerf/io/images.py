@@ -32,6 +32,7 @@ __all__ = [
     "linear_to_srgb",
     "read_depth_exr",
     "read_image",
+    "read_mask",
     "srgb_to_linear",
     "write_depth_exr",
     "write_image",
@@ -161,6 +162,13 @@ def read_image(path: PathLike) -> torch.Tensor:
             f"{'/'.join(names)}; expected 3 (RGB) or 4 (RGBA)"
         )
     return torch.from_numpy(np.ascontiguousarray(pixels))
+
+
+def read_mask(path: PathLike) -> torch.Tensor:
+    """Reads a mask image (any format OpenImageIO decodes) as ``(H, W)`` float32 in ``[0, 1]``:
+    its only channel, or the first of several (nerfstudio writes masks as grey images)."""
+    pixels, _ = _read_pixels(Path(path))
+    return torch.from_numpy(np.ascontiguousarray(pixels[..., 0]))
 
 
 def read_depth_exr(path: PathLike, *, channel: str | None = None) -> torch.Tensor:

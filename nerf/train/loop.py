@@ -25,7 +25,7 @@ from nerf.errors import ConfigError
 from nerf.io.images import write_image
 from nerf.io.visualize import apply_colormap, image_grid
 from nerf.losses import LossTerms
-from nerf.metrics import mse_to_psnr, psnr
+from nerf.metrics import mse_to_psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
@@ -99,7 +99,7 @@ def _validate(
             marching=config.occupancy,
         )
         truth = images.image(index, background)
-        values.append(float(psnr(out["rgb"], truth)))
+        values.append(images.psnr(index, out["rgb"], background))
         error = apply_colormap((out["rgb"] - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=0.25)
         depth = apply_colormap(
             out["depth"], "turbo", vmin=config.render.near, vmax=config.render.far

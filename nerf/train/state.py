@@ -107,6 +107,9 @@ def scene_aabb(config: Config) -> list[float]:
 def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
     """Fresh fields, optimiser, generator (from ``config.seed``) and occupancy grid.
 
+    With ``images`` that carry masks (``images.valid``), training rays are drawn from the kept
+    pixels only (outside a pre-crop warm-up, which draws from the centre crop).
+
     With ``images`` (the training split) and ``occupancy.grid.mask_carving``, the occupancy grid
     is carved from the images' alpha masks (:meth:`nerf.render.occupancy.OccupancyGrid.carve`); the
     seconds it takes are counted as training time (``state.elapsed``), as they are spent for it.
@@ -131,6 +134,14 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
             if 0 < int(informative.sum()) < informative.numel():
                 state.ray_pixels = informative.nonzero()[:, 0]
             state.elapsed += time.perf_counter() - started
+    if images is not None and images.valid is not None:
+        # A capture's masks: draw only the pixels they keep (and, carved, that meet the hull).
+        keep = images.valid.reshape(-1).clone()
+        if state.ray_pixels is not None:
+            hull = torch.zeros_like(keep)
+            hull[state.ray_pixels] = True
+            keep &= hull
+        state.ray_pixels = keep.nonzero()[:, 0]
     return state
 
 
