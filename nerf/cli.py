@@ -11,26 +11,38 @@ The contract (kept stable; documented in the README)::
 
 CONFIG and SCENE are preset names (``nerf-train fast``) or files; see :mod:`nerf.resources`.
 
-Exit status: 0 on success, 2 on bad input (a one-line ``PROG: error: ...`` on stderr, naming the
-file and the problem, and no traceback), 130 when Ctrl-C stopped training (after a checkpoint was
-written; ``--resume`` continues it).
+Exit status: 0 on success; 2 on bad input -- a config, dataset, image or argument, or an output
+path that cannot be written -- with a one-line ``PROG: error: ...`` on stderr naming the file and
+the problem, no traceback, and nothing written; 3 when a run that started could not finish:
+training diverged (non-finite losses) or an output failed part-way (disk full), the last
+checkpoint kept; 130 when Ctrl-C stopped training (after a checkpoint was written; ``--resume``
+continues it).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from nerf.errors import ConfigError, UserError
+from nerf.errors import ConfigError, RunAborted, UserError
 from nerf.resources import find_preset, preset_names
 
 __all__ = ["bench_main", "eval_main", "make_scene_main", "quickstart_main", "train_main"]
 
 EXIT_USAGE = 2
+EXIT_FAILED = 3
 EXIT_INTERRUPTED = 130
+
+_OUTPUT_ERRNOS = frozenset(
+    getattr(errno, name)
+    for name in ("ENOSPC", "EDQUOT", "EACCES", "EPERM", "ENOTDIR", "EISDIR", "EROFS", "EEXIST")
+    if hasattr(errno, name)
+)
+"""OS errors that mean a path the user gave cannot be written (exit 2 before a run starts)."""
 
 DEFAULT_CONFIG = "cpu"
 """The quick start's training preset (``configs/train/cpu.yaml``)."""
@@ -38,18 +50,27 @@ DEFAULT_SCENE = "blob"
 """The quick start's scene preset (``configs/scenes/blob.yaml``)."""
 
 
-def _fail(prog: str, error: BaseException) -> int:
+def _fail(prog: str, error: BaseException | str) -> int:
     message = " ".join(str(error).split()) or type(error).__name__
     print(f"{prog}: error: {message}", file=sys.stderr)
     return EXIT_USAGE
 
 
 def _run(prog: str, body: Callable[[], int]) -> int:
-    """Runs ``body``, mapping bad input to exit status 2 and Ctrl-C to 130."""
+    """Runs ``body``, mapping bad input and unwritable outputs to exit status 2, a run stopped
+    part-way (:class:`~nerf.errors.RunAborted`) to 3 and Ctrl-C to 130."""
     try:
         return body()
     except UserError as error:
         return _fail(prog, error)
+    except RunAborted as error:
+        _fail(prog, error)
+        return EXIT_FAILED
+    except OSError as error:
+        if error.errno not in _OUTPUT_ERRNOS:
+            raise
+        where = f"{error.filename}: " if error.filename else ""
+        return _fail(prog, f"{where}{error.strerror}")
     except KeyboardInterrupt:
         print(f"{prog}: interrupted (finished files were left intact)", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -117,6 +138,13 @@ def train_main(argv: Sequence[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return EXIT_INTERRUPTED
+        if result.status == "diverged":
+            print(
+                f"nerf-train: error: training diverged at step {result.step} (non-finite loss, "
+                f"gradients or parameters); the last finite checkpoint is kept in {out}",
+                file=sys.stderr,
+            )
+            return EXIT_FAILED
         val = "" if result.val_psnr is None else f", validation PSNR {result.val_psnr:.2f} dB"
         print(
             f"nerf-train: {result.step} steps in {result.elapsed:.0f} s{val}; run folder {out}",
@@ -250,6 +278,8 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
         result = train(config, out)
         if result.status == "interrupted":
             return EXIT_INTERRUPTED
+        if result.status == "diverged":
+            raise RunAborted(f"{out}: training diverged at step {result.step}; nothing to evaluate")
         report = evaluate_run(out)
         _print_report(report)
         print(

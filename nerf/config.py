@@ -26,6 +26,7 @@ also accepts ``null``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 from collections.abc import Iterable, Mapping, Sequence
@@ -38,6 +39,7 @@ import yaml
 from nerf import schema
 from nerf.errors import ConfigError
 from nerf.fields.grid import GridFieldOptions
+from nerf.fields.kernels.dispatch import upgrade_legacy_kernel_keys
 from nerf.fields.mlp import NeRFFieldOptions
 from nerf.fields.registry import field_kinds
 from nerf.io.atomic import atomic_write_text
@@ -50,6 +52,7 @@ if TYPE_CHECKING:
     from nerf.data import Dataset
 
 __all__ = [
+    "MAX_VIDEO_FRAMES",
     "Config",
     "ConfigError",
     "DataConfig",
@@ -177,6 +180,10 @@ class OptimiserConfig:
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be > 0 or null, got {self.grad_clip}")
+        if not self.eps > 0:
+            raise ValueError(f"eps must be > 0, got {self.eps}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
 
 
 @dataclass
@@ -228,6 +235,10 @@ class TrainLoopConfig:
     :mod:`nerf.runtime`): no page faults on every step's activations."""
     deterministic: bool = True
     """``torch.use_deterministic_algorithms`` (warn-only): same seed and threads, same result."""
+    max_bad_steps: int = 10
+    """Steps in a row with a non-finite (NaN or inf) loss or gradient after which the run stops
+    as diverged (exit status 3), keeping its last finite checkpoint; each such step is skipped
+    (no update) and counted in ``run.json``."""
 
     def __post_init__(self) -> None:
         if isinstance(self.bf16, str):
@@ -244,8 +255,10 @@ class TrainLoopConfig:
             raise ValueError(f"loss must be mse, huber or charbonnier, got {self.loss!r}")
         if self.coarse_loss_weight < 0:
             raise ValueError(f"coarse_loss_weight must be >= 0, got {self.coarse_loss_weight}")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads must be >= 1 or null, got {self.threads}")
+        if self.threads is not None and not 1 <= self.threads <= MAX_THREADS:
+            raise ValueError(f"threads must be in 1..{MAX_THREADS} or null, got {self.threads}")
+        if self.max_bad_steps < 1:
+            raise ValueError(f"max_bad_steps must be >= 1, got {self.max_bad_steps}")
 
 
 @dataclass
@@ -278,6 +291,12 @@ class LoggingConfig:
             raise ValueError(f"every_steps must be >= 1, got {self.every_steps}")
 
 
+MAX_THREADS = 1024
+"""Most intra-op threads a run may ask for (``train.threads``)."""
+MAX_VIDEO_FRAMES = 3600
+"""Most frames of an orbit video (six minutes at 10 fps)."""
+
+
 @dataclass
 class EvalConfig:
     """Rendering test views (and validation views during training)."""
@@ -308,8 +327,13 @@ class EvalConfig:
             raise ValueError(f"background must be an RGB triple, got {self.background}")
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk}")
-        if self.video_frames < 0 or not self.video_fps > 0:
-            raise ValueError("need video_frames >= 0 and video_fps > 0")
+        if not 0 <= self.video_frames <= MAX_VIDEO_FRAMES or not self.video_fps > 0:
+            raise ValueError(
+                f"need 0 <= video_frames <= {MAX_VIDEO_FRAMES} and video_fps > 0, got "
+                f"{self.video_frames}, {self.video_fps}"
+            )
+        if self.max_views is not None and self.max_views < 1:
+            raise ValueError(f"max_views must be >= 1 or null, got {self.max_views}")
         if self.video_format not in ("gif", "mp4"):
             raise ValueError(f"video_format must be gif or mp4, got {self.video_format!r}")
 
@@ -344,6 +368,10 @@ class Config:
     eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
     """Evaluation."""
 
+    def __post_init__(self) -> None:
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be in [0, 2^63), got {self.seed}")
+
 
 # --------------------------------------------------------------------------------------------
 # Loading and saving
@@ -360,32 +388,8 @@ def config_from_dict(data: Mapping[str, Any] | None, source: str = "<config>") -
     Raises:
         ConfigError: unknown key, wrong type or invalid value.
     """
-    data = _upgrade_kernel_keys({} if data is None else data)
+    data = upgrade_legacy_kernel_keys({} if data is None else data)
     return schema.load(Config, data, source=source, error=ConfigError)
-
-
-_LEGACY_TILED = {"auto": "auto", "always": "amx", "never": "native"}
-"""``field.mlp.tiled`` of configs written before ``field.mlp.kernel`` -> the kernel it meant."""
-
-
-def _upgrade_kernel_keys(data: Any) -> Any:
-    """Run folders written before ``field.mlp.kernel`` hold ``field.mlp.fused`` (bool) and
-    ``field.mlp.tiled`` (``auto | always | never``): the same choice in two keys. They are read
-    as the kernel they selected (``fused: false`` -> ``module``), so old runs still evaluate and
-    resume; a config that also sets ``kernel`` keeps it. Anything else is left to the loader."""
-    field_section = data.get("field") if isinstance(data, Mapping) else None
-    mlp = field_section.get("mlp") if isinstance(field_section, Mapping) else None
-    if not isinstance(mlp, Mapping) or not ({"fused", "tiled"} & set(mlp)):
-        return data
-    mlp = dict(mlp)
-    fused, tiled = mlp.pop("fused", True), mlp.pop("tiled", "auto")
-    if fused not in (True, False) or tiled not in _LEGACY_TILED:
-        raise ConfigError(
-            "field.mlp.fused / field.mlp.tiled (old configs) must be true/false and "
-            f"auto/always/never, got {fused!r} / {tiled!r}; use field.mlp.kernel"
-        )
-    mlp.setdefault("kernel", _LEGACY_TILED[tiled] if fused else "module")
-    return {**data, "field": {**field_section, "mlp": mlp}}
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
@@ -419,9 +423,23 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Confi
     source = str(path)
     if overrides:
         source = f"{path} with overrides {' '.join(overrides)}"
-        config = config_from_dict(apply_overrides(dict(data or {}), overrides), source)
+        try:
+            config = config_from_dict(apply_overrides(copy.deepcopy(data or {}), overrides), source)
+        except ConfigError as error:
+            raise _blame_override(path, data, overrides) or error from None
     _check_field_kind(config, source)
     return config
+
+
+def _blame_override(path: Path, data: Any, overrides: Sequence[str]) -> ConfigError | None:
+    """The error of the first override that breaks the config, naming that override alone."""
+    for count in range(1, len(overrides) + 1):
+        try:
+            tree = apply_overrides(copy.deepcopy(data or {}), overrides[:count])
+            config_from_dict(tree, f"{path} with override {overrides[count - 1]}")
+        except ConfigError as error:
+            return error
+    return None
 
 
 def _check_field_kind(config: Config, source: str) -> None:

@@ -1,7 +1,8 @@
 """The errors that mean bad input: each one's message is one line naming the file and the problem.
 
 The command-line tools catch :class:`UserError` and print ``error: <message>`` with exit status
-2 instead of a traceback; anything else is a bug and keeps its traceback.
+2 instead of a traceback (:class:`RunAborted`: exit status 3); anything else is a bug and keeps
+its traceback.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ __all__ = [
     "DatasetError",
     "ImageReadError",
     "ImageWriteError",
+    "RunAborted",
     "RunFolderError",
     "SceneError",
     "UserError",
@@ -43,3 +45,9 @@ class RunFolderError(UserError):
 
 class ImageWriteError(OSError):
     """An image could not be encoded or moved into place (a disk or encoder failure)."""
+
+
+class RunAborted(Exception):
+    """A run that started had to stop part-way for a reason outside its input -- the disk filled
+    up, an output became unwritable -- with its last checkpoint intact. The command-line tools
+    print the one-line message and exit with status 3."""

@@ -33,13 +33,15 @@ from typing import Any
 import torch
 
 from nerf.cameras import orbit_poses, pixel_rays
-from nerf.config import Config, config_to_dict, load_config
+from nerf.config import MAX_VIDEO_FRAMES, Config, config_to_dict, load_config
 from nerf.data import ImageSet, load_split
 from nerf.data.layouts import IMAGE_SUFFIXES, split_source
-from nerf.errors import DatasetError, RunFolderError
+from nerf.errors import ConfigError, DatasetError, RunFolderError
 from nerf.io import (
     apply_colormap,
+    atomic_folder,
     atomic_write_json,
+    finite_for_display,
     image_grid,
     read_image,
     save_video_or_gif,
@@ -50,6 +52,7 @@ from nerf.metrics import psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
+from nerf.train.budget import check_render_memory
 from nerf.train.checkpoint import load_trained
 
 __all__ = [
@@ -181,7 +184,12 @@ def evaluate_run(
     """
     run_dir = Path(run_dir)
     echo = echo or (lambda message: print(message, file=sys.stderr))
+    if max_views is not None and max_views < 1:
+        raise ConfigError(f"--max-views must be >= 1, got {max_views}")
+    if video_frames is not None and not 0 <= video_frames <= MAX_VIDEO_FRAMES:
+        raise ConfigError(f"--video-frames must be in 0..{MAX_VIDEO_FRAMES}, got {video_frames}")
     config = _load_run_config(run_dir)
+    check_render_memory(config)
     split = split or config.data.test_split
     images = load_split(
         config.data.path,
@@ -195,8 +203,47 @@ def evaluate_run(
     max_views = eval_cfg.max_views if max_views is None else max_views
     n_views = len(images) if max_views is None else min(max_views, len(images))
     n_frames = eval_cfg.video_frames if video_frames is None else video_frames
-    out_dir = run_dir / "eval" / split
-    out_dir.mkdir(parents=True, exist_ok=True)
+    final_dir = run_dir / "eval" / split
+    try:
+        final_dir.parent.mkdir(exist_ok=True)
+    except OSError as error:
+        raise RunFolderError(f"{final_dir.parent}: cannot create it ({error.strerror})") from None
+    with atomic_folder(final_dir) as out_dir:
+        report = _evaluate(
+            run_dir,
+            config,
+            split,
+            images,
+            (coarse, fine, occupancy, step),
+            n_views,
+            n_frames,
+            out_dir,
+            final_dir,
+            progress,
+            echo,
+        )
+    path = metrics_path(run_dir, split)
+    atomic_write_json(path, report)
+    report["path"] = str(path)
+    return report
+
+
+def _evaluate(
+    run_dir: Path,
+    config: Config,
+    split: str,
+    images: ImageSet,
+    trained: tuple,
+    n_views: int,
+    n_frames: int,
+    out_dir: Path,
+    final_dir: Path,
+    progress: bool,
+    echo: Callable[[str], None],
+) -> dict[str, Any]:
+    """Renders, scores and draws the views into ``out_dir`` (which becomes ``final_dir``)."""
+    coarse, fine, occupancy, step = trained
+    eval_cfg = config.eval
     background = background_color(eval_cfg.background, 1)[0]
     render_opts = {
         "background": eval_cfg.background,
@@ -222,12 +269,19 @@ def evaluate_run(
     for index in range(n_views):
         out = render_image(coarse, fine, images.rays(index), config.render, **render_opts)
         truth = images.image(index, background)
-        pred = out["rgb"]
+        pred, non_finite = finite_for_display(out["rgb"])
+        if non_finite:
+            echo(
+                f"warning: view {index}: {non_finite} rendered pixel values are NaN or inf "
+                "(scored as 0)"
+            )
         value_psnr = images.psnr(index, pred, background)
         value_ssim = images.ssim(index, pred, background)
         views.append(
             {"index": index, "file": images.files[index], "psnr": value_psnr, "ssim": value_ssim}
         )
+        if non_finite:
+            views[-1]["non_finite_values"] = non_finite
         truths.append(truth)
         if eval_cfg.save_images:
             error = apply_colormap(
@@ -240,11 +294,14 @@ def evaluate_run(
             write_image(
                 out_dir / f"depth_{index:03d}.png",
                 apply_colormap(
-                    out["depth"], "turbo", vmin=config.render.near, vmax=config.render.far
+                    finite_for_display(out["depth"])[0],
+                    "turbo",
+                    vmin=config.render.near,
+                    vmax=config.render.far,
                 ),
             )
             write_depth_exr(out_dir / f"depth_{index:03d}.exr", out["depth"])
-            write_image(out_dir / f"opacity_{index:03d}.png", out["opacity"])
+            write_image(out_dir / f"opacity_{index:03d}.png", finite_for_display(out["opacity"])[0])
         if bar is not None:
             bar.set_postfix_str(f"psnr {value_psnr:.2f} ssim {value_ssim:.3f}")
             bar.update(1)
@@ -253,7 +310,7 @@ def evaluate_run(
     if rows:
         grid = image_grid([tile for row in rows for tile in row], ncols=3)
         write_image(out_dir / "grid.png", grid)
-        files["grid"] = str((out_dir / "grid.png").relative_to(run_dir))
+        files["grid"] = str((final_dir / "grid.png").relative_to(run_dir))
 
     if n_frames:
         target = (0.0, 0.0, 0.0)
@@ -263,12 +320,13 @@ def evaluate_run(
         frames = []
         for c2w in orbit_cameras(images, n_frames, target):
             rays = pixel_rays(images.intrinsics[0], c2w)
-            frames.append(render_image(coarse, fine, rays, config.render, **render_opts)["rgb"])
+            frame = render_image(coarse, fine, rays, config.render, **render_opts)["rgb"]
+            frames.append(finite_for_display(frame)[0])
             if bar is not None:
                 bar.update(1)
         suffix = ".gif" if eval_cfg.video_format == "gif" else ".mp4"
         written = save_video_or_gif(out_dir / f"orbit{suffix}", frames, fps=eval_cfg.video_fps)
-        files["video"] = str(written.relative_to(run_dir))
+        files["video"] = str((final_dir / written.name).relative_to(run_dir))
     if bar is not None:
         bar.close()
 
@@ -304,7 +362,4 @@ def evaluate_run(
         "config": config_to_dict(config),
         "environment": environment_info(),
     }
-    path = metrics_path(run_dir, split)
-    atomic_write_json(path, report)
-    report["path"] = str(path)
     return report

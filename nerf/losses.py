@@ -75,12 +75,16 @@ class LossTerms:
         fine: loss of the fine pass (or of the only pass).
         coarse: loss of the coarse pass (equals ``fine`` when there is no fine pass).
         mse_fine: mean squared error of the fine pass (detached), for PSNR.
+        baseline_mse: the error a model that learned nothing reaches on the batch (the better
+            of its best constant colour and of the empty scene, see
+            :func:`nerf.train.state.floor_mse`); ``None`` where not computed.
     """
 
     total: torch.Tensor
     fine: torch.Tensor
     coarse: torch.Tensor
     mse_fine: torch.Tensor
+    baseline_mse: torch.Tensor | None = None
 
 
 def nerf_loss(

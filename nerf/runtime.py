@@ -26,9 +26,11 @@ from typing import Any
 import torch
 
 __all__ = [
+    "available_memory_bytes",
     "cpu_flags",
     "cpu_model",
     "environment_info",
+    "format_bytes",
     "native_bf16",
     "package_version",
     "set_memory_retention",
@@ -135,3 +137,24 @@ def set_memory_retention(retain: bool) -> bool:
     ok = all(libc.mallopt(option, value) == 1 for option, value in settings.items())
     _retaining = retain if ok else _retaining
     return ok
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the process can still get without swapping (``MemAvailable`` of
+    ``/proc/meminfo``, else the free physical pages), or ``None`` where neither is known."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def format_bytes(n_bytes: float) -> str:
+    """``1.50 GiB`` / ``12.0 MiB``."""
+    return f"{n_bytes / 2**30:.2f} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:.1f} MiB"

@@ -338,9 +338,17 @@ class _Loader:
         try:
             return cls(**kwargs)
         except (ValueError, TypeError) as error:
-            self.fail(
-                f"invalid value in '{where}': {error}" if where else f"invalid value: {error}"
-            )
+            self.fail(_invalid_message(str(error), where, own))
+
+
+def _invalid_message(message: str, where: str, names: list[str]) -> str:
+    """A dataclass's own check (``__post_init__``) as an error: a message that starts with one
+    of its field names (``eps must be > 0, got -1``) is about that key and names it in full
+    (``key 'optimiser.eps' must be > 0, got -1``); any other names the section."""
+    first, _, rest = message.partition(" ")
+    if first in names and rest:
+        return f"key '{_join(where, first)}' {rest}"
+    return f"invalid value in '{where}': {message}" if where else f"invalid value: {message}"
 
 
 def load(schema: type[T], data: Any, *, source: str, error: type[UserError]) -> T:
@@ -384,6 +392,27 @@ def dump(obj: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but a key twice in one mapping is an error (not last-one-wins)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, yaml.Node] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if not isinstance(key, typing.Hashable):
+                continue  # reported by the base class
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"key {key!r} appears twice in one mapping (first at line "
+                    f"{seen[key].start_mark.line + 1})",
+                    key_node.start_mark,
+                )
+            seen[key] = key_node
+        return super().construct_mapping(node, deep=deep)
+
+
 def read_yaml(path: str | os.PathLike, *, what: str, error: type[UserError]) -> Any:
     """The parsed content of a YAML file.
 
@@ -393,7 +422,8 @@ def read_yaml(path: str | os.PathLike, *, what: str, error: type[UserError]) -> 
         error: the :class:`~nerf.errors.UserError` subclass to raise.
 
     Raises:
-        error: the file is missing, a folder, unreadable, or malformed (with line and column).
+        error: the file is missing, a folder, unreadable, empty (nothing but comments), or
+            malformed (with line and column), or a mapping in it has a key twice.
     """
     path = Path(path)
     if not path.exists():
@@ -405,12 +435,15 @@ def read_yaml(path: str | os.PathLike, *, what: str, error: type[UserError]) -> 
     except (OSError, UnicodeDecodeError) as problem:
         raise error(f"{path}: cannot read ({problem})") from None
     try:
-        return yaml.safe_load(text)
+        data = yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as problem:
         mark = getattr(problem, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         reason = getattr(problem, "problem", None) or str(problem).splitlines()[0]
         raise error(f"{path}: malformed YAML{at}: {reason}") from None
+    if data is None:  # nothing but comments (or a bare null)
+        raise error(f"{path}: the {what} file is empty (write {{}} for all the defaults)")
+    return data
 
 
 def parse_override_value(text: str) -> Any:

@@ -265,5 +265,5 @@ def test_bf16_auto_means_where_the_cpu_multiplies_bf16_natively(tmp_path):
     assert config.train.bf16 is native_bf16()
     assert config_to_dict(config)["train"]["bf16"] is native_bf16()  # the run records a bool
     path.write_text("train: {bf16: sometimes}\n")
-    with pytest.raises(ConfigError, match="bf16 must be true, false or auto"):
+    with pytest.raises(ConfigError, match=r"'train\.bf16' must be true, false or auto"):
         load_config(path)

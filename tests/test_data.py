@@ -257,7 +257,7 @@ def test_a_dataset_too_large_for_memory_is_refused(blob_dataset):
     ):
         load_dataset(blob_dataset, max_memory_gb=1e-4)
     # the same data fits once downscaled
-    assert load_dataset(blob_dataset, max_memory_gb=1e-4, downscale=4).train.width == 6
+    assert load_dataset(blob_dataset, max_memory_gb=1e-4, downscale=3).train.width == 8
 
 
 def test_draws_from_a_pixel_subset_are_uniform_over_it(blob_dataset):

@@ -77,7 +77,7 @@ def _write(tmp_path: Path, text: str, name: str = "scene.yaml") -> Path:
         ),
         (
             MINIMAL + "camera: {resolution: 0}\n",
-            ["invalid value in 'camera'", "resolution must be >= 1"],
+            ["key 'camera.resolution' must be >= 1"],
         ),
         (
             MINIMAL + "bbox: [[0, 0, 0], [1, 1]]\n",
@@ -95,7 +95,7 @@ def _write(tmp_path: Path, text: str, name: str = "scene.yaml") -> Path:
         ),
         (
             MINIMAL + "  - {shape: sphere, radius: -1}\n",
-            ["invalid value in 'surfaces[1]'", "radius must be > 0"],
+            ["key 'surfaces[1].radius' must be > 0"],
         ),
         (
             MINIMAL + "  - {shape: sphere, transform: {scale: big}}\n",

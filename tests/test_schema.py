@@ -213,10 +213,28 @@ def test_inline_union_takes_the_holders_other_keys():
     )
 
 
-def test_post_init_errors_name_the_section_and_the_file():
-    assert_load_fails(
-        {"light": {"type": "sun", "power": -1}}, "invalid value in 'light': power must be > 0"
-    )
+@dataclass
+class Pair:
+    low: float = 0.0
+    high: float = 1.0
+
+    def __post_init__(self):
+        if not self.low < self.high:
+            raise ValueError(f"need low < high, got {self.low}, {self.high}")
+
+
+@dataclass
+class Holder:
+    pair: Pair = field(default_factory=Pair)
+
+
+def test_post_init_errors_name_the_key_or_the_section():
+    """A check's message that starts with a field name is about that key; any other names the
+    section it failed in."""
+    assert_load_fails({"light": {"type": "sun", "power": -1}}, "key 'light.power' must be > 0")
+
+    with pytest.raises(LoadError, match=r"^src: invalid value in 'pair': need low < high"):
+        schema.load(Holder, {"pair": {"low": 2}}, source="src", error=LoadError)
 
 
 def test_unknown_keys_suggest_a_sibling_or_a_clearly_better_key_elsewhere():
@@ -315,8 +333,13 @@ def test_read_yaml(tmp_path):
     path = tmp_path / "a.yaml"
     path.write_text("count: 3\ninner: {width: 2}\n")
     assert load(read(path), str(path)) == Root(count=3, inner=Inner(width=2))
-    path.write_text("")
-    assert read(path) is None
+    for empty in ("", "# only a comment\n\n", "~\n"):
+        path.write_text(empty)
+        with pytest.raises(LoadError, match=r"a\.yaml: the thing file is empty"):
+            read(path)
+    path.write_text("count: 3\ninner:\n  width: 2\n  width: 3\n")
+    with pytest.raises(LoadError, match=r"line 4.*'width' appears twice.*first at line 3"):
+        read(path)
 
 
 def test_yaml_file_errors_are_one_line_naming_the_file(tmp_path):

@@ -34,11 +34,24 @@ from nerf.errors import DatasetError
 from nerf.io import read_image, read_mask
 from nerf.metrics import masked_psnr, masked_ssim, psnr, ssim
 from nerf.render.dense import composite_background
+from nerf.runtime import available_memory_bytes, format_bytes
 
-__all__ = ["BYTES_PER_PIXEL", "Dataset", "ImageSet", "composite", "load_dataset", "load_split"]
+__all__ = [
+    "BYTES_PER_PIXEL",
+    "MIN_IMAGE_SIDE",
+    "Dataset",
+    "ImageSet",
+    "composite",
+    "load_dataset",
+    "load_split",
+]
 
 BYTES_PER_PIXEL = 16
 """In-memory cost of one pixel: float32 premultiplied RGB plus float32 alpha."""
+
+
+MIN_IMAGE_SIDE = 8
+"""Fewest pixels a side of a (downscaled) image: below it a view holds no structure to learn."""
 
 
 @dataclass
@@ -158,38 +171,20 @@ def _downscaled(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return F.interpolate(planes, size=(height, width), mode="area")[0].permute(1, 2, 0)
 
 
-def _available_memory_bytes() -> int | None:
-    try:
-        with open("/proc/meminfo", encoding="ascii") as meminfo:
-            for line in meminfo:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def _human(n_bytes: float) -> str:
-    return f"{n_bytes / 2**30:.2f} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:.1f} MiB"
-
-
 def _check_memory(n_images: int, height: int, width: int, max_gb: float, root: Path) -> None:
     need = n_images * height * width * BYTES_PER_PIXEL
     limit = max_gb * 2**30
-    available = _available_memory_bytes()
+    available = available_memory_bytes()
     what = f"{n_images} images of {width}x{height} at {BYTES_PER_PIXEL} bytes/pixel"
     if need > limit:
         raise DatasetError(
-            f"{root}: the dataset needs {_human(need)} in memory ({what}), over "
+            f"{root}: the dataset needs {format_bytes(need)} in memory ({what}), over "
             f"data.max_memory_gb={max_gb:g}; set data.downscale (e.g. 2) or raise the limit"
         )
     if available is not None and need > 0.8 * available:
         raise DatasetError(
-            f"{root}: the dataset needs {_human(need)} in memory ({what}) but only "
-            f"{_human(available)} is available; set data.downscale (e.g. 2)"
+            f"{root}: the dataset needs {format_bytes(need)} in memory ({what}) but only "
+            f"{format_bytes(available)} is available; set data.downscale (e.g. 2)"
         )
 
 
@@ -248,10 +243,21 @@ def load_split(
         file = image_file(root, frame.get("file_path"), path, i)
         image = read_image(file)  # (H, W, 3 or 4)
         size = tuple(image.shape[:2])
+        if not bool(image.isfinite().all()):
+            bad = (~image.isfinite()).any(-1).nonzero()
+            raise DatasetError(
+                f"{file}: {len(bad)} pixels are NaN or inf (the first at row {int(bad[0, 0])}, "
+                f"column {int(bad[0, 1])}); a model cannot be fitted to them"
+            )
         k = frame_intrinsics(meta, frame, size[1], size[0], path).scaled(1.0 / downscale)
         if first_size is None:
-            first_size = size
+            first_size, channels = size, image.shape[-1]
             height, width = k.height, k.width
+            if min(height, width) < MIN_IMAGE_SIDE:
+                raise DatasetError(
+                    f"{path}: data.downscale={downscale:g} makes the {size[1]}x{size[0]} images "
+                    f"{width}x{height}; at least {MIN_IMAGE_SIDE} pixels a side are needed"
+                )
             _check_memory(len(frames) + extra_images, height, width, max_memory_gb, root)
             rgb = torch.empty(len(frames), height, width, 3)
             alpha = torch.empty(len(frames), height, width)
@@ -259,6 +265,12 @@ def load_split(
             raise DatasetError(
                 f"{path}: images of mixed sizes: {files[0]} is {first_size[1]}x{first_size[0]}, "
                 f"{os.path.relpath(file, root)} is {size[1]}x{size[0]}"
+            )
+        elif image.shape[-1] != channels:
+            names = {3: "RGB", 4: "RGBA"}
+            raise DatasetError(
+                f"{path}: images of mixed channels: {files[0]} is {names[channels]}, "
+                f"{os.path.relpath(file, root)} is {names[image.shape[-1]]}"
             )
         if image.shape[-1] == 4:
             a = image[..., 3:].clamp(0.0, 1.0)

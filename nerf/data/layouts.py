@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,6 +219,11 @@ def image_file(root: Path, file_path: str, json_path: Path, index: int) -> Path:
         candidate = base.with_name(base.name + suffix)
         if candidate.exists():
             return candidate
+        if os.path.lexists(candidate):  # a dangling link must not let the next suffix win
+            raise DatasetError(
+                f"{candidate}: a symbolic link to {os.readlink(candidate)!r}, which does not "
+                f"exist (frame {index} of {json_path.name})"
+            )
     return base.with_name(base.name + ".png")  # missing: read_image names it in its error
 
 

@@ -124,6 +124,21 @@ class GridFieldOptions:
             raise ValueError(f"upsample_progress must be increasing, got {self.upsample_progress}")
         if sorted(self.upsample_steps) != list(self.upsample_steps):
             raise ValueError(f"upsample_steps must be increasing, got {self.upsample_steps}")
+        if self.direction_frequencies < 0:
+            raise ValueError(
+                f"direction_frequencies must be >= 0, got {self.direction_frequencies}"
+            )
+
+    def parameter_count(self, resolution: int | None = None) -> int:
+        """Parameters of the field at ``resolution`` vertices a side (default: the final one):
+        the density and feature tables and the colour MLP."""
+        res = self.resolution if resolution is None else resolution
+        count = res**3 * (1 + self.n_features)
+        in_dim = self.n_features + (3 + 6 * self.direction_frequencies) * self.view_dependent
+        for _ in range(self.mlp_depth):
+            count += (in_dim + 1) * self.mlp_width
+            in_dim = self.mlp_width
+        return count + (in_dim + 1) * 3
 
 
 _CORNERS = torch.tensor(

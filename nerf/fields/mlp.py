@@ -80,6 +80,35 @@ class NeRFFieldOptions:
     input needs a gradient (they give none), a parameter is not float32 on the CPU, or there are
     no points. Density queries take the fused pass only without autograd."""
 
+    def __post_init__(self) -> None:
+        if self.depth < 1 or self.width < 1 or self.head_width < 1:
+            raise ValueError(
+                f"need depth, width and head_width >= 1, got {self.depth}, {self.width}, "
+                f"{self.head_width}"
+            )
+        if self.position_frequencies < 0 or self.direction_frequencies < 0:
+            raise ValueError(
+                "need position_frequencies and direction_frequencies >= 0, got "
+                f"{self.position_frequencies}, {self.direction_frequencies}"
+            )
+        bad = [s for s in self.skips if not 0 < s < self.depth]
+        if bad:
+            raise ValueError(f"skip layers must be in 1..{self.depth - 1}, got {bad}")
+
+    def parameter_count(self) -> int:
+        """Parameters of the network these options build (weights and biases)."""
+        encoded = 3 + 6 * self.position_frequencies
+        count = (encoded + 1) * self.width + (self.depth - 1) * (self.width + 1) * self.width
+        count += len(set(self.skips)) * encoded * self.width  # skip inputs (never layer 0)
+        count += self.width + 1  # the density head
+        if self.view_dependent:
+            directions = 3 + 6 * self.direction_frequencies
+            count += (self.width + 1) * self.width
+            count += (self.width + directions + 1) * self.head_width + (self.head_width + 1) * 3
+        else:
+            count += (self.width + 1) * 3
+        return count
+
     @classmethod
     def paper(cls) -> NeRFFieldOptions:
         """The network of the NeRF paper (Mildenhall et al. 2020)."""

@@ -1,6 +1,6 @@
 """Files: images (OpenImageIO, sRGB), animations, the one atomic writer, viewing aids."""
 
-from nerf.io.atomic import atomic_write, atomic_write_json, atomic_write_text
+from nerf.io.atomic import atomic_folder, atomic_write, atomic_write_json, atomic_write_text
 from nerf.io.images import (
     ImageReadError,
     ImageWriteError,
@@ -13,16 +13,18 @@ from nerf.io.images import (
     write_image,
 )
 from nerf.io.video import save_video_or_gif
-from nerf.io.visualize import COLORMAPS, apply_colormap, image_grid
+from nerf.io.visualize import COLORMAPS, apply_colormap, finite_for_display, image_grid
 
 __all__ = [
     "COLORMAPS",
     "ImageReadError",
     "ImageWriteError",
     "apply_colormap",
+    "atomic_folder",
     "atomic_write",
     "atomic_write_json",
     "atomic_write_text",
+    "finite_for_display",
     "image_grid",
     "linear_to_srgb",
     "read_depth_exr",

@@ -14,8 +14,10 @@ or the complete new one, and a failed write leaves the old file untouched.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -112,20 +114,42 @@ def _straight_alpha_config() -> oiio.ImageSpec:
     return config
 
 
+@contextlib.contextmanager
+def _library_stderr_silenced() -> Iterator[None]:
+    """Sends file descriptor 2 to ``/dev/null`` for the block: libpng prints its own
+    ``libpng error: ...`` line there before OpenImageIO reports the same error to us (our
+    message carries it). Python's ``sys.stderr`` is flushed first, so nothing of ours is lost."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):  # no real stderr: nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _read_pixels(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
     """Reads subimage 0 of ``path`` as float32 ``(H, W, C)`` plus its channel names."""
     if not path.exists():
         raise ImageReadError(f"cannot read image {str(path)!r}: no such file")
     if not path.is_file():
         raise ImageReadError(f"cannot read image {str(path)!r}: not a regular file")
-    inp = oiio.ImageInput.open(str(path), _straight_alpha_config())
+    with _library_stderr_silenced():
+        inp = oiio.ImageInput.open(str(path), _straight_alpha_config())
     if inp is None:
         reason = one_line(oiio.geterror())
         raise ImageReadError(f"cannot read image {str(path)!r}: unreadable or corrupt ({reason})")
     try:
         spec = inp.spec()
         names = tuple(spec.channelnames)
-        pixels = inp.read_image(format="float")
+        with _library_stderr_silenced():
+            pixels = inp.read_image(format="float")
         if pixels is None:
             reason = one_line(inp.geterror())
             raise ImageReadError(

@@ -11,7 +11,7 @@ import torch
 
 from nerf.io.images import as_float_tensor
 
-__all__ = ["COLORMAPS", "apply_colormap", "image_grid"]
+__all__ = ["COLORMAPS", "apply_colormap", "finite_for_display", "image_grid"]
 
 COLORMAPS = ("turbo", "inferno", "viridis", "magma")
 """Colour maps :func:`apply_colormap` takes: turbo for depth, inferno for errors (luminance rises
@@ -125,3 +125,12 @@ def image_grid(
         left = pad + (index % cols) * (width + pad)
         grid[top : top + height, left : left + width] = tile
     return grid
+
+
+def finite_for_display(image: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """``image`` with NaN and -inf as 0 and +inf as 1 (what an image file can hold), and how
+    many values were replaced (a diverged model's render still gets written and scored)."""
+    bad = int((~image.isfinite()).sum())
+    if not bad:
+        return image, 0
+    return torch.nan_to_num(image, nan=0.0, posinf=1.0, neginf=0.0), bad

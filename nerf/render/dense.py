@@ -26,6 +26,7 @@ from nerf.cameras import Rays, ray_aabb_intersect
 from nerf.render.sampling import hierarchical_samples, interval_midpoints, stratified_samples
 
 __all__ = [
+    "BACKGROUNDS",
     "FieldFn",
     "RenderOptions",
     "RenderOutput",
@@ -197,6 +198,10 @@ def composite_background(
     return rgb + (1.0 - opacity)[..., None] * background
 
 
+BACKGROUNDS = ("white", "black", "random")
+"""The named backgrounds of :func:`background_color` (or an RGB triple)."""
+
+
 @dataclass
 class RenderOptions:
     """How rays are sampled and composited (the ``render`` section of a training config)."""
@@ -227,8 +232,26 @@ class RenderOptions:
             )
         if not 0 <= self.near < self.far:
             raise ValueError(f"need 0 <= near < far, got near={self.near}, far={self.far}")
-        if self.scene_aabb is not None and len(self.scene_aabb) != 6:
-            raise ValueError(f"scene_aabb needs 6 numbers, got {self.scene_aabb}")
+        if self.scene_aabb is not None:
+            if len(self.scene_aabb) != 6:
+                raise ValueError(f"scene_aabb needs 6 numbers, got {self.scene_aabb}")
+            box = self.scene_aabb
+            if not all(lo < hi for lo, hi in zip(box[:3], box[3:], strict=True)):
+                raise ValueError(f"scene_aabb needs min < max on every axis, got {box}")
+        if self.spacing not in ("linear", "disparity"):
+            raise ValueError(f"spacing must be linear or disparity, got {self.spacing!r}")
+        if self.spacing == "disparity" and not self.near > 0:
+            raise ValueError("spacing: disparity (even in 1 / depth) needs near > 0")
+        if not 0 <= self.padding < 1:
+            raise ValueError(f"padding must be in [0, 1), got {self.padding}")
+        if isinstance(self.background, str):
+            if self.background not in BACKGROUNDS:
+                raise ValueError(
+                    f"background must be {', '.join(BACKGROUNDS)} or an RGB triple, "
+                    f"got {self.background!r}"
+                )
+        elif len(self.background) != 3 or not all(c >= 0 for c in self.background):
+            raise ValueError(f"background must be an RGB triple >= 0, got {self.background}")
 
 
 @dataclass

@@ -27,14 +27,11 @@ deleted). On any error or Ctrl-C the temporary folder is removed and the old dat
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import shutil
 import time
-import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -327,30 +324,6 @@ def _check_destination(out_dir: Path, overwrite: bool) -> None:
         )
 
 
-@contextlib.contextmanager
-def _atomic_folder(out_dir: Path) -> Iterator[Path]:
-    """Yields a hidden sibling folder; on success it replaces ``out_dir``, on failure it is removed."""
-    token = uuid.uuid4().hex[:10]
-    temp = out_dir.with_name(f".{out_dir.name}.tmp-{token}")
-    backup = out_dir.with_name(f".{out_dir.name}.old-{token}")
-    temp.mkdir()
-    try:
-        yield temp
-        if out_dir.exists():
-            os.rename(out_dir, backup)
-            try:
-                os.rename(temp, out_dir)
-            except BaseException:
-                os.rename(backup, out_dir)
-                raise
-            shutil.rmtree(backup, ignore_errors=True)
-        else:
-            os.rename(temp, out_dir)
-    finally:
-        if temp.exists():
-            shutil.rmtree(temp, ignore_errors=True)
-
-
 def write_dataset(
     out_dir: str | os.PathLike,
     rig: Rig,
@@ -405,7 +378,7 @@ def write_dataset(
     split_times: dict[str, float] = {}
     transforms: dict[str, dict[str, Any]] = {}
     total_views = sum(len(rig.splits[s]) for s in SPLITS)
-    with _atomic_folder(out_dir) as temp:
+    with nerf_io.atomic_folder(out_dir) as temp:
         bar = tqdm(total=total_views, unit="view", disable=not progress, dynamic_ncols=True)
         with bar:
             n_rays = 0

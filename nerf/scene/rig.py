@@ -41,11 +41,13 @@ class ViewCounts:
     """Test views, on a spiral over the hemisphere."""
 
     def __post_init__(self) -> None:
-        for name in SPLITS:
+        if self.train < 1:
+            raise ValueError(
+                f"train must be >= 1 (a dataset needs training views), got {self.train}"
+            )
+        for name in ("val", "test"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name}: view count must be >= 0, got {getattr(self, name)}")
-        if self.train + self.val + self.test == 0:
-            raise ValueError("all view counts are 0")
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(kw_only=True)

@@ -42,6 +42,7 @@ def save_checkpoint(state: TrainState, path: str | os.PathLike) -> None:
         "format": CHECKPOINT_FORMAT,
         "step": state.step,
         "elapsed": state.elapsed,
+        "skipped_steps": state.skipped_steps,
         "coarse": state.coarse.state_dict(),
         "fine": None if state.fine is None else state.fine.state_dict(),
         "optimizer": state.optimizer.state_dict(),
@@ -51,7 +52,24 @@ def save_checkpoint(state: TrainState, path: str | os.PathLike) -> None:
         "config": config_to_dict(state.config),
         "environment": environment_info(),
     }
-    atomic_write(path, lambda temp: torch.save(checkpoint, temp), fsync=True)
+    atomic_write(path, lambda temp: _save(checkpoint, temp), fsync=True)
+
+
+def _save(checkpoint: dict[str, Any], temp: Path) -> None:
+    # Through a Python file object: a failed write (ENOSPC, EIO) raises the OSError that names
+    # the errno; torch's own C++ file writer reports it as an opaque RuntimeError.
+    # (torch then replaces it by a RuntimeError while closing its archive: the OSError is
+    # the context of that one, and is what is raised here).
+    with open(temp, "wb") as handle:
+        try:
+            torch.save(checkpoint, handle)
+        except RuntimeError as error:
+            cause = error.__context__
+            while cause is not None and not isinstance(cause, OSError):
+                cause = cause.__context__
+            if cause is None:
+                raise
+            raise cause from None
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -66,11 +84,27 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged file
-        message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise RunFolderError(f"{path}: unreadable or corrupt checkpoint ({message})") from None
+        raise RunFolderError(
+            f"{path}: unreadable or corrupt checkpoint ({_load_problem(error)}); resume from "
+            "an intact copy or train again"
+        ) from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise RunFolderError(f"{path}: not a checkpoint of format {CHECKPOINT_FORMAT}")
     return checkpoint
+
+
+def _load_problem(error: Exception) -> str:
+    """What ``torch.load`` found wrong, without its advice: for a damaged file it suggests
+    loading with ``weights_only=False`` (running arbitrary code from that file) or blames its
+    own internals, neither of which helps here."""
+    text = " ".join(str(error).split())
+    if not text:
+        return type(error).__name__
+    if text.startswith("Weights only load failed"):
+        return "it holds objects other than tensors and plain data"
+    for cut in (". This is an internal", ". If you are seeing", " Re-running"):
+        text = text.split(cut)[0]
+    return text[:200]
 
 
 def restore_state(state: TrainState, checkpoint: dict[str, Any], path: str = "") -> None:
@@ -93,6 +127,7 @@ def restore_state(state: TrainState, checkpoint: dict[str, Any], path: str = "")
         ) from None
     state.step = int(checkpoint["step"])
     state.elapsed = float(checkpoint["elapsed"])
+    state.skipped_steps = int(checkpoint.get("skipped_steps", 0))
 
 
 def load_trained(
@@ -113,6 +148,12 @@ def load_trained(
     except (KeyError, RuntimeError, TypeError) as error:
         message = str(error).splitlines()[0]
         raise RunFolderError(f"{path}: checkpoint does not match config.yaml ({message})") from None
+    for name, module in (("coarse", coarse), ("fine", fine)):
+        if module is not None and not all(bool(p.isfinite().all()) for p in module.parameters()):
+            raise RunFolderError(
+                f"{path}: the {name} field's parameters are not finite (NaN or inf): the run "
+                "diverged; train again, e.g. with a lower optimiser.lr"
+            )
     coarse.eval()
     if fine is not None:
         fine.eval()

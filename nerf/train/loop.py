@@ -21,23 +21,28 @@ import torch
 
 from nerf.config import Config, config_to_dict, resolve_config, save_config
 from nerf.data import Dataset, ImageSet
-from nerf.errors import ConfigError
+from nerf.errors import ConfigError, RunAborted, RunFolderError, UserError
 from nerf.io.images import write_image
-from nerf.io.visualize import apply_colormap, image_grid
+from nerf.io.visualize import apply_colormap, finite_for_display, image_grid
 from nerf.losses import LossTerms
 from nerf.metrics import mse_to_psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
+from nerf.train.budget import check_training_memory
 from nerf.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_state, save_checkpoint
 from nerf.train.run import (
     MetricsLog,
+    RunLock,
     StopRequest,
+    check_run_folder_path,
+    clear_partial_run,
     config_differences,
     dataset_summary,
     format_eta,
     plot_curves,
     prepare_run_folder,
+    remove_stale_temporaries,
     truncate_metrics,
     write_run_info,
 )
@@ -59,7 +64,9 @@ class TrainResult:
 
     Attributes:
         run_dir: the run folder.
-        status: ``finished`` or ``interrupted`` (Ctrl-C; a checkpoint was saved).
+        status: ``finished``, ``interrupted`` (Ctrl-C; a checkpoint was saved) or ``diverged``
+            (``train.max_bad_steps`` non-finite steps in a row, or non-finite parameters: no
+            checkpoint was written, the last finite one is kept).
         step: steps done.
         elapsed: training seconds.
         train_psnr: PSNR (dB) of the fine pass over the last logging interval.
@@ -99,12 +106,16 @@ def _validate(
             marching=config.occupancy,
         )
         truth = images.image(index, background)
-        values.append(images.psnr(index, out["rgb"], background))
-        error = apply_colormap((out["rgb"] - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=0.25)
+        rgb, _ = finite_for_display(out["rgb"])  # a diverging model's render still gets drawn
+        values.append(images.psnr(index, rgb, background))
+        error = apply_colormap((rgb - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=0.25)
         depth = apply_colormap(
-            out["depth"], "turbo", vmin=config.render.near, vmax=config.render.far
+            finite_for_display(out["depth"])[0],
+            "turbo",
+            vmin=config.render.near,
+            vmax=config.render.far,
         )
-        rows += [truth, out["rgb"], error, depth]
+        rows += [truth, rgb, error, depth]
     grid = image_grid(rows, ncols=4)
     (run_dir / "val").mkdir(exist_ok=True)
     write_image(run_dir / "val" / f"step_{state.step:07d}.png", grid)
@@ -120,6 +131,47 @@ def _validate(
         }
     )
     return mean
+
+
+NOT_LEARNING_AT = 0.25
+"""Share of the budget after which (and :data:`NOT_LEARNING_MIN_STEPS` steps) a run whose
+training PSNR is not :data:`NOT_LEARNING_MARGIN_DB` above that of the best constant colour of
+its own batches is warned about (once)."""
+NOT_LEARNING_MIN_STEPS = 20
+NOT_LEARNING_MARGIN_DB = 1.0
+
+
+class LearningCheck:
+    """Warns once when, after :data:`NOT_LEARNING_AT` of the budget, the fine pass's PSNR is
+    not :data:`NOT_LEARNING_MARGIN_DB` above that of the best constant colour of the same
+    batches or of the empty scene (:func:`nerf.train.state.floor_mse`): a model that learned
+    nothing, or only a constant -- typically a learning rate far too high."""
+
+    def __init__(self, config: Config, state: TrainState, echo: Callable[[str], None]) -> None:
+        self.config = config
+        self.echo = echo
+        self.warnings: list[str] = []
+        self.done = run_progress(config, state.step, state.elapsed) >= NOT_LEARNING_AT
+
+    def observe(self, step: int, progress: float, mse: float, baseline_mse: float) -> None:
+        if self.done or progress < NOT_LEARNING_AT or step < NOT_LEARNING_MIN_STEPS:
+            return
+        self.done = True
+        psnr, floor = float(mse_to_psnr(mse)), float(mse_to_psnr(baseline_mse))
+        if psnr < floor + NOT_LEARNING_MARGIN_DB:
+            message = (
+                f"not learning: after {NOT_LEARNING_AT:.0%} of the budget the training PSNR "
+                f"({psnr:.2f} dB) is within {NOT_LEARNING_MARGIN_DB:g} dB of the best constant "
+                f"colour or the empty scene on the same batches ({floor:.2f} dB); is optimiser.lr="
+                f"{self.config.optimiser.lr:g} too high?"
+            )
+            self.warnings.append(message)
+            self.echo(f"warning: {message}")
+
+
+def parameters_finite(state: TrainState) -> bool:
+    """Whether every parameter of the fields is finite (checked before each checkpoint)."""
+    return all(bool(p.detach().isfinite().all()) for p in state.parameters())
 
 
 def train(
@@ -155,22 +207,55 @@ def train(
             raise ConfigError(
                 "logging.tensorboard=true needs the tensorboard package (pip install tensorboard)"
             )
-    prepare_run_folder(run_dir, resume)
+    check_training_memory(config)
+    check_run_folder_path(run_dir)
     dataset = load_training_data(config)
     config = resolve_config(config, dataset)
-    checkpoint = load_checkpoint(run_dir / CHECKPOINT_NAME) if resume else None
-    with trainer_settings(config):
-        state = create_state(config, dataset.train)
-        if checkpoint is not None:
-            differences = config_differences(checkpoint["config"], config_to_dict(config))
-            if differences:
-                echo(f"resuming with a changed config: {', '.join(differences)}")
-            restore_state(state, checkpoint, str(run_dir / CHECKPOINT_NAME))
+    created = not run_dir.exists()
+    try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        if checkpoint is not None:
-            truncate_metrics(run_dir / "metrics.jsonl", state.step)
-        save_config(config, run_dir / "config.yaml")
-        return _loop(state, dataset, run_dir, on_step, echo)
+    except OSError as error:
+        raise RunFolderError(
+            f"{run_dir}: cannot create the run folder ({error.strerror})"
+        ) from None
+    try:
+        with RunLock(run_dir):
+            resume = prepare_run_folder(run_dir, resume, echo)
+            checkpoint = load_checkpoint(run_dir / CHECKPOINT_NAME) if resume else None
+            with trainer_settings(config):
+                state = create_state(config, dataset.train)
+                if checkpoint is not None:
+                    differences = config_differences(checkpoint["config"], config_to_dict(config))
+                    if differences:
+                        echo(f"resuming with a changed config: {', '.join(differences)}")
+                    restore_state(state, checkpoint, str(run_dir / CHECKPOINT_NAME))
+                # From here on the folder is this run's: leftovers of killed writers go.
+                remove_stale_temporaries(run_dir)
+                if checkpoint is not None:
+                    truncate_metrics(run_dir / "metrics.jsonl", state.step)
+                else:
+                    clear_partial_run(run_dir)
+                try:
+                    save_config(config, run_dir / "config.yaml")
+                    return _loop(state, dataset, run_dir, on_step, echo)
+                except OSError as error:
+                    raise RunAborted(_io_failure(error, run_dir, state)) from None
+    except UserError:
+        if created and not any(run_dir.iterdir()):
+            run_dir.rmdir()  # a folder this call made for nothing
+        raise
+
+
+def _io_failure(error: OSError, run_dir: Path, state: TrainState) -> str:
+    """The one line of an output that could not be written part-way through a run."""
+    what = error.strerror or str(error) or type(error).__name__
+    where = f"{error.filename}: " if error.filename else ""
+    kept = (
+        f"the last checkpoint is intact: fix that and continue with nerf-train {run_dir} --resume"
+        if (run_dir / CHECKPOINT_NAME).exists()
+        else "no checkpoint was written yet: fix that and start the run again"
+    )
+    return f"{where}{' '.join(what.split())} (at step {state.step}); {kept}"
 
 
 def _loop(
@@ -210,7 +295,9 @@ def _loop(
 
     loss_sum = torch.zeros(())
     mse_sum = torch.zeros(())
-    interval_steps = 0
+    baseline_sum = torch.zeros(())
+    interval_steps = interval_good = 0
+    learning = LearningCheck(config, state, echo if bar is None else bar.write)
     interval_start = time.perf_counter()
     last_checkpoint = time.perf_counter()
     train_psnr = val_psnr = None
@@ -230,9 +317,21 @@ def _loop(
                     break
                 terms, lr = loop_step(state, images, cameras)
                 state.elapsed = time.perf_counter() - clock_origin
-                loss_sum += terms.total
-                mse_sum += terms.mse_fine
                 interval_steps += 1
+                if state.bad_streak:
+                    if state.bad_streak == 1 or state.bad_streak == config.train.max_bad_steps:
+                        (echo if bar is None else bar.write)(
+                            f"step {state.step}: non-finite loss or gradient, step skipped "
+                            f"({state.bad_streak} in a row, {state.skipped_steps} in all)"
+                        )
+                    if state.bad_streak >= config.train.max_bad_steps:
+                        status = "diverged"
+                        break
+                else:
+                    loss_sum += terms.total
+                    mse_sum += terms.mse_fine
+                    baseline_sum += terms.baseline_mse
+                    interval_good += 1
                 if on_step is not None:
                     on_step(state, terms)
 
@@ -240,8 +339,16 @@ def _loop(
                 if state.step % log_cfg.every_steps == 0 or done:
                     now = time.perf_counter()
                     seconds = max(now - interval_start, 1e-9)
-                    loss = loss_sum.item() / interval_steps
-                    train_psnr = float(mse_to_psnr(mse_sum.item() / interval_steps))
+                    good = max(interval_good, 1)
+                    loss = loss_sum.item() / good if interval_good else math.nan
+                    if interval_good:
+                        train_psnr = float(mse_to_psnr(mse_sum.item() / good))
+                        learning.observe(
+                            state.step,
+                            run_progress(config, state.step, state.elapsed),
+                            mse_sum.item() / good,
+                            baseline_sum.item() / good,
+                        )
                     steps_per_second = interval_steps / seconds
                     speed = {
                         "steps_per_second": steps_per_second,
@@ -251,9 +358,10 @@ def _loop(
                         "kind": "train",
                         "step": state.step,
                         "time": round(state.elapsed, 3),
-                        "loss": loss,
-                        "psnr": train_psnr,
+                        "loss": loss if interval_good else None,
+                        "psnr": train_psnr if interval_good else None,
                         "lr": lr,
+                        "skipped_steps": state.skipped_steps,
                         **speed,
                     }
                     logger.log(record)
@@ -272,7 +380,8 @@ def _loop(
                         )
                     loss_sum.zero_()
                     mse_sum.zero_()
-                    interval_steps = 0
+                    baseline_sum.zero_()
+                    interval_steps = interval_good = 0
                     interval_start = time.perf_counter()
 
                 if (
@@ -288,7 +397,7 @@ def _loop(
                     log_cfg.checkpoint_every_steps
                     and state.step % log_cfg.checkpoint_every_steps == 0
                 ) or time.perf_counter() - last_checkpoint > log_cfg.checkpoint_every_seconds
-                if periodic and not done:
+                if periodic and not done and parameters_finite(state):
                     started = time.perf_counter()
                     save_checkpoint(state, run_dir / CHECKPOINT_NAME)
                     last_checkpoint = time.perf_counter()
@@ -297,7 +406,10 @@ def _loop(
         if bar is not None:
             bar.close()
 
-    save_checkpoint(state, run_dir / CHECKPOINT_NAME)
+    if status != "diverged" and not parameters_finite(state):
+        status = "diverged"  # an update overflowed: never write such a state
+    if status != "diverged":
+        save_checkpoint(state, run_dir / CHECKPOINT_NAME)
     if status == "finished" and dataset.val is not None:
         val_psnr = _validate(state, dataset.val, run_dir, logger)
     logger.close()
@@ -308,6 +420,8 @@ def _loop(
         elapsed_seconds=round(state.elapsed, 3),
         train_psnr=train_psnr,
         val_psnr=val_psnr,
+        skipped_steps=state.skipped_steps,
+        warnings=learning.warnings,
         **speed,
     )
     write_run_info(run_dir, info)

@@ -28,7 +28,7 @@ from nerf.fields.sparse import is_row_sparse
 if TYPE_CHECKING:
     from nerf.config import OptimiserConfig
 
-__all__ = ["RowSparseAdam", "make_optimizer"]
+__all__ = ["RowSparseAdam", "discard_gradients", "gradients_finite", "make_optimizer"]
 
 
 class RowSparseAdam(torch.optim.Optimizer):
@@ -137,3 +137,36 @@ def make_optimizer(
         weight_decay=opt.weight_decay,
         fused=opt.fused,
     )
+
+
+def gradients_finite(loss: torch.Tensor, params: Iterable[torch.Tensor]) -> bool:
+    """Whether ``loss`` and every gradient are finite (no NaN, no inf).
+
+    One reduction per parameter (of the touched rows only for row-sparse tables) and one host
+    read: a sum is non-finite exactly when an element is (or, for absurd gradients near the
+    float32 limit, when it overflows -- a step worth skipping too).
+    """
+    sums = [loss.detach().float().reshape(())]
+    for p in params:
+        grad = p.grad
+        if grad is None:
+            continue
+        if is_row_sparse(p):
+            grad = grad.index_select(0, p.touched_rows.nonzero()[:, 0])
+        sums.append(grad.sum(dtype=torch.float32))
+    return bool(torch.stack(sums).isfinite().all())
+
+
+def discard_gradients(optimizer: torch.optim.Optimizer) -> None:
+    """Drops the gradients of a step without updating anything: dense gradients set to
+    ``None``, the touched rows of row-sparse tables zeroed and unmarked."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.grad is None:
+                continue
+            if is_row_sparse(p):
+                rows = p.touched_rows.nonzero()[:, 0]
+                p.grad.index_fill_(0, rows, 0.0)
+                p.touched_rows.index_fill_(0, rows, False)
+            else:
+                p.grad = None

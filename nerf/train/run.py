@@ -17,6 +17,8 @@ import contextlib
 import json
 import math
 import os
+import re
+import shutil
 import signal
 import threading
 from collections.abc import Callable
@@ -32,12 +34,16 @@ from nerf.train.checkpoint import CHECKPOINT_NAME
 
 __all__ = [
     "MetricsLog",
+    "RunLock",
     "StopRequest",
+    "check_run_folder_path",
+    "clear_partial_run",
     "config_differences",
     "dataset_summary",
     "format_eta",
     "plot_curves",
     "prepare_run_folder",
+    "remove_stale_temporaries",
     "truncate_metrics",
     "write_run_info",
 ]
@@ -67,18 +73,113 @@ class StopRequest:
             signal.signal(signal.SIGINT, self._previous)
 
 
-def prepare_run_folder(run_dir: Path, resume: bool) -> None:
-    """Checks, before anything is written, that the folder can take this run."""
+def check_run_folder_path(run_dir: Path) -> None:
+    """Refuses, before anything is written, a run folder path that cannot be a folder."""
     if run_dir.exists() and not run_dir.is_dir():
         raise RunFolderError(f"{run_dir}: exists and is not a folder")
+    for parent in run_dir.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise RunFolderError(f"{run_dir}: {parent} is a file, not a folder")
+            if not run_dir.exists() and not os.access(parent, os.W_OK | os.X_OK):
+                raise RunFolderError(f"{run_dir}: cannot create it, {parent} is not writable")
+            break
+
+
+def prepare_run_folder(run_dir: Path, resume: bool, echo: Callable[[str], None]) -> bool:
+    """Decides, under the folder's lock and before anything is written, how this run uses it.
+
+    A folder with ``config.yaml`` but no checkpoint holds a run that stopped (failed or was
+    killed) before its first checkpoint: nothing of it can be resumed, so both a rerun and
+    ``--resume`` start it again from step 0 (said on ``echo``) and :func:`clear_partial_run`
+    removes what it wrote.
+
+    Returns:
+        whether to resume from ``checkpoint.pt``.
+
+    Raises:
+        RunFolderError: ``--resume`` of a folder without a run, or a new run into a folder
+            that holds a checkpoint.
+    """
     checkpoint = run_dir / CHECKPOINT_NAME
-    if resume:
-        if not checkpoint.is_file():
-            raise RunFolderError(f"{run_dir}: nothing to resume (no {CHECKPOINT_NAME})")
-    elif run_dir.is_dir() and (checkpoint.exists() or (run_dir / "config.yaml").exists()):
-        raise RunFolderError(
-            f"{run_dir}: already holds a run; pass --resume to continue it, or choose another --out"
-        )
+    started = (run_dir / "config.yaml").exists()
+    if checkpoint.exists():
+        if not resume:
+            raise RunFolderError(
+                f"{run_dir}: already holds a run; pass --resume to continue it, or choose "
+                "another --out"
+            )
+        return True
+    if resume and not started:
+        raise RunFolderError(f"{run_dir}: nothing to resume (no {CHECKPOINT_NAME})")
+    if started:
+        echo(f"{run_dir}: the run there stopped before its first checkpoint; starting it again")
+    return False
+
+
+PARTIAL_RUN_FILES = ("config.yaml", "run.json", "metrics.jsonl", "curves.png")
+PARTIAL_RUN_FOLDERS = ("val", "tensorboard")
+_TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp(\.[^.]*)?$")
+"""The hidden temporaries of :func:`nerf.io.atomic.atomic_write` (and of folder swaps)."""
+
+
+def clear_partial_run(run_dir: Path) -> None:
+    """Removes what a run that never reached its first checkpoint wrote (nothing else)."""
+    for name in PARTIAL_RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    for name in PARTIAL_RUN_FOLDERS:
+        if (run_dir / name).is_dir():
+            shutil.rmtree(run_dir / name)
+
+
+def remove_stale_temporaries(run_dir: Path) -> list[Path]:
+    """Deletes the temporaries killed writers left in the run folder and its ``val/`` and
+    ``eval/`` folders (call under the run's lock: a live writer's temporary would go too)."""
+    removed = []
+    for folder in (run_dir, run_dir / "val", run_dir / "eval", *run_dir.glob("eval/*/")):
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if _TEMPORARY.match(path.name):
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
+
+
+class RunLock:
+    """An advisory lock (``flock``) on the run folder itself, held for a run's life: a second
+    ``nerf-train`` (or ``--resume``) of a live folder is refused at once. The lock lives in the
+    open folder descriptor, so the folder gains no file and the lock goes with the process,
+    however it ends. Where ``fcntl`` does not exist (Windows) there is no lock."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self._fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return self
+        fd = os.open(self.run_dir, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise RunFolderError(
+                f"{self.run_dir}: in use by another nerf-train (its lock is held); wait for it "
+                "to finish or stop it, or choose another --out"
+            ) from None
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases the lock
+            self._fd = None
 
 
 def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -158,9 +259,13 @@ def plot_curves(run_dir: str | os.PathLike) -> Path | None:
 
     steps = [r["step"] for r in train_rows]
     figure, axes = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
-    axes[0].semilogy(steps, [r["loss"] for r in train_rows])
+
+    def column(name: str) -> list[float]:  # steps that were all skipped log null
+        return [math.nan if r.get(name) is None else r[name] for r in train_rows]
+
+    axes[0].semilogy(steps, column("loss"))
     axes[0].set(title="loss (fine + coarse)", xlabel="step")
-    axes[1].plot(steps, [r["psnr"] for r in train_rows], label="train (fine)")
+    axes[1].plot(steps, column("psnr"), label="train (fine)")
     if val_rows:
         axes[1].plot(
             [r["step"] for r in val_rows], [r["psnr"] for r in val_rows], "o-", label="validation"

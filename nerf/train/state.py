@@ -28,7 +28,7 @@ from nerf.losses import LossTerms, nerf_loss
 from nerf.render.image import density_fn, render_batch
 from nerf.render.occupancy import OccupancyGrid
 from nerf.runtime import set_memory_retention
-from nerf.train.optim import make_optimizer
+from nerf.train.optim import discard_gradients, gradients_finite, make_optimizer
 
 __all__ = [
     "TrainState",
@@ -63,6 +63,9 @@ class TrainState:
         regularized_vertices: with an occupancy grid and a grid field, the field's vertices in
             occupied cells, where its total variation is computed (derived; recomputed after
             every occupancy update and upsampling, not saved).
+        skipped_steps: steps whose loss or gradient was not finite (NaN or inf): no update
+            was made (the step still counts towards ``train.max_steps``); kept across resumes.
+        bad_streak: such steps in a row up to now (``train.max_bad_steps`` of them stop a run).
         ray_pixels: flat indices of the training pixels whose rays can meet a cell the alpha
             masks did not carve; batches are drawn from these (the others render the background
             exactly and carry no gradient). ``None``: all pixels. Derived from the dataset.
@@ -79,6 +82,8 @@ class TrainState:
     samples: int = 0
     regularized_vertices: torch.Tensor | None = None
     ray_pixels: torch.Tensor | None = None
+    skipped_steps: int = 0
+    bad_streak: int = 0
 
     def fields(self) -> tuple[RadianceField, RadianceField | None]:
         return self.coarse, self.fine
@@ -249,14 +254,33 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
     if state.coarse.regularized:
         total = total + state.coarse.regularization(state.regularized_vertices)
     total.backward()
-    if config.optimiser.grad_clip is not None:
-        nn.utils.clip_grad_norm_(state.parameters(), config.optimiser.grad_clip)
-    state.optimizer.step()
-    state.optimizer.zero_grad(set_to_none=True)
     state.step += 1
+    if not gradients_finite(total, state.parameters()):
+        # A NaN or inf would poison every parameter it reaches through Adam: no update.
+        discard_gradients(state.optimizer)
+        state.skipped_steps += 1
+        state.bad_streak += 1
+    else:
+        if config.optimiser.grad_clip is not None:
+            nn.utils.clip_grad_norm_(state.parameters(), config.optimiser.grad_clip)
+        state.optimizer.step()
+        state.optimizer.zero_grad(set_to_none=True)
+        state.bad_streak = 0
     return LossTerms(
-        terms.total.detach(), terms.fine.detach(), terms.coarse.detach(), terms.mse_fine
+        terms.total.detach(),
+        terms.fine.detach(),
+        terms.coarse.detach(),
+        terms.mse_fine,
+        floor_mse(target.detach(), output.background),
     )
+
+
+def floor_mse(target: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """The error a model that learned nothing reaches on a batch: the better of the batch's best
+    constant colour (its per-channel variance) and the empty scene (the background itself)."""
+    constant = target.var(dim=0, correction=0).mean()
+    empty = (target - background.to(target.dtype)).square().mean()
+    return torch.minimum(constant, empty)
 
 
 def loop_step(

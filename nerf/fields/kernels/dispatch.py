@@ -17,11 +17,15 @@ parameter is not float32 on the CPU, no points; see
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 
+from nerf.errors import ConfigError
 from nerf.fields.kernels import native
 
-__all__ = ["AUTO_MAX_WIDTH", "KERNELS", "check_kernel", "fused_pass"]
+__all__ = ["AUTO_MAX_WIDTH", "KERNELS", "check_kernel", "fused_pass", "upgrade_legacy_kernel_keys"]
 
 KERNELS = ("auto", "module", "torch", "native", "amx")
 """The values of ``field.mlp.kernel``."""
@@ -62,3 +66,27 @@ def fused_pass(kernel: str, widest: int, dtype: torch.dtype) -> str:
     if dtype == torch.bfloat16 and wants_tiles and native.amx_available():
         return "amx"
     return "native" if native.available() else "torch"
+
+
+_LEGACY_TILED = {"auto": "auto", "always": "amx", "never": "native"}
+"""``field.mlp.tiled`` of configs written before ``field.mlp.kernel`` -> the kernel it meant."""
+
+
+def upgrade_legacy_kernel_keys(data: Any) -> Any:
+    """Run folders written before ``field.mlp.kernel`` hold ``field.mlp.fused`` (bool) and
+    ``field.mlp.tiled`` (``auto | always | never``): the same choice in two keys. They are read
+    as the kernel they selected (``fused: false`` -> ``module``), so old runs still evaluate and
+    resume; a config that also sets ``kernel`` keeps it. Anything else is left to the loader."""
+    field_section = data.get("field") if isinstance(data, Mapping) else None
+    mlp = field_section.get("mlp") if isinstance(field_section, Mapping) else None
+    if not isinstance(mlp, Mapping) or not ({"fused", "tiled"} & set(mlp)):
+        return data
+    mlp = dict(mlp)
+    fused, tiled = mlp.pop("fused", True), mlp.pop("tiled", "auto")
+    if fused not in (True, False) or tiled not in _LEGACY_TILED:
+        raise ConfigError(
+            "field.mlp.fused / field.mlp.tiled (old configs) must be true/false and "
+            f"auto/always/never, got {fused!r} / {tiled!r}; use field.mlp.kernel"
+        )
+    mlp.setdefault("kernel", _LEGACY_TILED[tiled] if fused else "module")
+    return {**data, "field": {**field_section, "mlp": mlp}}

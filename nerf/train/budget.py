@@ -1,0 +1,171 @@
+"""Memory a run will need, estimated from its config before anything is allocated.
+
+A size typed one digit too long (``sampling.rays_per_batch=10000000``, ``render.n_coarse=1e6``,
+``field.grid.resolution=4096``) would otherwise end in the allocator's traceback -- or in the
+kernel's out-of-memory killer -- minutes into a run. :func:`check_training_memory` and
+:func:`check_render_memory` compare an estimate with the memory the machine has available
+(:func:`nerf.runtime.available_memory_bytes`) and raise a one-line :class:`ConfigError` that
+gives the estimate and names the keys it comes from.
+
+The estimates (float32 throughout, so an upper bound for bf16 runs):
+
+* the fields: every parameter four times -- the value, its gradient and Adam's two moments --
+  for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution;
+* a training step: ``sampling.rays_per_batch`` rays times the samples per ray (``render.n_coarse
+  + render.n_fine``, or ``occupancy.grid.n_steps``, the marching cap, with an occupancy grid)
+  times the bytes one sample keeps for the backward pass (its activations and their gradients,
+  :func:`bytes_per_sample`);
+* a render chunk: ``eval.chunk`` rays, the same samples, forward activations only;
+* the occupancy grid: ``occupancy.grid.resolution^3`` cells of density and occupancy.
+
+They are estimates of the peak, not measurements: a config refused here would not have fitted,
+and one accepted can still run out of memory if other processes take it meanwhile.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from nerf.errors import ConfigError
+from nerf.runtime import available_memory_bytes, format_bytes
+
+if TYPE_CHECKING:
+    from nerf.config import Config
+
+__all__ = [
+    "MEMORY_FRACTION",
+    "bytes_per_sample",
+    "check_render_memory",
+    "check_training_memory",
+    "field_bytes",
+    "samples_per_ray",
+]
+
+MEMORY_FRACTION = 0.8
+"""Share of the available memory a run may plan to use (the rest: the dataset's own check,
+PyTorch's caches, the operating system)."""
+_RENDERER_BYTES = 64
+"""Per sample, the renderer's own tensors: positions, directions, intervals, alpha, weights."""
+_OCCUPANCY_BYTES_PER_CELL = 5
+"""float32 density estimate + bool occupancy."""
+
+
+def field_bytes(config: Config) -> tuple[int, str]:
+    """Bytes of the fields with their gradients and Adam moments, and what they come from."""
+    field = config.field
+    if field.kind == "mlp":
+        options = field.mlp
+        n_params = options.parameter_count()
+        keys = ", ".join(
+            f"field.mlp.{name}={getattr(options, name)}"
+            for name in (
+                "depth",
+                "width",
+                "head_width",
+                "position_frequencies",
+                "direction_frequencies",
+            )
+        )
+    elif field.kind == "grid":
+        options = field.grid
+        n_params = options.parameter_count()
+        keys = ", ".join(
+            f"field.grid.{name}={getattr(options, name)}"
+            for name in (
+                "resolution",
+                "n_features",
+                "mlp_width",
+                "mlp_depth",
+                "direction_frequencies",
+            )
+        )
+    else:  # a kind registered by the user: its size is its own business
+        return 0, f"field.kind={field.kind}"
+    networks = 2 if field.separate_fine else 1
+    return 4 * 4 * n_params * networks, f"{networks} x {n_params:,} parameters ({keys})"
+
+
+def samples_per_ray(config: Config) -> tuple[int, str]:
+    """Samples one ray can take in one pass through both networks, and the keys behind it."""
+    if config.occupancy.enabled:
+        n_steps = config.occupancy.grid.n_steps
+        return n_steps, f"occupancy.grid.n_steps={n_steps}"
+    render = config.render
+    return (
+        render.n_coarse + render.n_fine,
+        f"render.n_coarse={render.n_coarse} + render.n_fine={render.n_fine}",
+    )
+
+
+def bytes_per_sample(config: Config, *, backward: bool) -> int:
+    """Bytes one sample keeps alive in a pass: the field's activations (and, for a training
+    step, their gradients) plus the renderer's own tensors."""
+    field = config.field
+    if field.kind == "grid":
+        grid = field.grid
+        gathered = 8 * (12 + 4 * (1 + grid.n_features))  # corner index + weight + values
+        activations = gathered + 4 * grid.mlp_depth * grid.mlp_width
+    else:
+        mlp = field.mlp
+        encoded = 3 + 6 * mlp.position_frequencies + 3 + 6 * mlp.direction_frequencies
+        activations = 4 * (mlp.depth * mlp.width + mlp.width + mlp.head_width + encoded)
+    return (2 if backward else 1) * activations + _RENDERER_BYTES
+
+
+def _check(need: int, parts: list[str], advice: str) -> None:
+    available = available_memory_bytes()
+    if available is None or need <= MEMORY_FRACTION * available:
+        return
+    raise ConfigError(
+        f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}) but "
+        f"{format_bytes(available)} is available; {advice}"
+    )
+
+
+def _occupancy_bytes(config: Config) -> tuple[int, list[str]]:
+    if not config.occupancy.enabled:
+        return 0, []
+    resolution = config.occupancy.grid.resolution
+    need = _OCCUPANCY_BYTES_PER_CELL * resolution**3
+    return need, [f"{format_bytes(need)} occupancy grid (occupancy.grid.resolution={resolution})"]
+
+
+def check_training_memory(config: Config) -> None:
+    """Raises :class:`ConfigError` when a training run of ``config`` would not fit in memory
+    (see the module for the estimate)."""
+    fields, fields_from = field_bytes(config)
+    samples, samples_from = samples_per_ray(config)
+    rays = config.sampling.rays_per_batch
+    step = rays * samples * bytes_per_sample(config, backward=True)
+    chunk = config.eval.chunk * samples * bytes_per_sample(config, backward=False)
+    occupancy, occupancy_parts = _occupancy_bytes(config)
+    parts = [
+        f"{format_bytes(fields)} fields with gradients and Adam state: {fields_from}",
+        f"{format_bytes(step)} a training step: sampling.rays_per_batch={rays} rays x "
+        f"{samples} samples ({samples_from})",
+        *occupancy_parts,
+    ]
+    if chunk > step:  # validation renders chunk by chunk between the steps
+        parts.append(f"{format_bytes(chunk)} a validation chunk: eval.chunk={config.eval.chunk}")
+    _check(
+        fields + max(step, chunk) + occupancy,
+        parts,
+        "lower the largest of these",
+    )
+
+
+def check_render_memory(config: Config) -> None:
+    """Raises :class:`ConfigError` when rendering ``config``'s fields (evaluation: no
+    gradients, no optimiser) would not fit in memory."""
+    fields, fields_from = field_bytes(config)
+    fields //= 4  # values only
+    samples, samples_from = samples_per_ray(config)
+    chunk = config.eval.chunk * samples * bytes_per_sample(config, backward=False)
+    occupancy, occupancy_parts = _occupancy_bytes(config)
+    parts = [
+        f"{format_bytes(fields)} fields: {fields_from}",
+        f"{format_bytes(chunk)} a render chunk: eval.chunk={config.eval.chunk} rays x "
+        f"{samples} samples ({samples_from})",
+        *occupancy_parts,
+    ]
+    _check(fields + chunk + occupancy, parts, "lower eval.chunk (e.g. eval.chunk=4096)")
