@@ -7,7 +7,6 @@ import json
 import math
 import os
 import signal
-from pathlib import Path
 
 import pytest
 import torch
@@ -218,8 +217,8 @@ def test_checkpoint_writes_are_atomic(blob_dataset, tmp_path, monkeypatch):
     good = path.read_bytes()
     state.step = 99
 
-    def broken_save(obj, target):
-        Path(target).write_bytes(b"half a checkpoint")
+    def broken_save(obj, handle):  # the checkpoint's bytes go through a file object
+        handle.write(b"half a checkpoint")
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", broken_save)

@@ -15,7 +15,7 @@ The estimates (float32 throughout, so an upper bound for bf16 runs):
   + render.n_fine``, or ``occupancy.grid.n_steps``, the marching cap, with an occupancy grid)
   times the bytes one sample keeps for the backward pass (its activations and their gradients,
   :func:`bytes_per_sample`);
-* a render chunk: ``eval.chunk`` rays, the same samples, forward activations only;
+* a render chunk: ``eval.chunk`` rays, the same samples, two layers' activations at a time;
 * the occupancy grid: ``occupancy.grid.resolution^3`` cells of density and occupancy.
 
 They are estimates of the peak, not measurements: a config refused here would not have fitted,
@@ -98,17 +98,20 @@ def samples_per_ray(config: Config) -> tuple[int, str]:
 
 
 def bytes_per_sample(config: Config, *, backward: bool) -> int:
-    """Bytes one sample keeps alive in a pass: the field's activations (and, for a training
-    step, their gradients) plus the renderer's own tensors."""
+    """Bytes one sample keeps alive in a pass: for a training step every layer's activations
+    and their gradients, for a render (no autograd) the widest two layers at a time; plus the
+    renderer's own tensors."""
     field = config.field
     if field.kind == "grid":
         grid = field.grid
         gathered = 8 * (12 + 4 * (1 + grid.n_features))  # corner index + weight + values
-        activations = gathered + 4 * grid.mlp_depth * grid.mlp_width
+        layers = grid.mlp_depth if backward else min(grid.mlp_depth, 2)
+        activations = gathered + 4 * layers * grid.mlp_width
     else:
         mlp = field.mlp
         encoded = 3 + 6 * mlp.position_frequencies + 3 + 6 * mlp.direction_frequencies
-        activations = 4 * (mlp.depth * mlp.width + mlp.width + mlp.head_width + encoded)
+        layers = mlp.depth + 1 if backward else 2
+        activations = 4 * (layers * mlp.width + mlp.head_width + encoded)
     return (2 if backward else 1) * activations + _RENDERER_BYTES
 
 
