@@ -50,37 +50,23 @@ _OCCUPANCY_BYTES_PER_CELL = 5
 """float32 density estimate + bool occupancy."""
 
 
+_SIZE_KEYS = {
+    "mlp": ("depth", "width", "head_width", "position_frequencies", "direction_frequencies"),
+    "grid": ("resolution", "n_features", "mlp_width", "mlp_depth", "direction_frequencies"),
+}
+"""The options of each built-in field kind that its parameter count grows with."""
+
+
 def field_bytes(config: Config) -> tuple[int, str]:
     """Bytes of the fields with their gradients and Adam moments, and what they come from."""
     field = config.field
-    if field.kind == "mlp":
-        options = field.mlp
-        n_params = options.parameter_count()
-        keys = ", ".join(
-            f"field.mlp.{name}={getattr(options, name)}"
-            for name in (
-                "depth",
-                "width",
-                "head_width",
-                "position_frequencies",
-                "direction_frequencies",
-            )
-        )
-    elif field.kind == "grid":
-        options = field.grid
-        n_params = options.parameter_count()
-        keys = ", ".join(
-            f"field.grid.{name}={getattr(options, name)}"
-            for name in (
-                "resolution",
-                "n_features",
-                "mlp_width",
-                "mlp_depth",
-                "direction_frequencies",
-            )
-        )
-    else:  # a kind registered by the user: its size is its own business
+    if field.kind not in _SIZE_KEYS:  # a kind registered by the user: its size is its own
         return 0, f"field.kind={field.kind}"
+    options = getattr(field, field.kind)
+    n_params = options.parameter_count()
+    keys = ", ".join(
+        f"field.{field.kind}.{name}={getattr(options, name)}" for name in _SIZE_KEYS[field.kind]
+    )
     networks = 2 if field.separate_fine else 1
     return 4 * 4 * n_params * networks, f"{networks} x {n_params:,} parameters ({keys})"
 
