@@ -8,6 +8,8 @@ The contract (kept stable; documented in the README)::
     nerf-quickstart [--out RUN_DIR] [--minutes M] [--data DATA_DIR]
     nerf-make-scene SCENE OUT_DIR [--seed N] [--resolution N] [--spp N] [--overwrite]
     nerf-bench [DATASET ...] --configs NAMES --out DIR      (see nerf-bench --help)
+    nerf-export RUN_DIR [--mesh OUT.ply|.obj|.glb] [--points OUT.ply] [--density OUT.npz]
+                [--resolution N] [--level auto|opacity|SIGMA] [--crop] [--min-component N]
 
 CONFIG and SCENE are preset names (``nerf-train fast``) or files; see :mod:`nerf.resources`.
 
@@ -27,7 +29,14 @@ from pathlib import Path
 from nerf.errors import ConfigError, UserError
 from nerf.resources import find_preset, preset_names
 
-__all__ = ["bench_main", "eval_main", "make_scene_main", "quickstart_main", "train_main"]
+__all__ = [
+    "bench_main",
+    "eval_main",
+    "export_main",
+    "make_scene_main",
+    "quickstart_main",
+    "train_main",
+]
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -164,6 +173,10 @@ def _print_report(report: dict) -> None:
         )
         + f"); report {report['path']}"
     )
+    if report.get("geometry") is not None:
+        from nerf.geometry.evaluation import summary_line
+
+        print(summary_line(report["geometry"]))
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
@@ -184,6 +197,83 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     return _run("nerf-eval", body)
+
+
+# --------------------------------------------------------------------------------------------
+# nerf-export
+# --------------------------------------------------------------------------------------------
+
+
+def _export_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nerf-export",
+        description="Export the geometry of a trained run: a coloured mesh (marching cubes of "
+        "the density on a grid over the scene box), a coloured point cloud from the rendered "
+        "depth of the test (or all) views, and/or the density grid.",
+    )
+    parser.add_argument("run_dir", help="run folder written by nerf-train")
+    parser.add_argument("--mesh", metavar="OUT", help="mesh file: .ply, .obj or .glb")
+    parser.add_argument("--points", metavar="OUT.ply", help="point cloud file (.ply)")
+    parser.add_argument("--density", metavar="OUT.npz", help="density grid file (.npz)")
+    parser.add_argument(
+        "--resolution", type=int, default=256, help="grid points per axis (default: 256)"
+    )
+    parser.add_argument(
+        "--level",
+        default="auto",
+        help="iso-level: auto (the density of one occupancy-marching step of opacity "
+        "occupancy.grid.alpha_threshold), opacity (best silhouette match with the test views' "
+        "ground-truth alpha) or a density in 1/scene unit (default: auto)",
+    )
+    parser.add_argument(
+        "--crop", action="store_true", help="zero the density outside the run's occupancy grid"
+    )
+    parser.add_argument(
+        "--min-component",
+        type=int,
+        default=0,
+        metavar="FACES",
+        help="remove connected mesh components of fewer faces (default: 0, keep all)",
+    )
+    parser.add_argument(
+        "--split",
+        default="test",
+        help="views of the point cloud: test, val, train or all (default: test)",
+    )
+    parser.add_argument(
+        "--min-opacity",
+        type=float,
+        default=0.5,
+        help="point cloud: keep pixels of rendered opacity above this (default: 0.5)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    return parser
+
+
+def export_main(argv: Sequence[str] | None = None) -> int:
+    """``nerf-export RUN_DIR [--mesh OUT] [--points OUT.ply] [--density OUT.npz]``."""
+    args = _export_parser().parse_args(argv)
+
+    def body() -> int:
+        from nerf.export import export_run
+
+        export_run(
+            args.run_dir,
+            mesh=args.mesh,
+            points=args.points,
+            density=args.density,
+            resolution=args.resolution,
+            level=args.level,
+            crop=args.crop,
+            min_component=args.min_component,
+            split=args.split,
+            min_opacity=args.min_opacity,
+            progress=not args.quiet,
+            echo=(lambda message: None) if args.quiet else None,
+        )
+        return 0
+
+    return _run("nerf-export", body)
 
 
 # --------------------------------------------------------------------------------------------

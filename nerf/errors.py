@@ -9,6 +9,7 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DatasetError",
+    "ExportError",
     "ImageReadError",
     "ImageWriteError",
     "RunFolderError",
@@ -39,6 +40,10 @@ class ImageReadError(UserError):
 
 class RunFolderError(UserError):
     """A run folder cannot be used as asked (occupied, nothing to resume, bad checkpoint)."""
+
+
+class ExportError(UserError):
+    """An export was asked for with bad arguments (format, folder, resolution, level)."""
 
 
 class ImageWriteError(OSError):

@@ -12,12 +12,18 @@ over ``eval.background`` (white: the Blender synthetic convention), and writes::
     RUN/eval/<split>/depth_NNN.png    expected ray distance, colour-mapped (raw in depth_NNN.exr)
     RUN/eval/<split>/opacity_NNN.png  accumulated opacity
     RUN/eval/<split>/orbit.gif        a turn around the scene at the test cameras' mean height
+    RUN/eval/<split>/normal_NNN.png   density-gradient normals (datasets with ground truth)
+    RUN/eval/<split>/mesh.ply         the scored mesh; geometry.png: GT | mesh | its error
 
 PSNR is on ``[0, 1]`` colours (predictions clamped), averaged over views; SSIM is
 :func:`nerf.metrics.ssim`, the Gaussian-window SSIM of the NeRF papers and scikit-image. The
 report also gives the PSNR of the best constant colour per view (each view's mean colour), the
 floor a model has to beat to have learned anything, and for path-traced ground truth the
 ceiling its own Monte Carlo noise puts on any model (:func:`noise_psnr_ceiling`).
+
+``metrics.json["geometry"]`` scores the geometry against the dataset's exact ground truth
+(depth, opacity, normals, floaters per view and mean; Chamfer / F-score of the mesh; media
+density), or says why it cannot (:func:`nerf.geometry.evaluate_geometry`).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from nerf.config import Config, config_to_dict, load_config
 from nerf.data import ImageSet, load_split
 from nerf.data.layouts import IMAGE_SUFFIXES, split_source
 from nerf.errors import DatasetError, RunFolderError
+from nerf.geometry import evaluate_geometry
 from nerf.io import (
     apply_colormap,
     atomic_write_json,
@@ -271,6 +278,9 @@ def evaluate_run(
         files["video"] = str(written.relative_to(run_dir))
     if bar is not None:
         bar.close()
+    geometry = evaluate_geometry(
+        config, images, coarse, fine, occupancy, n_views=n_views, out_dir=out_dir
+    )
 
     psnrs = [v["psnr"] for v in views]
     ssims = [v["ssim"] for v in views]
@@ -295,6 +305,7 @@ def evaluate_run(
             else None
         ),
         "views": views,
+        "geometry": geometry,
         "background": eval_cfg.background,
         "image_size": [images.width, images.height],
         "render_seconds": round(render_seconds, 3),

@@ -23,7 +23,8 @@ STAGES = [
     ("nerf.data", "nerf.losses"),
     ("nerf.config",),
     ("nerf.train",),
-    ("nerf.evaluate",),
+    ("nerf.geometry",),
+    ("nerf.evaluate", "nerf.export"),
     ("nerf.bench",),
     ("nerf.cli",),
 ]
@@ -144,7 +145,9 @@ def _reaches(source: str) -> set[str]:
     return seen
 
 
-@pytest.mark.parametrize("name", ["nerf.evaluate", "nerf.bench", "nerf.render.image"])
+@pytest.mark.parametrize(
+    "name", ["nerf.evaluate", "nerf.export", "nerf.geometry", "nerf.bench", "nerf.render.image"]
+)
 def test_evaluation_and_benchmarks_never_import_the_training_loop(name):
     modules = [m for m in MODULES if m == name or m.startswith(name + ".")]
     for module in modules:

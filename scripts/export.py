@@ -1,0 +1,11 @@
+"""Export a run's mesh, point cloud or density grid: ``python scripts/export.py RUN --mesh m.ply``.
+
+The same as the ``nerf-export`` console script (see nerf/cli.py).
+"""
+
+import sys
+
+from nerf.cli import export_main
+
+if __name__ == "__main__":
+    sys.exit(export_main())
