@@ -72,6 +72,19 @@ def test_report_images_depth_opacity_and_video(report):
     assert opacity[10:14, 10:14].min() > 0.9 and opacity[0, 0] < 0.1 and opacity[-1, -1] < 0.1
 
 
+def test_geometry_section_says_the_dataset_has_no_ground_truth(report):
+    """The blob fixture is laid out like the public NeRF synthetic scenes: images only, so no
+    geometry is scored, and metrics.json says why."""
+    _, run_dir = report
+    geometry = json.loads(metrics_path(run_dir).read_text())["geometry"]
+    assert geometry["available"] == {"views": False, "surfaces": False, "media": False}
+    assert geometry["views"] == [] and geometry["surface"] is None and geometry["media"] is None
+    assert all(value is None for value in geometry["mean"].values())
+    notes = " ".join(geometry["notes"])
+    assert "r_N_distance.exr" in notes and "surfaces.ply" in notes and "density_grid.npz" in notes
+    assert geometry["conventions"]["opaque_alpha"] == 0.5
+
+
 def test_constant_colour_baseline_closed_form():
     half = torch.zeros(2, 4, 4, 3)
     half[:, :, 2:] = 1.0  # half black, half white: best constant 0.5, mse 0.25
