@@ -91,8 +91,12 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
     assert run["budget_group"] == "grid" and run["baseline"] is None
     assert set(run["time_to"]) == {"25", "28", "30"}
     assert run["curve"][-1][1] == run["steps"]
-    assert "time to quality" in (tmp_path / "bench.md").read_text()
+    table = (tmp_path / "bench.md").read_text()
+    assert "time to quality" in table
     assert (tmp_path / "psnr_vs_time.png").stat().st_size > 0
+    # The blob fixture carries no geometric ground truth: no depth or Chamfer, shown as '-'.
+    assert run["geometry"]["depth_rmse"] is None and run["geometry"]["chamfer"] is None
+    assert "| depth RMSE | Chamfer |" in table
 
 
 @pytest.mark.parametrize("configs", ["mlp-plane", "fast,nonsense"])

@@ -23,6 +23,7 @@ import torch
 
 from nerf.config import Config, load_config, resolve_config
 from nerf.data import ImageSet, load_split
+from nerf.geometry import evaluate_geometry
 from nerf.losses import LossTerms
 from nerf.render.image import render_image
 from nerf.train.state import (
@@ -33,10 +34,23 @@ from nerf.train.state import (
     trainer_settings,
 )
 
-__all__ = ["THRESHOLDS_DB", "QualityRun", "measure", "prepare_run", "time_to_quality"]
+__all__ = [
+    "BENCH_MESH_RESOLUTION",
+    "GEOMETRY_KEYS",
+    "THRESHOLDS_DB",
+    "QualityRun",
+    "measure",
+    "prepare_run",
+    "time_to_quality",
+]
 
 THRESHOLDS_DB = (25.0, 28.0, 30.0)
 """The test PSNRs (dB) whose training times are reported."""
+
+GEOMETRY_KEYS = ("depth_rmse", "opacity_iou", "normal_error_deg", "floater_fraction")
+"""The mean geometry metrics of a run's record (:func:`nerf.geometry.evaluate_geometry`)."""
+BENCH_MESH_RESOLUTION = 128
+"""Grid points per axis of the mesh whose Chamfer distance a run reports (32 with ``quick``)."""
 
 QUICK_OVERRIDES = {
     "grid": (
@@ -281,6 +295,7 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
             setup_seconds=setup,
         )
         run.state.elapsed = result["train_seconds"]
+        geometry = _final_geometry(run, test, job)
     seconds = max(result["train_seconds"], 1e-9)
     return {
         "dataset": Path(job["data_path"]).name,
@@ -289,4 +304,29 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
         "rays_per_second": result["steps"] * run.config.sampling.rays_per_batch / seconds,
         "samples_per_second": run.state.samples / seconds,
         **result,
+        "geometry": geometry,
+    }
+
+
+def _final_geometry(run: QualityRun, test: ImageSet, job: dict[str, Any]) -> dict[str, Any]:
+    """The trained state's mean geometry metrics on the final PSNR's test views, and its mesh's
+    Chamfer distance and F-score (``None`` where the dataset has no ground truth); outside the
+    training clock."""
+    n = len(test) if job["max_views"] is None else min(job["max_views"], len(test))
+    state = run.state
+    report = evaluate_geometry(
+        run.config,
+        test,
+        state.coarse,
+        state.fine,
+        state.occupancy,
+        n_views=n,
+        mesh_resolution=32 if job["quick"] else BENCH_MESH_RESOLUTION,
+    )
+    surface = report["surface"] or {}
+    return {
+        **{key: report["mean"][key] for key in GEOMETRY_KEYS},
+        "chamfer": surface.get("chamfer"),
+        "fscore": surface.get("fscore"),
+        "tau": surface.get("tau"),
     }

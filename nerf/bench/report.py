@@ -133,8 +133,8 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
         "",
         "| dataset | config | budget | steps | rays/s | samples/s | "
         + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB)
-        + " | final PSNR | GT noise ceiling | setup s | render ms/frame |",
-        "|---|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|",
+        + " | final PSNR | depth RMSE | Chamfer | GT noise ceiling | setup s | render ms/frame |",
+        "|---|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|---|---|",
     ]
     for run in report["runs"]:
         times = " | ".join(_crossing(run, db) for db in THRESHOLDS_DB)
@@ -144,7 +144,8 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {run['dataset']} | {run['config']} | {budget} | {run['steps']} "
             f"| {run['rays_per_second']:.0f} | {run['samples_per_second']:.0f} | {times} "
-            f"| {run['final_psnr']:.2f} | {_db(run.get('noise_ceiling_db'))} "
+            f"| {run['final_psnr']:.2f} | {_geometry(run, 'depth_rmse')} "
+            f"| {_geometry(run, 'chamfer')} | {_db(run.get('noise_ceiling_db'))} "
             f"| {run.get('setup_seconds', 0.0):.1f} | {run['render_ms_per_frame']:.0f} |"
         )
     lines += [
@@ -154,9 +155,16 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
         "would score against the test images, whose own Monte Carlo error (`*_stderr.exr`) it",
         "cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`; '-' for deterministic renders).",
         "Setup: seconds spent before the first step (carving the occupancy grid), counted in the",
-        "training time.",
+        "training time. Depth RMSE (expected ray distance against the ground truth's, on pixels",
+        "both call opaque) and Chamfer distance (exported mesh against surfaces.ply), in scene",
+        "units, of the final state (`nerf.geometry`); '-' where the dataset has no ground truth.",
     ]
     return lines
+
+
+def _geometry(run: dict[str, Any], key: str) -> str:
+    value = (run.get("geometry") or {}).get(key)
+    return "-" if value is None else f"{value:.4f}"
 
 
 def _speedup_lines(speedups: list[dict]) -> list[str]:
