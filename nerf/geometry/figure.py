@@ -2,7 +2,8 @@
 
 Three matplotlib 3-D panels from one viewpoint; the meshes are drawn as shaded polygons (a
 Lambertian light from the viewer's upper left), the third colours every face of the exported
-mesh by the distance of its centroid to the ground-truth surface (``inferno``, 0 to ``4 tau``).
+mesh by the distance of its centroid to the ground-truth surface (``inferno``, 0 to ``4 tau``,
+lightly shaded so that the shape stays readable).
 Large meshes are drawn with a random subset of their faces (:data:`MAX_FACES`), enough at
 figure size.
 """
@@ -31,10 +32,11 @@ def _faces_to_draw(mesh, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n, MAX_FACES, replace=False))
 
 
-def _shade(mesh, faces: np.ndarray, base: np.ndarray) -> np.ndarray:
-    """``(F, 4)`` RGBA face colours: ``base`` ``(F, 3)`` times a Lambert term (two-sided)."""
+def _shade(mesh, faces: np.ndarray, base: np.ndarray, ambient: float = 0.25) -> np.ndarray:
+    """``(F, 4)`` RGBA face colours: ``base`` ``(F, 3)`` times ``ambient`` plus a Lambert term
+    (two-sided) for the rest."""
     lambert = np.abs(mesh.face_normals[faces] @ _LIGHT)
-    rgb = base * (0.25 + 0.75 * lambert)[:, None]
+    rgb = base * (ambient + (1.0 - ambient) * lambert)[:, None]
     return np.concatenate([np.clip(rgb, 0, 1), np.ones((len(faces), 1))], axis=1)
 
 
@@ -69,6 +71,7 @@ def plot_surface_comparison(
     error, _ = cKDTree(samples).query(mesh.triangles_center[faces], workers=1)
     vmax = 4.0 * tau
     cmap = matplotlib.colormaps["inferno"]
+    errors = cmap(np.clip(error / vmax, 0.0, 1.0))[:, :3]
 
     grey = np.full((len(true_faces), 3), 0.8)
     colours = getattr(mesh.visual, "vertex_colors", None)
@@ -79,12 +82,7 @@ def plot_surface_comparison(
     panels = [
         ("ground truth (surfaces.ply)", true_mesh, true_faces, _shade(true_mesh, true_faces, grey)),
         ("exported mesh", mesh, faces, _shade(mesh, faces, base)),
-        (
-            "distance to ground truth",
-            mesh,
-            faces,
-            cmap(np.clip(error / vmax, 0.0, 1.0)),
-        ),
+        ("distance to ground truth", mesh, faces, _shade(mesh, faces, errors, ambient=0.6)),
     ]
     lo = np.minimum(true_mesh.bounds[0], mesh.bounds[0])
     hi = np.maximum(true_mesh.bounds[1], mesh.bounds[1])
@@ -102,11 +100,11 @@ def plot_surface_comparison(
         ax.set_axis_off()
         ax.set_title(name, fontsize=10)
     mappable = plt.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0.0, vmax))
-    bar = fig.colorbar(mappable, ax=fig.axes[-1], shrink=0.6, pad=0.02)
+    bar = fig.colorbar(mappable, cax=fig.add_axes((0.915, 0.2, 0.012, 0.55)))
     bar.set_label(f"distance (scene units; tau = {tau:.3g})", fontsize=8)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.subplots_adjust(left=0.0, right=0.95, bottom=0.02, top=0.88, wspace=0.0)
+    fig.subplots_adjust(left=0.0, right=0.9, bottom=0.02, top=0.88, wspace=0.0)
     try:
         return atomic_write(path, lambda temp: fig.savefig(temp, dpi=90))
     finally:
