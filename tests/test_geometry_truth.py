@@ -155,12 +155,12 @@ def test_floaters_in_front_of_the_surface_are_counted(sphere):
 
     def foggy(positions: torch.Tensor) -> torch.Tensor:
         along = positions @ direction
-        fog = 2.0 * ((along > 0.9) & (along < 1.1)).float()  # optical depth ~0.4 in front
+        fog = 1.5 * ((along > 0.9) & (along < 1.1)).float()  # optical depth 0.3 in front
         return sigmoid_sphere(positions) + fog
 
     config, test = _config(sphere, "render.n_coarse=512")
     result = evaluate_geometry(
-        config, test, AnalyticField(foggy), None, None, n_views=1, mesh_resolution=16
+        config, test, AnalyticField(foggy), None, None, n_views=1, mesh_resolution=48
     )
     assert result["views"][0]["floater_fraction"] > 0.2
 

@@ -16,7 +16,6 @@ scene box, iso-surface at the density of one occupancy-marching step of opacity
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -254,11 +253,7 @@ def _score_mesh(config, field, true_mesh, tau, resolution, out_dir, progress) ->
 
 
 def _fmt(value: float | None, spec: str) -> str:
-    return (
-        "-"
-        if value is None or (isinstance(value, float) and math.isnan(value))
-        else format(value, spec)
-    )
+    return "-" if value is None else format(value, spec)
 
 
 def summary_line(geometry: dict[str, Any]) -> str:

@@ -57,8 +57,11 @@ MARGIN_FRACTION = 0.02
 """Default floater margin as a fraction of the scene box's diagonal."""
 SUPPORT_FRACTION = 0.01
 """A medium's support: where its ground-truth density exceeds this fraction of its maximum."""
-SURFACE_SAMPLES = 100_000
-"""Points sampled on each surface for the Chamfer distance and the F-score."""
+SURFACE_SAMPLES = 50_000
+"""Points sampled on each surface for the Chamfer distance and the F-score. Two samplings of
+one surface lie about ``0.5 sqrt(area / n)`` apart (0.007 for the 10 square units of the
+presets' solids): the floor of the Chamfer distance. The nearest-neighbour queries slow down
+as the surfaces move apart (every query searches a ball of the distance), hence not more."""
 
 
 def conventions() -> dict[str, Any]:
@@ -216,8 +219,8 @@ def surface_distances(
         raise ValueError(f"tau must be > 0, got {tau}")
     points = _sample_surface(mesh, n_samples, seed)
     true_points = _sample_surface(true_mesh, n_samples, seed)
-    to_true, _ = cKDTree(true_points).query(points, workers=1)
-    to_pred, _ = cKDTree(points).query(true_points, workers=1)
+    to_true, _ = cKDTree(true_points).query(points, workers=-1)
+    to_pred, _ = cKDTree(points).query(true_points, workers=-1)
     precision = float((to_true < tau).mean())
     recall = float((to_pred < tau).mean())
     accuracy, completeness = float(to_true.mean()), float(to_pred.mean())
