@@ -71,9 +71,9 @@ def conventions() -> dict[str, Any]:
         "depth": "expected ray distance sum(w t) / sum(w) along the unit ray vs r_N_distance.exr, "
         "on pixels both call opaque",
         "opacity": "IoU of alpha > 0.5 masks; MAE of alpha over all pixels",
-        "normals": "angle (deg) of the normalised negative density gradient (central "
-        "differences at the expected termination point) to r_N_normal.exr, on surface pixels "
-        "both call opaque",
+        "normals": "angle (deg) of the rendered normal, the weight-averaged normalised negative "
+        "density gradient (central differences at the samples) to r_N_normal.exr, on surface "
+        "pixels both call opaque",
         "surfaces": f"{SURFACE_SAMPLES} area-uniform samples per mesh, cKDTree nearest "
         "neighbours; chamfer = (accuracy + completeness) / 2; F-score at tau",
         "tau": f"{TAU_FRACTION} x scene box diagonal unless given",

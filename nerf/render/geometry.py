@@ -5,10 +5,13 @@ does (deterministic, dense or marched) and keeps, per ray, what the geometry met
 
 * ``depth``: the expected ray distance ``sum_i w_i t_i / sum_i w_i`` (``t_i`` the interval
   midpoints), ``opacity = sum_i w_i``;
-* ``normals``: the normalised negative density gradient ``-grad sigma / |grad sigma|`` at the
-  expected termination point ``o + depth d``, by central differences of step ``normal_step``
-  (six density evaluations per ray, with the field that renders the final pass); zero where
-  the ray's opacity is below ``1e-6``;
+* ``normals``: rendered normals ``normalise(sum_i w_i n_i)``, ``n_i = -grad sigma / |grad sigma|``
+  at the midpoint of interval ``i`` by central differences of step ``normal_step`` (six density
+  evaluations per sample, with the field that renders the final pass), over the intervals of
+  weight above :data:`NORMAL_MIN_WEIGHT`; zero where a ray has none. Weighting matters: a NeRF
+  often learns a shell whose density peaks at the surface, so the gradient at the expected
+  termination point alone (the peak) is mostly noise, while the weights sit on the shell's
+  front, where the density rises;
 * ``front_weight``: with a ground-truth first-surface distance ``d*`` per ray, the weight of
   the intervals whose midpoint lies in front of it by more than ``margin``,
   ``sum_{t_i < d* - margin} w_i``; ``d* = inf`` (no surface) puts every interval in front.
@@ -28,7 +31,10 @@ from nerf.render.image import density_fn, render_batch
 from nerf.render.marching import OccupancyConfig
 from nerf.render.occupancy import OccupancyGrid
 
-__all__ = ["default_normal_step", "density_normals", "render_image_geometry"]
+__all__ = ["NORMAL_MIN_WEIGHT", "default_normal_step", "density_normals", "render_image_geometry"]
+
+NORMAL_MIN_WEIGHT = 1e-3
+"""Intervals of rendering weight at or below this do not contribute to the rendered normals."""
 
 
 def density_normals(
@@ -54,23 +60,27 @@ def density_normals(
     return torch.nn.functional.normalize(-gradient, dim=-1, eps=1e-12)
 
 
-def _per_ray_front_weight(
-    out, rays: Rays, surface: torch.Tensor, margin: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(front_weight (n,), weight (n,))`` of one rendered chunk."""
+def _per_sample(out, rays: Rays) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(t_mid (M,), weights (M,), ray_indices (M,))`` of one rendered chunk, packed."""
     if isinstance(out, RenderOutput):
         t_mid = 0.5 * (out.t_edges[:, 1:] + out.t_edges[:, :-1])  # (n, n_samples)
-        front = t_mid < (surface - margin)[:, None]
-        return (out.weights * front).sum(-1), out.weights.sum(-1)
+        ray_indices = torch.arange(len(rays))[:, None].expand_as(t_mid)
+        return t_mid.reshape(-1), out.weights.reshape(-1), ray_indices.reshape(-1)
     samples = out.samples
-    t_mid = samples.midpoints
-    front = t_mid < (surface - margin)[samples.ray_indices]
-    n = len(rays)
-    front_weight = torch.zeros(n, dtype=out.weights.dtype).index_add_(
-        0, samples.ray_indices, out.weights * front
-    )
-    weight = torch.zeros(n, dtype=out.weights.dtype).index_add_(0, samples.ray_indices, out.weights)
-    return front_weight, weight
+    return samples.midpoints, out.weights, samples.ray_indices
+
+
+def _rendered_normals(density, rays: Rays, t_mid, weights, ray_indices, step: float):
+    """``(n_rays, 3)`` ``normalise(sum_i w_i n_i)`` over the samples of weight above
+    :data:`NORMAL_MIN_WEIGHT` (zero for a ray without any)."""
+    keep = (weights > NORMAL_MIN_WEIGHT).nonzero()[:, 0]
+    total = torch.zeros(len(rays), 3)
+    if keep.numel():
+        rows = ray_indices[keep]
+        points = rays.origins[rows] + t_mid[keep, None] * rays.directions[rows]
+        normals = density_normals(density, points.float(), step)
+        total.index_add_(0, rows, weights[keep, None].float() * normals)
+    return torch.nn.functional.normalize(total, dim=-1, eps=1e-12)
 
 
 @torch.inference_mode()
@@ -134,21 +144,19 @@ def render_image_geometry(
             background=bg,
         )
         opacity = out.opacity.float()
-        normals = torch.zeros(len(batch), 3)
-        seen = opacity > 1e-6
-        if bool(seen.any()):
-            points = batch.origins[seen] + out.depth[seen, None] * batch.directions[seen]
-            normals[seen] = density_normals(last, points.float(), normal_step)
+        t_mid, weights, ray_indices = _per_sample(out, batch)
+        weights = weights.float()
+        normals = _rendered_normals(last, batch, t_mid, weights, ray_indices, normal_step)
         parts["rgb"].append(out.rgb.float().clamp(0.0, 1.0))
         parts["depth"].append(out.depth.float())
         parts["opacity"].append(opacity)
         parts["normals"].append(normals)
         if surface is not None:
-            front, weight = _per_ray_front_weight(
-                out, batch, surface[start : start + chunk], margin
-            )
-            parts["front_weight"].append(front.float())
-            parts["weight"].append(weight.float())
+            # In free space: in front of the first surface by more than the margin.
+            front = t_mid < (surface[start : start + chunk] - margin)[ray_indices]
+            n = len(batch)
+            parts["front_weight"].append(torch.zeros(n).index_add_(0, ray_indices, weights * front))
+            parts["weight"].append(torch.zeros(n).index_add_(0, ray_indices, weights))
     result = {}
     for key, values in parts.items():
         tail = (3,) if key in ("rgb", "normals") else ()
