@@ -19,7 +19,7 @@ from nerf.io.atomic import atomic_write
 
 __all__ = ["MAX_FACES", "plot_surface_comparison"]
 
-MAX_FACES = 60_000
+MAX_FACES = 200_000
 """Faces drawn per panel at most."""
 
 _LIGHT = np.array([-0.4, -0.6, 0.7]) / np.linalg.norm([-0.4, -0.6, 0.7])
