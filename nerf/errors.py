@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DatasetError",
+    "ExportError",
     "ImageReadError",
     "ImageWriteError",
     "RunAborted",
@@ -41,6 +42,10 @@ class ImageReadError(UserError):
 
 class RunFolderError(UserError):
     """A run folder cannot be used as asked (occupied, nothing to resume, bad checkpoint)."""
+
+
+class ExportError(UserError):
+    """An export was asked for with bad arguments (format, folder, resolution, level)."""
 
 
 class ImageWriteError(OSError):
