@@ -37,6 +37,10 @@ NORMAL_MIN_WEIGHT = 1e-3
 """Intervals of rendering weight at or below this do not contribute to the rendered normals."""
 
 
+NORMAL_POINTS_PER_QUERY = 1 << 14
+"""Sample points whose normals are probed at once (six density queries each)."""
+
+
 def density_normals(
     density: Callable[[torch.Tensor], torch.Tensor], positions: torch.Tensor, step: float
 ) -> torch.Tensor:
@@ -75,11 +79,13 @@ def _rendered_normals(density, rays: Rays, t_mid, weights, ray_indices, step: fl
     :data:`NORMAL_MIN_WEIGHT` (zero for a ray without any)."""
     keep = (weights > NORMAL_MIN_WEIGHT).nonzero()[:, 0]
     total = torch.zeros(len(rays), 3)
-    if keep.numel():
-        rows = ray_indices[keep]
-        points = rays.origins[rows] + t_mid[keep, None] * rays.directions[rows]
+    # A chunk of rays can hold millions of such samples, each probed six times: the field is
+    # queried NORMAL_POINTS_PER_QUERY points at a time so its activations stay small.
+    for part in keep.split(NORMAL_POINTS_PER_QUERY):
+        rows = ray_indices[part]
+        points = rays.origins[rows] + t_mid[part, None] * rays.directions[rows]
         normals = density_normals(density, points.float(), step)
-        total.index_add_(0, rows, weights[keep, None].float() * normals)
+        total.index_add_(0, rows, weights[part, None].float() * normals)
     return torch.nn.functional.normalize(total, dim=-1, eps=1e-12)
 
 
