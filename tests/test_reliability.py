@@ -93,7 +93,7 @@ def test_every_numeric_value_is_accepted_or_refused_naming_the_key():
     assert 0 < accepted < len(NUMERIC_KEYS) * len(SWEEP_VALUES)
 
 
-def _sweep(key, value, data, finished_run, tmp_path, capsys):
+def _sweep(key, value, data, finished_run, tmp_path, capsys) -> int:
     """A short run with ``key=value`` trains (exit 0; 3 if it diverges) or is refused with one
     ``error:`` line naming the key -- and then an existing run folder given the same value with
     --resume is left byte for byte as it was."""
@@ -115,6 +115,7 @@ def _sweep(key, value, data, finished_run, tmp_path, capsys):
     else:
         assert status in (0, 3), (key, value, status, err)
     shutil.rmtree(out, ignore_errors=True)
+    return status
 
 
 ISSUE_CASES = [
@@ -136,7 +137,7 @@ ISSUE_CASES = [
 def test_values_that_used_to_crash_are_one_line(
     key, value, blob_dataset, finished_run, tmp_path, capsys
 ):
-    _sweep(key, value, blob_dataset, finished_run, tmp_path, capsys)
+    assert _sweep(key, value, blob_dataset, finished_run, tmp_path, capsys) == 2
 
 
 @pytest.mark.slow
@@ -145,8 +146,8 @@ def test_every_numeric_value_runs_or_is_one_line_naming_the_key(
     key, blob_dataset, finished_run, tmp_path, capsys
 ):
     """The whole sweep through ``nerf-train`` itself, training where a value is accepted."""
-    for value in SWEEP_VALUES:
-        _sweep(key, value, blob_dataset, finished_run, tmp_path, capsys)
+    statuses = [_sweep(key, v, blob_dataset, finished_run, tmp_path, capsys) for v in SWEEP_VALUES]
+    assert set(statuses) <= {0, 2, 3}
 
 
 # ---- files that are accepted silently although wrong ---------------------------------------
