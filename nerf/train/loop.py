@@ -135,8 +135,8 @@ def _validate(
 
 NOT_LEARNING_AT = 0.25
 """Share of the budget after which (and :data:`NOT_LEARNING_MIN_STEPS` steps) a run whose
-training PSNR is not :data:`NOT_LEARNING_MARGIN_DB` above that of the best constant colour of
-its own batches is warned about (once)."""
+training PSNR is not :data:`NOT_LEARNING_MARGIN_DB` above the floor of its own batches (the
+better of their best constant colour and the empty scene) is warned about (once)."""
 NOT_LEARNING_MIN_STEPS = 20
 NOT_LEARNING_MARGIN_DB = 1.0
 

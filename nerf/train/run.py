@@ -133,10 +133,11 @@ def clear_partial_run(run_dir: Path) -> None:
 
 
 def remove_stale_temporaries(run_dir: Path) -> list[Path]:
-    """Deletes the temporaries killed writers left in the run folder and its ``val/`` and
-    ``eval/`` folders (call under the run's lock: a live writer's temporary would go too)."""
+    """Deletes the temporaries killed writers left in the run folder and its ``val/`` folder
+    (call under the run's lock: a live writer's temporary would go too). ``eval/`` is left
+    alone: ``nerf-eval`` takes no lock, and may be rendering into it while a run trains."""
     removed = []
-    for folder in (run_dir, run_dir / "val", run_dir / "eval", *run_dir.glob("eval/*/")):
+    for folder in (run_dir, run_dir / "val"):
         if not folder.is_dir():
             continue
         for path in folder.iterdir():
