@@ -413,7 +413,17 @@ def _make_scene_parser() -> argparse.ArgumentParser:
         "nerfstudio transforms.json with the splits listed in it",
     )
     parser.add_argument(
-        "--threads", type=int, metavar="N", help="torch CPU threads (default: torch's choice)"
+        "--workers",
+        type=int,
+        metavar="N",
+        help="processes rendering views in parallel, one thread each (default: one per CPU "
+        "core); the dataset is the same for any N",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="torch CPU threads outside the renders (ground truth; default: torch's choice)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return parser
@@ -440,6 +450,8 @@ def make_scene_main(argv: Sequence[str] | None = None) -> int:
             if args.threads < 1:
                 raise ConfigError(f"--threads must be >= 1, got {args.threads}")
             torch.set_num_threads(args.threads)
+        if args.workers is not None and args.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {args.workers}")
         start = time.perf_counter()
         out = make_dataset(
             find_preset(args.scene, "scenes"),
@@ -451,6 +463,7 @@ def make_scene_main(argv: Sequence[str] | None = None) -> int:
             overwrite=args.overwrite,
             progress=not args.quiet,
             layout=args.layout,
+            workers=args.workers,
         )
         if not args.quiet:
             print(

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 import torch
 import torch.nn.functional as F
 
-from .majorant import MajorantGrid, cover_ranges, reduce_ranges
+from .majorant import MajorantGrid, cover_ranges, ray_box, reduce_ranges
 from .media import Medium, box_tensors, rgb_coefficient
 from .phase import HenyeyGreenstein
 
@@ -26,7 +26,9 @@ class GridMedium(Medium):
     carry its own RGB axis), ``sigma_s = albedo * sigma_t``, ``sigma_a = (1 - albedo) sigma_t``.
 
     Trilinear interpolation attains its extremes at cell corners, so the max (min) over the nodes
-    a majorant cell covers is its *exact* majorant (control extinction).
+    a majorant cell covers is its *exact* majorant (control extinction). Along a ray inside one
+    cell it is a cubic polynomial of the distance, so the optical depth is exact too
+    (:meth:`optical_depth`: two Gauss-Legendre nodes per piece between cell faces).
 
     Args:
         density: ``(Nx, Ny, Nz)`` or ``(Nx, Ny, Nz, 3)`` non-negative node values.
@@ -38,6 +40,11 @@ class GridMedium(Medium):
         sigma_t_rgb_scale: per-channel extinction multiplier (chromatic extinction).
         majorant_resolution: cells per axis of the majorant grid (at most ``N - 1``).
     """
+
+    # The optical depth is exact (below), but colour integrals of a piecewise-trilinear field
+    # converge no faster by Gauss-Legendre panels than by the midpoint rule, which is cheaper.
+    has_analytic_optical_depth = False
+    piecewise_cubic = True
 
     def __init__(
         self,
@@ -82,6 +89,11 @@ class GridMedium(Medium):
             and (albedo_values == albedo_values[..., :1]).all()
         )
         self._density = density
+        # The extinction channels alone, for optical depths: (1, 1 or 3, z, y, x).
+        self._sigma_t_volume = self._sigma_t_nodes().permute(3, 2, 1, 0)[None].contiguous()
+        if self._sigma_t_volume.shape[1] == 3 and not chromatic_density:
+            if bool((self.rgb_scale == self.rgb_scale[0]).all()):
+                self._sigma_t_volume = self._sigma_t_volume[:, :1].contiguous()
 
     def __repr__(self) -> str:
         return f"GridMedium(nodes={self.node_shape}, density_scale={self.density_scale})"
@@ -118,6 +130,70 @@ class GridMedium(Medium):
         emission = emission * self._inside(points)[:, None]
         sigma_s = albedo * sigma_t
         return sigma_t - sigma_s, sigma_s, emission
+
+    def _sigma_t_at(self, points: torch.Tensor) -> torch.Tensor:
+        """``sigma_t (N, 3)`` at points inside the box (no mask: callers clip to the box)."""
+        n = points.shape[0]
+        rel = (points - self.bbox_min) / (self.bbox_max - self.bbox_min) * 2.0 - 1.0
+        volume = self._sigma_t_volume
+        values = F.grid_sample(volume, rel.reshape(1, 1, 1, n, 3), align_corners=True)
+        return values.reshape(volume.shape[1], n).T.expand(n, 3)
+
+    def breakpoints(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Distances ``(N, P)`` where the rays cross node planes: ``sigma_t`` is a cubic of the
+        distance between consecutive ones (``+-inf`` for planes parallel to a ray)."""
+        planes = []
+        for axis in range(3):
+            nodes = torch.linspace(
+                float(self.bbox_min[axis]), float(self.bbox_max[axis]), self.node_shape[axis],
+                dtype=_F64,
+            )  # fmt: skip
+            d = directions[:, axis : axis + 1]
+            d = torch.where(d.abs() < 1e-300, 1e-300, d)
+            planes.append((nodes[None] - origins[:, axis : axis + 1]) / d)
+        return torch.cat(planes, 1)
+
+    def sigma_t(self, points: torch.Tensor) -> torch.Tensor:
+        """Extinction ``(N, 3)`` alone (one interpolated channel for gray media), 0 outside."""
+        return self._sigma_t_at(points) * self._inside(points)[:, None]
+
+    def optical_depth(self, origins, directions, t0, t1):
+        """Exact ``int_{t0}^{t1} sigma_t ds`` ``(N, M, 3)`` for ``t1 (N, M)`` (see the class).
+
+        The ray's part inside the box is cut at every node plane it crosses; each piece lies in
+        one cell, where the integrand is cubic and two Gauss-Legendre nodes integrate it exactly.
+        A query distance inside a piece adds the exact integral of that piece's start.
+        """
+        n, m = t1.shape
+        t_in, t_out = ray_box(origins, directions, self.bbox_min, self.bbox_max)
+        start = torch.maximum(t0, t_in)
+        stop = torch.maximum(torch.minimum(t1.amax(-1), t_out), start)
+        # Distances of all node-plane crossings, clamped into [start, stop] and sorted.
+        cuts = torch.cat([start[:, None], self.breakpoints(origins, directions), stop[:, None]], 1)
+        cuts = torch.sort(torch.minimum(torch.maximum(cuts, start[:, None]), stop[:, None]), 1)[0]
+        lo, hi = cuts[:, :-1], cuts[:, 1:]  # (n, S) pieces
+        piece_tau = self._gauss_legendre_2(origins, directions, lo, hi)  # (n, S, 3)
+        cumulative = torch.cat([piece_tau.new_zeros(n, 1, 3), torch.cumsum(piece_tau, 1)], 1)
+        # The piece holding each query, and the exact partial integral from its start.
+        query = torch.minimum(torch.maximum(t1, start[:, None]), stop[:, None])  # (n, M)
+        piece = (torch.searchsorted(cuts.contiguous(), query.contiguous(), right=True) - 1).clamp(
+            0, lo.shape[1] - 1
+        )
+        piece_start = lo.gather(1, piece)
+        partial = self._gauss_legendre_2(origins, directions, piece_start, query)
+        before = cumulative.gather(1, piece[..., None].expand(n, m, 3))
+        return before + partial
+
+    def _gauss_legendre_2(self, origins, directions, lo, hi) -> torch.Tensor:
+        """``int_lo^hi sigma_t`` ``(n, K, 3)`` by the two-node rule on each ``[lo, hi] (n, K)``."""
+        n, k = lo.shape
+        half = 0.5 * (hi - lo)
+        mid = 0.5 * (hi + lo)
+        offset = half / 3.0**0.5
+        t = torch.stack([mid - offset, mid + offset], -1)  # (n, K, 2)
+        points = origins[:, None, None] + t[..., None] * directions[:, None, None]
+        sigma_t = self._sigma_t_at(points.reshape(-1, 3)).reshape(n, k, 2, 3)
+        return sigma_t.sum(2) * half[..., None]
 
     def _build_majorant(self) -> MajorantGrid:
         nodes = self._sigma_t_nodes()

@@ -18,6 +18,7 @@ deterministic primary-ray alpha and depth.
 
 from __future__ import annotations
 
+import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -32,7 +33,9 @@ from .scene import Scene
 __all__ = [
     "RenderResult",
     "ea_integrate",
+    "exact_primary",
     "flatten_rays",
+    "has_exact_primary",
     "media_interval",
     "render_emission_absorption",
     "torch_threads",
@@ -157,6 +160,69 @@ def _ea_midpoint(scene: Scene, o, d, t0, t1, intervals: int):
     colour = (trans * source * factor).sum(1)
     depth_num = ((trans * alpha).mean(-1) * mids).sum(1)
     return colour, torch.exp(-cumulative[:, -1]), depth_num, alpha.sum(1)
+
+
+_GL2_X = torch.tensor([-1.0, 1.0], dtype=_F64) / math.sqrt(3.0)
+"""The two Gauss-Legendre nodes on ``[-1, 1]`` (weights 1): exact for cubics."""
+_GL2_PARTIAL = torch.tensor(
+    [[0.5, 0.5 - 1.0 / math.sqrt(3.0)], [0.5 + 1.0 / math.sqrt(3.0), 0.5]], dtype=_F64
+)
+"""``int_{-1}^{x_j}`` of the line through the values at the two nodes: ``sum_k P[j, k] p_k``."""
+
+
+def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
+    """Transmittance ``(n, 3)`` at ``t1`` and ``int_{t0}^{t1} t T sigma_t dt`` (channel mean,
+    ``(n,)``) for scenes whose media are piecewise cubic along rays (:func:`has_exact_primary`).
+
+    The ray is cut at every medium's ``breakpoints`` (node planes of grids, chord ends of
+    homogeneous media) and into pieces of majorant optical depth at most 1; on each piece
+    ``sigma_t`` is a cubic, which the two Gauss-Legendre nodes integrate exactly, so ``T(t1)``
+    (the alpha) is exact. The depth integral is ``t0 - t1 T(t1) + int T dt`` (by parts, ``dT =
+    -sigma_t T dt``), with ``int T`` by the same two nodes per piece and ``T`` at a node from
+    the exact optical depth up to its piece plus the linear interpolant's within it: an error
+    of the order of (piece length)^3 times the curvature of ``sigma_t``, far below the Monte
+    Carlo noise of the image. One pass, no step doubling: it replaces :func:`ea_integrate` for
+    the path tracer's primary rays (which took most of a volumetric scene's render time).
+    """
+    n = o.shape[0]
+    trans = torch.ones(n, 3, dtype=_F64)
+    depth_num = torch.zeros(n, dtype=_F64)
+    active = torch.nonzero(t1 > t0).squeeze(1)
+    if active.numel() == 0:
+        return trans, depth_num
+    mu_max = float(scene.majorant.majorant.max()) if scene.majorant is not None else 0.0
+    length = float((t1[active] - t0[active]).max())
+    uniform = min(4096, max(1, math.ceil(mu_max * length)))
+    cuts_per_ray = 2 + uniform + sum(int(m.breakpoints(o[:1], d[:1]).shape[1]) for m in scene.media)
+    chunk = max(1, budget // (2 * cuts_per_ray))
+    fraction = torch.linspace(0.0, 1.0, uniform + 1, dtype=_F64)
+    for rows in torch.split(active, chunk):
+        oo, dd, a, b = o[rows], d[rows], t0[rows], t1[rows]
+        cuts = [a[:, None] + (b - a)[:, None] * fraction]
+        cuts += [m.breakpoints(oo, dd) for m in scene.media]
+        cuts = torch.cat(cuts, 1)
+        cuts = torch.sort(torch.minimum(torch.maximum(cuts, a[:, None]), b[:, None]), 1)[0]
+        lo, hi = cuts[:, :-1], cuts[:, 1:]
+        half = 0.5 * (hi - lo)  # (m, S)
+        nodes = (0.5 * (hi + lo))[..., None] + half[..., None] * _GL2_X  # (m, S, 2)
+        points = oo[:, None, None] + nodes[..., None] * dd[:, None, None]
+        sigma_t = scene.extinction(points.reshape(-1, 3))
+        sigma_t = sigma_t.reshape(*nodes.shape, 3)  # (m, S, 2, 3)
+        piece_tau = half[..., None] * sigma_t.sum(2)
+        before = torch.cumsum(piece_tau, 1) - piece_tau  # exclusive: up to each piece's start
+        partial = half[..., None, None] * torch.einsum("jk,mskc->msjc", _GL2_PARTIAL, sigma_t)
+        t_nodes = torch.exp(-(before[:, :, None] + partial))  # (m, S, 2, 3)
+        integral = (half[..., None] * t_nodes.sum(2)).sum(1)
+        t_end = torch.exp(-piece_tau.sum(1))
+        trans[rows] = t_end
+        depth_num[rows] = (a[:, None] - b[:, None] * t_end + integral).mean(-1)
+    return trans, depth_num
+
+
+def has_exact_primary(scene: Scene) -> bool:
+    """Whether every medium is piecewise cubic along rays between its ``breakpoints`` (grids,
+    homogeneous media), so :func:`exact_primary` applies."""
+    return bool(scene.media) and all(getattr(m, "piecewise_cubic", False) for m in scene.media)
 
 
 def ea_integrate(scene: Scene, o, d, t0, t1, tol: float, max_doublings: int, budget: int):

@@ -11,7 +11,10 @@ Every medium is zero outside its box ``[bbox_min, bbox_max]`` and exposes, for p
   of ``sigma_t`` for free-flight sampling (delta, spectral, decomposition and ratio tracking live in
   :mod:`nerf.reference.tracking`).
 * ``optical_depth(o, d, t0, t1)``: the exact ``int sigma_t ds`` where it has a closed form
-  (homogeneous boxes and ellipsoids, Gaussian mixtures), else ``NotImplementedError``.
+  (homogeneous boxes and ellipsoids, Gaussian mixtures; piecewise cubic for
+  :class:`~nerf.reference.grid.GridMedium`), else ``NotImplementedError``.
+* ``breakpoints(o, d)``: for ``piecewise_cubic`` media (homogeneous, grids), distances
+  ``(N, P)`` along the rays between which ``sigma_t`` is a cubic polynomial of the distance.
 
 All computation is float64.
 """
@@ -61,6 +64,9 @@ class Medium:
     """``True`` when ``sigma_a`` and ``sigma_s`` are the same in all channels (emission may be
     coloured): delta tracking can then carry all three channels on one path."""
     has_analytic_optical_depth: bool = False
+    piecewise_cubic: bool = False
+    """``sigma_t`` along any ray is a polynomial of degree <= 3 between the medium's
+    ``breakpoints`` (the path tracer's primary rays are then integrated exactly)."""
 
     @property
     def bbox(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -124,6 +130,7 @@ class HomogeneousMedium(Medium):
     """
 
     has_analytic_optical_depth = True
+    piecewise_cubic = True
 
     def __init__(
         self,
@@ -185,6 +192,10 @@ class HomogeneousMedium(Medium):
         t_in = torch.where(disc > 0, (-b - root) / a, torch.inf)
         t_out = torch.where(disc > 0, (-b + root) / a, -torch.inf)
         return t_in, t_out
+
+    def breakpoints(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """``(N, 2)`` the chord's ends: ``sigma_t`` is constant between them."""
+        return torch.stack(self.chord(origins, directions), 1)
 
     def optical_depth(self, origins, directions, t0, t1):
         t_in, t_out = self.chord(origins, directions)

@@ -16,9 +16,24 @@ import torch
 from tqdm.auto import tqdm
 
 from ..cameras import Rays
-from .integrators import RenderResult, ea_integrate, flatten_rays, media_interval, torch_threads
+from .integrators import (
+    RenderResult,
+    ea_integrate,
+    exact_primary,
+    flatten_rays,
+    has_exact_primary,
+    media_interval,
+    torch_threads,
+)
 from .scene import Scene
-from .tracking import PASSED, SCATTERED, TRACKING_MODES, sample_flight, transmittance
+from .tracking import (
+    ABSORPTION_MODES,
+    PASSED,
+    SCATTERED,
+    TRACKING_MODES,
+    sample_flight,
+    transmittance,
+)
 
 __all__ = ["path_trace"]
 
@@ -59,43 +74,66 @@ class _Paths:
         )
 
 
+@dataclass(frozen=True)
+class _Settings:
+    """What every stage of a path needs besides the scene and the path state."""
+
+    generator: torch.Generator
+    tracking: str
+    absorption: str
+    max_depth: int
+    rr_depth: int
+    use_hero: bool
+    eps: float
+
+
 def _power_heuristic(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     a2, b2 = a * a, b * b
     return torch.where(a2 + b2 > 0, a2 / (a2 + b2).clamp_min(1e-300), 1.0)
 
 
-def _surface_eval(scene: Scene, surface, wo, wi, n, points):
+def _surface_albedo(scene: Scene, surface, points, n):
+    """Reflectance ``(n, 3)`` of hits on several surfaces (textures evaluated once per vertex)."""
+    albedo = torch.zeros_like(points)
+    for k, s in enumerate(scene.surfaces):
+        sel = surface == k
+        if bool(sel.any()):
+            albedo[sel] = s.material.albedo_at(points[sel], n[sel])
+    return albedo
+
+
+def _surface_eval(scene: Scene, surface, wo, wi, n, points, albedo):
     """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces (one call per material)."""
     f = torch.zeros_like(wo)
     pdf = torch.zeros(wo.shape[0], dtype=_F64)
     for k, s in enumerate(scene.surfaces):
         sel = surface == k
         if bool(sel.any()):
-            f[sel], pdf[sel] = s.material.eval(wo[sel], wi[sel], n[sel], points[sel])
+            f[sel], pdf[sel] = s.material.eval(wo[sel], wi[sel], n[sel], points[sel], albedo[sel])
     return f, pdf
 
 
-def _surface_sample(scene: Scene, surface, wo, n, points, u):
+def _surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
     wi = torch.zeros_like(wo)
     weight = torch.zeros_like(wo)
     pdf = torch.zeros(wo.shape[0], dtype=_F64)
     for k, s in enumerate(scene.surfaces):
         sel = surface == k
         if bool(sel.any()):
-            wi[sel], weight[sel], pdf[sel] = s.material.sample(wo[sel], n[sel], points[sel], u[sel])
+            wi[sel], weight[sel], pdf[sel] = s.material.sample(
+                wo[sel], n[sel], points[sel], u[sel], albedo[sel]
+            )
     return wi, weight, pdf
 
 
-def _direct_light(
-    scene: Scene, points, offset_normal, scatter_eval, hero, tracking, generator, eps
-):
+def _direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings: _Settings):
     """Next-event estimate ``(n, 3)`` (to be multiplied by the throughput) at ``points (n, 3)``.
 
     One light group is chosen uniformly; area lights and the environment are weighted against
     BSDF / phase sampling with the power heuristic, delta lights are not. ``scatter_eval(rows,
     wi) -> (f * cos or phase (m, 3), pdf (m,))`` evaluates the vertex for a subset of rows.
     """
-    n = points.shape[0]
+    n, generator, eps = points.shape[0], settings.generator, settings.eps
     result = torch.zeros(n, 3, dtype=_F64)
     groups = scene.light_groups()
     if not groups or n == 0:
@@ -125,7 +163,7 @@ def _direct_light(
             visible = visible * (~scene.intersector.occluded(o, wi, t_max))[:, None]
         if scene.majorant is not None:
             visible = visible * transmittance(
-                scene, o, wi, dist, mode=tracking, generator=generator
+                scene, o, wi, dist, mode=settings.tracking, generator=generator
             )
         result[rows[live]] = contribution[live] * visible
     return result
@@ -140,7 +178,8 @@ def path_trace(
     seed: int = 0,
     tracking: str = "delta",
     russian_roulette_depth: int = 3,
-    batch_size: int = 1 << 15,
+    absorption: str = "weight",
+    batch_size: int = 1 << 17,
     progress: bool = True,
     primary_tol: float = 1e-4,
     num_threads: int | None = None,
@@ -167,6 +206,10 @@ def path_trace(
             delta and decomposition tracking give each path one uniformly chosen hero channel
             (weight 3) while spectral tracking carries all channels.
         russian_roulette_depth: first vertex index at which Russian roulette may end paths.
+        absorption: ``"weight"`` (default): medium collisions always scatter and the throughput
+            takes the single-scattering albedo, paths end by Russian roulette or ``max_depth``;
+            ``"event"``: the analog estimator, a collision absorbs with probability
+            ``sigma_a / sigma_t`` and ends the path (:mod:`nerf.reference.tracking`).
         batch_size: paths traced together.
         progress: show a tqdm bar (paths, with ETA).
         primary_tol: tolerance of the deterministic primary-ray transmittance (``alpha``).
@@ -178,17 +221,19 @@ def path_trace(
     """
     with torch_threads(num_threads):
         return _path_trace(
-            scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, batch_size,
-            progress, primary_tol,
+            scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption,
+            batch_size, progress, primary_tol,
         )  # fmt: skip
 
 
 def _path_trace(
-    scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, batch_size, progress,
-    primary_tol,
+    scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption, batch_size,
+    progress, primary_tol,
 ) -> RenderResult:  # fmt: skip
     if tracking not in TRACKING_MODES:
         raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
+    if absorption not in ABSORPTION_MODES:
+        raise ValueError(f"absorption must be one of {ABSORPTION_MODES}, got {absorption!r}")
     if spp < 1 or max_depth < 0 or batch_size < 1:
         raise ValueError(
             f"need spp >= 1, max_depth >= 0, batch_size >= 1; got {spp}, {max_depth}, {batch_size}"
@@ -196,9 +241,15 @@ def _path_trace(
     start_time = time.perf_counter()
     o_all, d_all, shape = flatten_rays(rays)
     n_rays = o_all.shape[0]
-    generator = torch.Generator().manual_seed(int(seed))
-    eps = 1e-5 * max(scene.scale, 1.0)
-    use_hero = not scene.is_gray and tracking != "spectral"
+    settings = _Settings(
+        generator=torch.Generator().manual_seed(int(seed)),
+        tracking=tracking,
+        absorption=absorption,
+        max_depth=max_depth,
+        rr_depth=russian_roulette_depth,
+        use_hero=not scene.is_gray and tracking != "spectral",
+        eps=1e-5 * max(scene.scale, 1.0),
+    )
     total = torch.zeros(n_rays, 3, dtype=_F64)
     total_sq = torch.zeros(n_rays, 3, dtype=_F64)
     n_paths = n_rays * spp
@@ -208,18 +259,7 @@ def _path_trace(
         end = min(begin + batch_size, n_paths)
         ray_id = torch.arange(begin, end) % n_rays
         radiance = torch.zeros(end - begin, 3, dtype=_F64)
-        vertices += _trace_batch(
-            scene,
-            o_all[ray_id],
-            d_all[ray_id],
-            radiance,
-            generator,
-            tracking,
-            max_depth,
-            russian_roulette_depth,
-            use_hero,
-            eps,
-        )
+        vertices += _trace_batch(scene, o_all[ray_id], d_all[ray_id], radiance, settings)
         total.index_add_(0, ray_id, radiance)
         total_sq.index_add_(0, ray_id, radiance * radiance)
         bar.update(end - begin)
@@ -247,14 +287,13 @@ def _path_trace(
     )
 
 
-def _trace_batch(
-    scene, origins, directions, radiance, generator, tracking, max_depth, rr_depth, use_hero, eps
-) -> int:
+def _trace_batch(scene, origins, directions, radiance, settings: _Settings) -> int:
     """Trace one batch of paths, adding their radiance into ``radiance (B, 3)`` in place."""
+    generator, max_depth = settings.generator, settings.max_depth
     b = origins.shape[0]
     throughput = torch.ones(b, 3, dtype=_F64)
     hero = None
-    if use_hero:
+    if settings.use_hero:
         hero = torch.randint(3, (b,), generator=generator)
         throughput = 3.0 * torch.nn.functional.one_hot(hero, 3).to(_F64)
     paths = _Paths(
@@ -269,7 +308,8 @@ def _trace_batch(
         hit = scene.intersect(paths.origin, paths.direction)
         flight = sample_flight(
             scene, paths.origin, paths.direction, hit.t,
-            throughput=paths.throughput, hero=paths.hero, mode=tracking, generator=generator,
+            throughput=paths.throughput, hero=paths.hero, mode=settings.tracking,
+            generator=generator, absorption=settings.absorption,
         )  # fmt: skip
         radiance.index_add_(0, paths.index, paths.throughput * flight.emitted)
         paths.throughput = paths.throughput * flight.weight
@@ -299,21 +339,13 @@ def _trace_batch(
         vertices += medium_rows.numel() + surface_rows.numel()
         parts = []
         if medium_rows.numel():
-            parts.append(
-                _scatter_in_medium(
-                    scene, paths, medium_rows, flight, radiance, tracking, generator, eps
-                )
-            )
+            parts.append(_scatter_in_medium(scene, paths, medium_rows, flight, radiance, settings))
         if surface_rows.numel():
-            parts.append(
-                _scatter_on_surface(
-                    scene, paths, surface_rows, hit, radiance, tracking, generator, eps
-                )
-            )
+            parts.append(_scatter_on_surface(scene, paths, surface_rows, hit, radiance, settings))
         if not parts:
             break
         paths = _Paths.cat(parts)
-        if depth + 1 >= rr_depth:
+        if depth + 1 >= settings.rr_depth:
             q = paths.throughput.amax(-1).clamp(0.0, 1.0)
             survive = torch.rand(q.shape[0], dtype=_F64, generator=generator) < q
             paths.throughput = paths.throughput / q.clamp_min(1e-300)[:, None]
@@ -324,7 +356,7 @@ def _trace_batch(
     return vertices
 
 
-def _scatter_in_medium(scene, paths, rows, flight, radiance, tracking, generator, eps) -> _Paths:
+def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings) -> _Paths:
     """NEE and phase sampling at medium collisions ``rows``; returns their continued paths."""
     sub = paths.select(rows)
     points = sub.origin + flight.t[rows, None] * sub.direction
@@ -336,14 +368,14 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, tracking, generator
         return p[:, None].expand(-1, 3), p
 
     hero = sub.hero
-    direct = _direct_light(scene, points, None, phase_eval, hero, tracking, generator, eps)
+    direct = _direct_light(scene, points, None, phase_eval, hero, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
-    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=generator)
+    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
     wi, pdf = scene.phase_sample(weights, wo, u)
     return _Paths(sub.index, points, wi, sub.throughput, pdf, hero)
 
 
-def _scatter_on_surface(scene, paths, rows, hit, radiance, tracking, generator, eps) -> _Paths:
+def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) -> _Paths:
     """NEE and BSDF sampling at surface hits ``rows``; returns their continued paths."""
     sub = paths.select(rows)
     points = sub.origin + hit.t[rows, None] * sub.direction
@@ -351,17 +383,20 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, tracking, generator, 
     normal = hit.normal[rows]
     normal = normal * torch.where((normal * wo).sum(-1) >= 0, 1.0, -1.0)[:, None]
     surface = hit.surface[rows]
+    albedo = _surface_albedo(scene, surface, points, normal)
 
     def bsdf_eval(r, wi):
-        f, pdf = _surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r])
+        f, pdf = _surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r], albedo[r])
         cos = (wi * normal[r]).sum(-1).clamp_min(0.0)
         return f * cos[:, None], pdf
 
-    direct = _direct_light(scene, points, normal, bsdf_eval, sub.hero, tracking, generator, eps)
+    direct = _direct_light(scene, points, normal, bsdf_eval, sub.hero, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
-    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=generator)
-    wi, weight, pdf = _surface_sample(scene, surface, wo, normal, points, u)
-    return _Paths(sub.index, points + eps * normal, wi, sub.throughput * weight, pdf, sub.hero)
+    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
+    wi, weight, pdf = _surface_sample(scene, surface, wo, normal, points, u, albedo)
+    return _Paths(
+        sub.index, points + settings.eps * normal, wi, sub.throughput * weight, pdf, sub.hero
+    )
 
 
 def _primary(scene: Scene, o, d, tol: float):
@@ -374,7 +409,10 @@ def _primary(scene: Scene, o, d, tol: float):
     depth_num = torch.zeros(n, dtype=_F64)
     if scene.majorant is not None:
         t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
-        _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
+        if has_exact_primary(scene):
+            trans, depth_num = exact_primary(scene, o, d, t0, t1)
+        else:
+            _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
     t_mean = trans.mean(-1)
     alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
     surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)

@@ -159,6 +159,18 @@ class Scene:
         weights = weights / weights.sum(-1, keepdim=True).clamp_min(1e-300)
         return MediumCoefficients(sigma_a, sigma_s, source, weights)
 
+    def extinction(self, points: torch.Tensor) -> torch.Tensor:
+        """Summed ``sigma_t (N, 3)`` of all media at ``points (N, 3)`` (no other coefficients)."""
+        if len(self.media) == 1:
+            return self.media[0].sigma_t(points)  # zero outside its box
+        sigma_t = torch.zeros(points.shape[0], 3, dtype=_F64)
+        for m in self.media:
+            inside = torch.nonzero(((points >= m.bbox_min) & (points <= m.bbox_max)).all(-1))
+            idx = inside.squeeze(1)
+            if idx.numel():
+                sigma_t[idx] += m.sigma_t(points[idx])
+        return sigma_t
+
     def phase_eval(self, weights: torch.Tensor, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """Mixture phase function ``sum_k w_k p_k(wo, wi)`` (= its pdf), ``(N,)``."""
         if len(self.media) == 1:

@@ -119,18 +119,21 @@ class Material:
         pdf = d * cos_h / (4.0 * (wo * h).sum(-1).abs().clamp_min(1e-12))
         return value, pdf
 
-    def eval(self, wo, wi, n, points) -> tuple[torch.Tensor, torch.Tensor]:
+    def eval(self, wo, wi, n, points, albedo=None) -> tuple[torch.Tensor, torch.Tensor]:
         """BRDF and sampling pdf.
 
         Args:
             wo, wi: ``(N, 3)`` unit directions (see module docstring); n: ``(N, 3)`` shading normal
                 on the side of ``wo``; points: ``(N, 3)`` surface points.
+            albedo: ``(N, 3)`` :meth:`albedo_at` of ``points`` when the caller has it already (a
+                texture is the costliest part of a vertex; evaluate it once per vertex).
 
         Returns:
             ``(f (N, 3), pdf (N,))``: the BRDF (without the cosine) and the solid-angle pdf with
             which :meth:`sample` would have produced ``wi``.
         """
-        albedo = self.albedo_at(points, n)
+        if albedo is None:
+            albedo = self.albedo_at(points, n)
         cos_i = (wi * n).sum(-1)
         upper = (cos_i > 0) & ((wo * n).sum(-1) > 0)
         diffuse = albedo / math.pi
@@ -144,14 +147,18 @@ class Material:
             f = diffuse
         return f * upper[:, None], pdf * upper
 
-    def sample(self, wo, n, points, u) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample ``wi`` from the lobe mixture with uniform ``u (N, 3)``.
+    def sample(
+        self, wo, n, points, u, albedo=None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample ``wi`` from the lobe mixture with uniform ``u (N, 3)`` (``albedo`` as in
+        :meth:`eval`).
 
         Returns:
             ``(wi (N, 3), weight (N, 3), pdf (N,))`` where ``weight = f cos_i / pdf`` (0 when the
             sample falls below the surface).
         """
-        albedo = self.albedo_at(points, n)
+        if albedo is None:
+            albedo = self.albedo_at(points, n)
         p_spec = self._specular_probability(albedo)
         wi = _cosine_hemisphere(n, u[:, :2])
         if self.specular > 0:
@@ -164,7 +171,7 @@ class Material:
             h = h + cos2.sqrt()[:, None] * n
             reflected = 2.0 * (wo * h).sum(-1, keepdim=True) * h - wo
             wi = torch.where((u[:, 2] < p_spec)[:, None], reflected, wi)
-        f, pdf = self.eval(wo, wi, n, points)
+        f, pdf = self.eval(wo, wi, n, points, albedo)
         cos_i = (wi * n).sum(-1).clamp_min(0.0)
         weight = f * (cos_i / pdf.clamp_min(1e-300))[:, None]
         weight = torch.where((pdf > 0)[:, None], weight, 0.0)

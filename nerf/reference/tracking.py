@@ -23,6 +23,14 @@ The emission term is added in expectation at every tentative collision (``source
   analytically (a march through the minorant grid, no lookups); the residual is delta-tracked
   against ``mu - sigma_c`` up to that distance; the nearer of the two is the real collision.
 
+Absorption, ``absorption="event"`` (the analog estimator above): a real collision is an
+absorption with probability ``sigma_a / sigma_t`` and ends the path. ``absorption="weight"``: every
+real collision scatters and the weight takes the single-scattering albedo ``sigma_s / sigma_t``
+(of the hero channel; per channel for spectral tracking, whose real-collision probability is then
+``P_a + P_s``), so no path ends in an absorption and termination is left to Russian roulette.
+Both are unbiased; in bright, high-albedo media (clouds) weighting removes the variance of the
+binary absorb / scatter choice. Where ``sigma_s = 0`` a real collision is still an absorption.
+
 Transmittance (shadow rays): ratio tracking ``T = prod_i (1 - sigma_t(x_i) / mu(x_i))`` over the
 tentative collisions; with decomposition, ``T = exp(-int sigma_c) * prod_i (1 - sigma_r / (mu -
 sigma_c))``. Both are unbiased, per channel.
@@ -38,9 +46,10 @@ import torch
 
 from .scene import Scene
 
-__all__ = ["TRACKING_MODES", "Flight", "sample_flight", "transmittance"]
+__all__ = ["ABSORPTION_MODES", "TRACKING_MODES", "Flight", "sample_flight", "transmittance"]
 
 TRACKING_MODES = ("delta", "spectral", "decomposition")
+ABSORPTION_MODES = ("weight", "event")
 
 _F64 = torch.float64
 PASSED, SCATTERED, ABSORBED = 0, 1, 2
@@ -87,6 +96,7 @@ def sample_flight(
     hero: torch.Tensor | None = None,
     mode: str = "delta",
     generator: torch.Generator | None = None,
+    absorption: str = "event",
 ) -> Flight:
     """Sample the first real collision along rays ``(N, 3)`` before ``t_max (N,)``.
 
@@ -97,9 +107,14 @@ def sample_flight(
             channel 0, for gray media).
         mode: one of :data:`TRACKING_MODES`.
         generator: the random stream.
+        absorption: ``event`` (real collisions absorb with probability ``sigma_a / sigma_t``) or
+            ``weight`` (they scatter, weighted by the albedo); see the module docstring.
     """
     if mode not in TRACKING_MODES:
         raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {mode!r}")
+    if absorption not in ABSORPTION_MODES:
+        raise ValueError(f"absorption must be one of {ABSORPTION_MODES}, got {absorption!r}")
+    weighted = absorption == "weight"
     n = origins.shape[0]
     k = max(1, len(scene.media))
     flight = Flight(
@@ -143,8 +158,15 @@ def sample_flight(
             cn = (sigma_n * history).amax(-1)
             total = (ca + cs + cn).clamp_min(1e-300)
             pa, ps, pn = ca / total, cs / total, cn / total
-            absorb = xi < pa
-            scatter = ~absorb & (xi < pa + ps)
+            if weighted:
+                # One real event of probability P_a + P_s; it scatters unless sigma_s = 0.
+                real = xi < pa + ps
+                absorb = real & (cs <= 0)
+                scatter = real & ~absorb
+                ps = pa + ps
+            else:
+                absorb = xi < pa
+                scatter = ~absorb & (xi < pa + ps)
             null = ~(absorb | scatter)
             ratio_s = co.sigma_s / (mu * ps).clamp_min(1e-300)[:, None]
             ratio_n = sigma_n / (mu * pn).clamp_min(1e-300)[:, None]
@@ -156,9 +178,17 @@ def sample_flight(
             real = real_prob_fn(sigma_t)
             s_t = _channel(sigma_t, None if hero is None else hero[idx]).clamp_min(1e-300)
             s_a = _channel(co.sigma_a, None if hero is None else hero[idx])
-            # xi < P(real): a real collision; reuse the same variate for absorb vs scatter.
-            absorb = xi < real * (s_a / s_t)
-            scatter = ~absorb & (xi < real)
+            if weighted:
+                # Every real collision scatters, weighted by the albedo sigma_s / sigma_t.
+                s_s = _channel(co.sigma_s, None if hero is None else hero[idx])
+                scatter = (xi < real) & (s_s > 0)
+                absorb = (xi < real) & ~scatter
+                albedo = (s_s / s_t).clamp(0.0, 1.0)
+                w = torch.where(scatter[:, None], w * albedo[:, None], w)
+            else:
+                # xi < P(real): a real collision; reuse the same variate for absorb vs scatter.
+                absorb = xi < real * (s_a / s_t)
+                scatter = ~absorb & (xi < real)
             null = ~(absorb | scatter)
         flight.weight[idx] = w
         done = absorb | scatter

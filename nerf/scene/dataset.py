@@ -27,6 +27,7 @@ deleted). On any error or Ctrl-C the temporary folder is removed and the old dat
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -46,6 +47,7 @@ from nerf.errors import DatasetError
 
 from .procedural import derive_seed
 from .rig import SPLITS, Rig
+from .workers import fork_available, map_views
 
 __all__ = [
     "LAYOUTS",
@@ -338,6 +340,7 @@ def write_dataset(
     progress: bool = True,
     pixel_samples: int | Mapping[str, int] = 1,
     layout: str = "blender",
+    workers: int = 1,
 ) -> Path:
     """Renders every view of ``rig`` and writes the dataset to ``out_dir`` atomically.
 
@@ -357,6 +360,8 @@ def write_dataset(
             or one count per split.
         layout: ``blender`` (``transforms_{split}.json``) or ``nerfstudio`` (one
             ``transforms.json`` listing the splits; :func:`_layout_files`).
+        workers: processes rendering views in parallel, one intra-op thread each
+            (:mod:`nerf.scene.workers`); the images do not depend on it.
 
     Returns:
         ``out_dir`` as a Path.
@@ -375,36 +380,43 @@ def write_dataset(
     start = time.perf_counter()
     if layout not in LAYOUTS:
         raise DatasetError(f"{out_dir}: layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
-    split_times: dict[str, float] = {}
-    transforms: dict[str, dict[str, Any]] = {}
-    total_views = sum(len(rig.splits[s]) for s in SPLITS)
+    split_times = dict.fromkeys(SPLITS, 0.0)
+    transforms = {split: _transforms(rig, split, aabb) for split in SPLITS}
+    tasks = [(split, index) for split in SPLITS for index in range(len(rig.splits[split]))]
+
+    def render_task(task: tuple[str, int]) -> tuple[ViewImages, float]:
+        split, index = task
+        views = rig.splits[split]
+        split_render = render_fn[split] if isinstance(render_fn, Mapping) else render_fn
+        samples = pixel_samples[split] if isinstance(pixel_samples, Mapping) else pixel_samples
+        view_start = time.perf_counter()
+        images = render_view(
+            split_render,
+            views.intrinsics,
+            views.poses[index],
+            derive_seed(seed, split, index),
+            chunk_rays,
+            samples,
+        )
+        return images, time.perf_counter() - view_start
+
     with nerf_io.atomic_folder(out_dir) as temp:
-        bar = tqdm(total=total_views, unit="view", disable=not progress, dynamic_ncols=True)
-        with bar:
-            n_rays = 0
-            for split in SPLITS:
-                split_start = time.perf_counter()
-                views = rig.splits[split]
-                split_render = render_fn[split] if isinstance(render_fn, Mapping) else render_fn
-                (temp / split).mkdir()
-                bar.set_description(split)
-                for index, pose in enumerate(views.poses):
-                    view_seed = derive_seed(seed, split, index)
-                    samples = (
-                        pixel_samples[split]
-                        if isinstance(pixel_samples, Mapping)
-                        else pixel_samples
-                    )
-                    images = render_view(
-                        split_render, views.intrinsics, pose, view_seed, chunk_rays, samples
-                    )
-                    write_view(temp / split, f"r_{index}", images)
-                    n_rays += views.intrinsics.width * views.intrinsics.height
-                    elapsed = max(time.perf_counter() - start, 1e-9)
-                    bar.set_postfix_str(f"{n_rays / elapsed:,.0f} rays/s")
-                    bar.update(1)
-                transforms[split] = _transforms(rig, split, aabb)
-                split_times[split] = time.perf_counter() - split_start
+        for split in SPLITS:
+            (temp / split).mkdir()
+        bar = tqdm(total=len(tasks), unit="view", disable=not progress, dynamic_ncols=True)
+        bar.set_description(f"rendering ({min(workers, len(tasks))} process(es))")
+        n_rays = 0
+        results = map_views(render_task, tasks, workers)
+        with bar, contextlib.closing(results):
+            for (split, index), (images, seconds) in results:
+                write_view(temp / split, f"r_{index}", images)
+                split_times[split] += seconds
+                intrinsics = rig.splits[split].intrinsics
+                n_rays += intrinsics.width * intrinsics.height
+                elapsed = max(time.perf_counter() - start, 1e-9)
+                bar.set_postfix_str(f"{n_rays / elapsed:,.0f} rays/s")
+                bar.update(1)
+        render_wall = time.perf_counter() - start
         for name, content in _layout_files(transforms, layout).items():
             (temp / name).write_text(json.dumps(content, indent=2) + "\n")
         if write_extras is not None:
@@ -419,7 +431,8 @@ def write_dataset(
             "aabb": [list(map(float, aabb[0])), list(map(float, aabb[1]))],
             "wall_time_s": round(time.perf_counter() - start, 3),
             "render_time_s": {s: round(t, 3) for s, t in split_times.items()},
-            "rays_per_s": round(n_rays / max(sum(split_times.values()), 1e-9), 1),
+            "render_processes": min(workers, len(tasks)) if fork_available() else 1,
+            "rays_per_s": round(n_rays / max(render_wall, 1e-9), 1),
             "versions": _versions(),
             **(metadata or {}),
         }

@@ -145,8 +145,10 @@ class RenderConfig:
     tolerance: float = 1e-4
     """Absolute tolerance of the deterministic quadratures' step doubling: the radiance of
     ``emission_absorption``, the primary-ray alpha and depth of ``path``."""
-    chunk_rays: int = 16384
-    """Rays per renderer call (memory bound)."""
+    chunk_rays: int = 131072
+    """Rays per renderer call (memory bound: about 1 GB for a path-traced chunk). The path
+    tracer's per-operation overhead is amortised over a chunk; 16k rays ran at a third of the
+    paths/s of 128k."""
 
     def __post_init__(self) -> None:
         if self.spp < 1 or self.max_depth < 1 or self.chunk_rays < 1:

@@ -34,6 +34,7 @@ from .description import (
     scene_to_yaml,
 )
 from .rig import make_rig
+from .workers import available_workers
 
 __all__ = ["density_grid", "make_dataset", "write_ground_truth"]
 
@@ -111,6 +112,7 @@ def make_dataset(
     progress: bool = True,
     render_fn: Callable[[BuiltScene], RenderFn] | None = None,
     layout: str = "blender",
+    workers: int | None = None,
 ) -> Path:
     """Renders the dataset of a scene file into ``out_dir`` (atomically).
 
@@ -123,6 +125,8 @@ def make_dataset(
         render_fn: builds the renderer callable from the built scene (default
             :func:`nerf.scene.build.make_render_fn`); for tests.
         layout: ``blender`` or ``nerfstudio`` (:func:`nerf.scene.dataset.write_dataset`).
+        workers: processes rendering views in parallel, one thread each (``None``: one per CPU
+            core this process may use); the dataset does not depend on it.
 
     Returns:
         The dataset folder.
@@ -185,4 +189,5 @@ def make_dataset(
         progress=progress,
         pixel_samples=samples if render_fn is None else max(pixel_samples, 1),
         layout=layout,
+        workers=available_workers() if workers is None else workers,
     )

@@ -79,6 +79,10 @@ _GRADIENTS = torch.tensor(
 )  # fmt: skip
 
 
+# Gradient of every hash value (0..255): Perlin's ``hash % 12``.
+_GRADIENT_OF_HASH = _GRADIENTS[torch.arange(256) % 12]
+
+
 @functools.lru_cache(maxsize=64)
 def _permutation(seed: int) -> torch.Tensor:
     """The doubled lattice hash table ``(512,)`` for a seed (cached; treat as read-only)."""
@@ -114,18 +118,20 @@ def gradient_noise(points: torch.Tensor, seed: int = 0) -> torch.Tensor:
     perm = _permutation(int(seed))
     fade = _fade(frac)
     xi, yi, zi = index.unbind(-1)
+    fx, fy, fz = fade.unbind(-1)
+    ox, oy, oz = frac.unbind(-1)
+    # The lattice hash level by level (x, then y, then z): 14 gathers for the 8 corners.
+    hx = [perm[xi + dx] for dx in (0, 1)]
+    hxy = [perm[hx[dx] + yi + dy] for dy in (0, 1) for dx in (0, 1)]  # index dx + 2 dy
     result = torch.zeros(p.shape[:-1], dtype=torch.float64)
     for corner in range(8):
         dx, dy, dz = corner & 1, (corner >> 1) & 1, (corner >> 2) & 1
-        hashed = perm[perm[perm[xi + dx] + yi + dy] + zi + dz]
-        gradient = _GRADIENTS[hashed % 12]  # (..., 3)
-        offset = frac - torch.tensor([dx, dy, dz], dtype=torch.float64)
-        weight = (
-            (fade[..., 0] if dx else 1.0 - fade[..., 0])
-            * (fade[..., 1] if dy else 1.0 - fade[..., 1])
-            * (fade[..., 2] if dz else 1.0 - fade[..., 2])
-        )
-        result = result + weight * (gradient * offset).sum(-1)
+        hashed = perm[hxy[dx + 2 * dy] + zi + dz]
+        g = _GRADIENT_OF_HASH[hashed]  # (..., 3); the gradients' entries are 0 and +-1
+        # <g, p - c> with exact products, so the order of the three terms cannot matter.
+        dot = g[..., 0] * (ox - dx) + g[..., 1] * (oy - dy) + g[..., 2] * (oz - dz)
+        weight = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
+        result = result + weight * dot
     return result.to(dtype)
 
 
@@ -137,6 +143,19 @@ def _random_rotation(seed: int) -> torch.Tensor:
     if torch.det(q) < 0:
         q[:, 0] = -q[:, 0]
     return q
+
+
+@functools.lru_cache(maxsize=256)
+def _octave(seed: int, k: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Octave ``k`` of :func:`fbm`: ``(R_k^T (3, 3), 256 o_k (3,), noise seed)``, derived from
+    ``seed`` once (cached: a texture is evaluated at every surface vertex; treat as read-only)."""
+    rotation = _random_rotation(derive_seed(seed, "fbm-rotation", k))
+    offset = torch.rand(3, generator=_generator(derive_seed(seed, "fbm-offset", k)))
+    return (
+        rotation.T.contiguous(),
+        256.0 * offset.to(torch.float64),
+        derive_seed(seed, "fbm-octave", k),
+    )
 
 
 def fbm(
@@ -172,11 +191,10 @@ def fbm(
     total = torch.zeros(p.shape[:-1], dtype=torch.float64)
     norm = 0.0
     for k in range(octaves):
-        rotation = _random_rotation(derive_seed(seed, "fbm-rotation", k))
-        offset = torch.rand(3, generator=_generator(derive_seed(seed, "fbm-offset", k)))
-        q = (frequency * lacunarity**k) * p @ rotation.T + 256.0 * offset.to(torch.float64)
+        rotation_t, offset, octave_seed = _octave(int(seed), k)
+        q = (frequency * lacunarity**k) * p @ rotation_t + offset
         amplitude = gain**k
-        total = total + amplitude * gradient_noise(q, derive_seed(seed, "fbm-octave", k))
+        total = total + amplitude * gradient_noise(q, octave_seed)
         norm += amplitude
     return (total / norm).to(dtype)
 

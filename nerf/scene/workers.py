@@ -1,0 +1,143 @@
+"""Rendering the views of a dataset in worker processes, one intra-op thread each.
+
+The reference renderers run thousands of small tensor operations per batch; two intra-op
+threads of one process wait on each other at every one of them (and a second busy process on a
+2-core machine makes each wait far longer), while two single-threaded processes never wait.
+Measured on a 2-core machine: one training view of ``solids`` took 0.9 s in one single-threaded
+process and 15 s with two threads while another job shared the cores. So views are the unit of
+parallelism: each worker renders whole views with ``torch.set_num_threads(1)``, and the parent
+writes them as they come back.
+
+Every view is seeded by ``(render seed, split, index)`` alone and every render runs with one
+thread, so the images do not depend on the number of workers (tested bit for bit).
+
+Workers are forked, so the renderer callables (closures over a built scene with its meshes and
+intersector) are inherited rather than pickled; where ``fork`` is not available (Windows, or
+macOS where it is unsafe) views are rendered in the calling process. Ctrl-C reaches the parent
+only (workers ignore it), which terminates the pool; an error in a worker is re-raised in the
+parent with the worker's message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import signal
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+import numpy as np
+import torch
+
+from nerf.errors import RunAborted
+
+__all__ = ["available_workers", "fork_available", "map_views"]
+
+Task = tuple[Any, ...]
+
+# The task function of the current pool: set before the fork, inherited by the workers.
+_TASK_FN: Callable[[Task], Any] | None = None
+
+
+def fork_available() -> bool:
+    """Whether worker processes can be forked here (Linux and the BSDs; not macOS/Windows)."""
+    return sys.platform != "darwin" and "fork" in multiprocessing.get_all_start_methods()
+
+
+def available_workers() -> int:
+    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no sched_getaffinity (macOS)
+        return max(1, os.cpu_count() or 1)
+
+
+def _convert(value: Any, leaf: Callable[[Any], Any]) -> Any:
+    """``value`` with ``leaf`` applied inside dataclasses, dicts, tuples and lists."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        fields = {f.name: _convert(getattr(value, f.name), leaf) for f in dataclasses.fields(value)}
+        return dataclasses.replace(value, **fields)
+    if isinstance(value, dict):
+        return {k: _convert(v, leaf) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return type(value)(_convert(v, leaf) for v in value)
+    return leaf(value)
+
+
+def _to_numpy(value: Any) -> Any:
+    """Tensors in a result as numpy arrays (pickled by value, no shared-memory handles)."""
+    return _convert(value, lambda v: v.numpy() if isinstance(v, torch.Tensor) else v)
+
+
+def _to_torch(value: Any) -> Any:
+    return _convert(value, lambda v: torch.from_numpy(v) if isinstance(v, np.ndarray) else v)
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+
+
+def _run_task(task: Task) -> tuple[str, Any]:
+    """``("ok", result)``, or ``("interrupt", None)`` for a KeyboardInterrupt raised by the task
+    (which a pool would otherwise treat as the death of its worker). Exceptions propagate."""
+    assert _TASK_FN is not None
+    try:
+        return "ok", _to_numpy(_TASK_FN(task))
+    except KeyboardInterrupt:
+        return "interrupt", None
+
+
+def map_views(
+    fn: Callable[[Task], Any], tasks: Iterable[Task], workers: int
+) -> Iterator[tuple[Task, Any]]:
+    """``(task, fn(task))`` for every task, in completion order, on ``workers`` processes.
+
+    ``fn`` returns tensors, or dataclasses/dicts/tuples of them (and plain values). With
+    ``workers <= 1``, or without ``fork``, the tasks run here, in order, with one intra-op
+    thread. The first error of any task is raised here (the other tasks are cancelled and the
+    workers stopped); a worker that dies (killed by the system, e.g. out of memory) raises
+    :class:`~nerf.errors.RunAborted`.
+    """
+    global _TASK_FN
+    tasks = list(tasks)
+    workers = min(int(workers), len(tasks))
+    if workers <= 1 or not fork_available():
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            for task in tasks:
+                yield task, fn(task)
+        finally:
+            torch.set_num_threads(before)
+        return
+    _TASK_FN = fn
+    context = multiprocessing.get_context("fork")
+    executor = ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker)
+    futures = {}
+    try:
+        futures = {executor.submit(_run_task, task): task for task in tasks}
+        for future in as_completed(futures):
+            try:
+                status, result = future.result()
+            except BrokenProcessPool:
+                raise RunAborted(
+                    f"a render worker process died while rendering {futures[future]} (killed by "
+                    "the system: out of memory?); nothing was written"
+                ) from None
+            if status == "interrupt":
+                raise KeyboardInterrupt
+            yield futures[future], _to_torch(result)
+    finally:
+        for future in futures:
+            future.cancel()
+        # Stop the workers now rather than after their current view (Ctrl-C, an error).
+        for process in list((getattr(executor, "_processes", None) or {}).values()):
+            if process.is_alive():
+                process.terminate()
+        executor.shutdown(wait=True, cancel_futures=True)
+        _TASK_FN = None
