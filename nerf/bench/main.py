@@ -16,9 +16,11 @@ from nerf.bench.configs import BUDGET_GROUPS, CONFIGS, BenchConfig, bench_config
 from nerf.bench.machine import machine_info
 from nerf.bench.micro import micro_benchmarks
 from nerf.bench.quality import measure
+from nerf.bench.renderer import renderer_benchmarks
 from nerf.bench.report import markdown, plot_curves
 from nerf.errors import DatasetError, UserError
 from nerf.io import atomic_write_json, atomic_write_text
+from nerf.resources import find_preset
 from nerf.runtime import set_memory_retention
 
 __all__ = ["main"]
@@ -162,6 +164,18 @@ def _parser() -> argparse.ArgumentParser:
         help="config override applied to every config (repeatable), e.g. render.n_fine=32",
     )
     p.add_argument("--skip-micro", action="store_true", help="no roofline / field timings")
+    p.add_argument(
+        "--renderer",
+        action="store_true",
+        help="measure the reference renderer: paths/s and efficiency on issue 17's sphere "
+        "(against Mitsuba 3 when installed) and seconds per view of the scene presets",
+    )
+    p.add_argument(
+        "--renderer-presets",
+        default="solids,glossy,cloud",
+        metavar="NAMES",
+        help="scene presets timed by --renderer (default: %(default)s)",
+    )
     return p
 
 
@@ -199,6 +213,14 @@ def _run_isolated(job: dict[str, Any]) -> dict[str, Any]:
         return pool.apply(measure, (job,))
 
 
+def _run_renderer(job: tuple[bool, list[str]]) -> dict[str, Any]:
+    """:func:`nerf.bench.renderer.renderer_benchmarks` in a fresh interpreter."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        return pool.apply(renderer_benchmarks, job)
+
+
 def _write(report: dict[str, Any], out: Path) -> None:
     atomic_write_json(out / "bench.json", report)
 
@@ -223,6 +245,13 @@ def _bench(args: argparse.Namespace) -> int:
     if not args.skip_micro:
         set_memory_retention(True)  # as in training (train.retain_memory)
         report["roofline"], report["fields"] = micro_benchmarks(args.quick)
+    if args.renderer:
+        presets = [p.strip() for p in args.renderer_presets.split(",") if p.strip()]
+        for preset in presets:
+            find_preset(preset, "scenes")  # a bad name fails before anything is measured
+        job = (args.quick, presets)
+        report["renderer"] = _run_renderer(job) if args.isolate else renderer_benchmarks(*job)
+        _write(report, args.out)
     for data_path in args.datasets:
         ceiling = noise_psnr_ceiling(data_path)
         for name, bench, overrides in plan:

@@ -195,6 +195,45 @@ def _speedup_lines(speedups: list[dict]) -> list[str]:
     return lines
 
 
+def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
+    sphere = renderer["sphere"]
+    lines = [
+        f"## Reference renderer ({renderer['threads']} thread per process)",
+        "",
+        f"The sphere of issue 17, {sphere['resolution']}x{sphere['resolution']} px, "
+        f"{sphere['spp']} spp, one path per random point of its pixel:",
+        "",
+        "| renderer | paths/s | variance per sample | efficiency 1/(var x s/path) |",
+        "|---|---|---|---|",
+    ]
+    for row in sphere["rows"]:
+        lines.append(
+            f"| {row['renderer']} | {row['paths_per_second']:,} | "
+            f"{row['variance_per_sample']:.4f} | {row['efficiency']:.3g} |"
+        )
+    if "ratio_to_mitsuba" in sphere:
+        ratio, agree = sphere["ratio_to_mitsuba"], sphere["agreement_with_mitsuba"]
+        lines += [
+            "",
+            f"Against Mitsuba: {ratio['paths_per_second']:.2f}x its paths/s, "
+            f"{ratio['efficiency']:.2f}x its efficiency; per-pixel z-scores over "
+            f"{agree['pixels']} pixel channels: std {agree['z_std']:.2f}, "
+            f"{100 * agree['tail_3']:.2f} % beyond 3.",
+        ]
+    lines += [
+        "",
+        "| preset | px | spp | s per view | paths/s | mean stderr |",
+        "|---|---|---|---|---|---|",
+    ]
+    for view in renderer["presets"]:
+        stderr = "-" if view["mean_stderr"] is None else f"{view['mean_stderr']:.4f}"
+        lines.append(
+            f"| {view['preset']} | {view['resolution']} | {view['spp']} | "
+            f"{view['seconds_per_view']:.2f} | {view['paths_per_second']:,} | {stderr} |"
+        )
+    return lines
+
+
 def markdown(report: dict[str, Any]) -> str:
     """``bench.md``: the machine, the roofline, field throughput, time to quality and the
     speed-ups of a report (the contents of ``bench.json``)."""
@@ -210,6 +249,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines += [*_roofline_lines(report), ""]
     if report.get("fields"):
         lines += [*_field_lines(report), ""]
+    if report.get("renderer"):
+        lines += [*_renderer_lines(report["renderer"]), ""]
     lines += _training_lines(report)
     speedups = lever_speedups(report["runs"])
     if speedups:

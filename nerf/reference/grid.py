@@ -167,7 +167,10 @@ class GridMedium(Medium):
         n, m = t1.shape
         t_in, t_out = ray_box(origins, directions, self.bbox_min, self.bbox_max)
         start = torch.maximum(t0, t_in)
-        stop = torch.maximum(torch.minimum(t1.amax(-1), t_out), start)
+        stop = torch.minimum(t1.amax(-1), t_out)
+        empty = ~(stop > start)  # misses the box, or an empty (possibly infinite) interval
+        start = torch.where(empty, 0.0, start)
+        stop = torch.where(empty, start, stop)
         # Distances of all node-plane crossings, clamped into [start, stop] and sorted.
         cuts = torch.cat([start[:, None], self.breakpoints(origins, directions), stop[:, None]], 1)
         cuts = torch.sort(torch.minimum(torch.maximum(cuts, start[:, None]), stop[:, None]), 1)[0]
