@@ -302,3 +302,20 @@ def test_time_to_quality_brackets_the_crossing_and_grows_its_spacing():
     before = [(t, s, p) for t, s, p in result["curve"] if p < 25.0]
     assert result["time_to"]["25"] == crossed[0][0]
     assert result["time_after"]["25"] == before[-1][0] < result["time_to"]["25"]
+
+
+def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
+    # --quick --no-isolate: the sphere at 12 px, one 16 px view of a preset, in this process.
+    argv = ["--renderer", "--renderer-presets", "solids", "--skip-micro", "--quick"]
+    assert main([*argv, "--no-isolate", "--out", str(tmp_path)]) == 0
+    renderer = json.loads((tmp_path / "bench.json").read_text())["renderer"]
+    rows = {row["renderer"]: row for row in renderer["sphere"]["rows"]}
+    assert {"nerf (absorption=weight)", "nerf (absorption=event)"} <= set(rows)
+    for row in rows.values():
+        # efficiency is 1 / (variance x seconds per path), from the row's own figures
+        per_path = row["seconds"] / row["paths"]
+        assert row["efficiency"] == pytest.approx(1 / (row["variance_per_sample"] * per_path), 1e-2)
+    assert [v["preset"] for v in renderer["presets"]] == ["solids"]
+    assert "## Reference renderer" in (tmp_path / "bench.md").read_text()
+    assert main(["--renderer", "--renderer-presets", "nope", "--out", str(tmp_path)]) == 2
+    assert "nope" in capsys.readouterr().err

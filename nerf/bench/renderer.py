@@ -169,7 +169,7 @@ def _row(name: str, result: dict, paths: int) -> dict[str, Any]:
     return {
         "renderer": name,
         "paths": paths,
-        "seconds": round(result["seconds"], 3),
+        "seconds": result["seconds"],
         "paths_per_second": round(paths / result["seconds"]),
         "variance_per_sample": variance,
         "efficiency": 1.0 / max(variance * per_path, 1e-300),
@@ -205,8 +205,11 @@ def sphere_benchmark(resolution: int, spp: int) -> dict[str, Any]:
     return report
 
 
-def preset_view(preset: str, resolution: int | None = None) -> dict[str, Any]:
-    """The first training view of a scene preset, rendered as the dataset writer does."""
+def preset_view(
+    preset: str, resolution: int | None = None, tracking: str | None = None
+) -> dict[str, Any]:
+    """The first training view of a scene preset, rendered as the dataset writer does
+    (``tracking`` overrides the scene's free-flight sampling)."""
     from nerf.resources import find_preset
     from nerf.scene.build import build_scene, make_render_fn
     from nerf.scene.dataset import render_view
@@ -217,6 +220,8 @@ def preset_view(preset: str, resolution: int | None = None) -> dict[str, Any]:
         load_scene_description(find_preset(preset, "scenes")),
         seed=None, resolution=resolution, spp=None, views=None,
     )  # fmt: skip
+    if tracking is not None:
+        description.render.tracking = tracking
     built = build_scene(description)
     views = make_rig(description.camera, description.bbox, description.seed).splits["train"]
     settings = description.render
@@ -229,6 +234,7 @@ def preset_view(preset: str, resolution: int | None = None) -> dict[str, Any]:
     pixels = views.intrinsics.width * views.intrinsics.height
     return {
         "preset": preset,
+        "tracking": settings.tracking if built.media else None,
         "resolution": views.intrinsics.width,
         "spp": spp,
         "seconds_per_view": round(seconds, 3),
@@ -243,7 +249,14 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
     torch.set_num_threads(1)
     try:
         sphere = sphere_benchmark(12 if quick else 48, 16 if quick else 256)
-        views = [preset_view(p, 16 if quick else None) for p in presets]
+        views = []
+        for preset in presets:
+            first = preset_view(preset, 16 if quick else None)
+            views.append(first)
+            if first["tracking"] is not None and not quick:  # media: every tracker
+                for mode in ("delta", "spectral", "decomposition"):
+                    if mode != first["tracking"]:
+                        views.append(preset_view(preset, None, mode))
     finally:
         torch.set_num_threads(before)
     return {"threads": 1, "sphere": sphere, "presets": views}

@@ -222,13 +222,14 @@ def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
         ]
     lines += [
         "",
-        "| preset | px | spp | s per view | paths/s | mean stderr |",
-        "|---|---|---|---|---|---|",
+        "| preset | tracking | px | spp | s per view | paths/s | mean stderr |",
+        "|---|---|---|---|---|---|---|",
     ]
     for view in renderer["presets"]:
         stderr = "-" if view["mean_stderr"] is None else f"{view['mean_stderr']:.4f}"
         lines.append(
-            f"| {view['preset']} | {view['resolution']} | {view['spp']} | "
+            f"| {view['preset']} | {view.get('tracking') or '-'} | {view['resolution']} | "
+            f"{view['spp']} | "
             f"{view['seconds_per_view']:.2f} | {view['paths_per_second']:,} | {stderr} |"
         )
     return lines
@@ -251,7 +252,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines += [*_field_lines(report), ""]
     if report.get("renderer"):
         lines += [*_renderer_lines(report["renderer"]), ""]
-    lines += _training_lines(report)
+    if report.get("runs") or not report.get("renderer"):
+        lines += _training_lines(report)
     speedups = lever_speedups(report["runs"])
     if speedups:
         lines += ["", *_speedup_lines(speedups)]
