@@ -146,9 +146,9 @@ class RenderConfig:
     """Absolute tolerance of the deterministic quadratures' step doubling: the radiance of
     ``emission_absorption``, the primary-ray alpha and depth of ``path``."""
     chunk_rays: int = 131072
-    """Rays per renderer call (memory bound: about 1 GB for a path-traced chunk). The path
-    tracer's per-operation overhead is amortised over a chunk; 16k rays ran at a third of the
-    paths/s of 128k."""
+    """Rays per renderer call (the memory bound: a render worker peaked at 0.45 GB on ``solids``
+    and 0.95 GB on ``cloud``, Python and torch included). The path tracer's per-operation
+    overhead is spread over a chunk; 16k-ray chunks ran at a third of the paths/s of 128k."""
 
     def __post_init__(self) -> None:
         if self.spp < 1 or self.max_depth < 1 or self.chunk_rays < 1:
