@@ -155,3 +155,15 @@ def test_workers_return_every_result_and_raise_the_first_error():
         list(map_views(_fails_on_third, range(6), 2))
     with pytest.raises(RunAborted, match="worker process died"):
         list(map_views(_dies_on_second, range(4), 2))
+
+
+def test_exact_shadow_transmittance_agrees_with_ratio_tracking(monkeypatch):
+    spp = 64
+    exact = nerf_sphere(16, spp, seed=3)  # a homogeneous medium: closed-form shadow rays
+    monkeypatch.setattr(ref.Scene, "has_analytic_optical_depth", property(lambda self: False))
+    ratio = nerf_sphere(16, spp, seed=4)  # ratio tracking of the same shadow rays
+    scale = np.sqrt((exact["variance"] + ratio["variance"]) / spp)
+    noisy = scale > 1e-9
+    image_z = (exact["mean"] - ratio["mean"])[noisy].sum() / np.sqrt((scale[noisy] ** 2).sum())
+    assert abs(image_z) < 4.0, image_z
+    assert exact["variance"].mean() < ratio["variance"].mean()  # no ratio-tracking noise

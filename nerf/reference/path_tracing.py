@@ -161,7 +161,12 @@ def _direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, setti
         if scene.intersector is not None:
             t_max = torch.where(torch.isfinite(dist), dist * (1.0 - 1e-6) - 2.0 * eps, dist)
             visible = visible * (~scene.intersector.occluded(o, wi, t_max))[:, None]
-        if scene.majorant is not None:
+        if scene.majorant is not None and scene.has_analytic_optical_depth:
+            # Closed-form optical depth (homogeneous media, Gaussian mixtures): the exact
+            # transmittance, no ratio-tracking noise.
+            tau = scene.optical_depth(o, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
+            visible = visible * torch.exp(-tau)
+        elif scene.majorant is not None:
             visible = visible * transmittance(
                 scene, o, wi, dist, mode=settings.tracking, generator=generator
             )
@@ -189,8 +194,8 @@ def path_trace(
     Each path alternates free flights (``tracking`` = delta / spectral / decomposition tracking
     against the scene's majorant grid, collecting medium emission) with scattering vertices: in
     media, Henyey–Greenstein; on surfaces, the material BSDF. At each vertex one light is sampled
-    (next-event estimation; shadow rays use ratio tracking for the media and the intersector for
-    occlusion); area lights and the environment are also found by the sampled continuation,
+    (next-event estimation; shadow rays use the exact transmittance where every medium has a
+    closed-form optical depth, ratio tracking otherwise, and the intersector for occlusion); area lights and the environment are also found by the sampled continuation,
     and the two strategies are combined by the power heuristic. Russian roulette with survival
     probability ``min(1, max_c throughput)`` starts at vertex ``russian_roulette_depth``.
 
