@@ -27,8 +27,9 @@ def test_homogeneous_scattering_sphere_agrees_with_mitsuba_per_pixel():
     noisy = scale > 1e-6  # the environment seen past the sphere is exact in both
     z = (ours["mean"][noisy] - theirs["mean"][noisy]) / scale[noisy]
     assert z.size > 600  # the sphere covers about 40 % of the 24 x 24 pixels
-    image_z = (ours["mean"] - theirs["mean"])[noisy].sum() / np.sqrt((scale[noisy] ** 2).sum())
-    assert abs(image_z) < 4.0, image_z
+    # Per channel (the channels of one pixel are correlated; the pixels are independent).
+    image_z = (ours["mean"] - theirs["mean"]).sum((0, 1)) / np.sqrt((scale**2).sum((0, 1)))
+    assert np.all(np.abs(image_z) < 4.0), image_z
     assert float(np.mean(np.abs(z) > 3.0)) < 0.02
     assert 0.8 < float(z.std()) < 1.25
     # Outside the sphere both return the environment's radiance exactly.

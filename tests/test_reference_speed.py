@@ -90,15 +90,20 @@ def test_exact_primary_matches_exact_optical_depths_and_brute_force_depth():
     torch.testing.assert_close(trans, trans_doubling, rtol=0, atol=2e-4)
 
 
+def _image_z(a: dict, b: dict, spp_a: int, spp_b: int) -> np.ndarray:
+    """Per channel, ``sum_pixels (a - b) / sqrt(sum_pixels var)``: the pixels are independent,
+    the channels of one pixel are not (so they are not pooled)."""
+    variance = a["variance"] / spp_a + b["variance"] / spp_b
+    return (a["mean"] - b["mean"]).sum((0, 1)) / np.sqrt(variance.sum((0, 1)))
+
+
 def test_absorption_by_weight_agrees_with_the_analog_estimator_and_is_less_noisy():
     spp = 96
     weight = nerf_sphere(16, spp, seed=1, absorption="weight")
     event = nerf_sphere(16, spp, seed=2, absorption="event")
-    scale = np.sqrt((weight["variance"] + event["variance"]) / spp)
-    noisy = scale > 1e-9
     # The image sum per channel: standard normal for two unbiased estimators of one image.
-    image_z = (weight["mean"] - event["mean"])[noisy].sum() / np.sqrt((scale[noisy] ** 2).sum())
-    assert abs(image_z) < 4.0, image_z
+    image_z = _image_z(weight, event, spp, spp)
+    assert np.all(np.abs(image_z) < 4.0), image_z
     # The sphere's albedo is 0.89: weighting removes the absorb-or-scatter coin flip.
     assert weight["variance"].mean() < 0.9 * event["variance"].mean()
 
@@ -162,8 +167,6 @@ def test_exact_shadow_transmittance_agrees_with_ratio_tracking(monkeypatch):
     exact = nerf_sphere(16, spp, seed=3)  # a homogeneous medium: closed-form shadow rays
     monkeypatch.setattr(ref.Scene, "has_analytic_optical_depth", property(lambda self: False))
     ratio = nerf_sphere(16, spp, seed=4)  # ratio tracking of the same shadow rays
-    scale = np.sqrt((exact["variance"] + ratio["variance"]) / spp)
-    noisy = scale > 1e-9
-    image_z = (exact["mean"] - ratio["mean"])[noisy].sum() / np.sqrt((scale[noisy] ** 2).sum())
-    assert abs(image_z) < 4.0, image_z
+    image_z = _image_z(exact, ratio, spp, spp)
+    assert np.all(np.abs(image_z) < 4.0), image_z
     assert exact["variance"].mean() < ratio["variance"].mean()  # no ratio-tracking noise
