@@ -24,6 +24,7 @@ from nerf.errors import (
 )
 from nerf.fields.encoding import PositionalEncoding
 from nerf.fields.grid import GridField, GridFieldOptions
+from nerf.fields.hash import HashField, HashFieldOptions
 from nerf.fields.mlp import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
 from nerf.fields.protocol import FieldBase, RadianceField
 from nerf.io import (
@@ -74,6 +75,8 @@ __all__ = [
     "FieldBase",
     "GridField",
     "GridFieldOptions",
+    "HashField",
+    "HashFieldOptions",
     "ImageReadError",
     "ImageWriteError",
     "Intrinsics",

@@ -39,6 +39,7 @@ import yaml
 from nerf import schema
 from nerf.errors import ConfigError
 from nerf.fields.grid import GridFieldOptions
+from nerf.fields.hash import HashFieldOptions
 from nerf.fields.kernels.dispatch import upgrade_legacy_kernel_keys
 from nerf.fields.mlp import NeRFFieldOptions
 from nerf.fields.registry import field_kinds
@@ -154,6 +155,10 @@ class FieldConfig:
     grid: GridFieldOptions = field(default_factory=GridFieldOptions)
     """Options of the voxel-grid field for ``kind: grid`` (``nerf.fields.grid.GridFieldOptions``);
     its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+    hash: HashFieldOptions = field(default_factory=HashFieldOptions)
+    """Options of the hash-grid field for ``kind: hash`` (``nerf.fields.hash.HashFieldOptions``,
+    instant-ngp's encoding; memory: 16 bytes per parameter with the optimiser, ~190 MB at the
+    defaults); its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
 
 
 @dataclass
@@ -480,7 +485,11 @@ def resolve_config(config: Config, dataset: Dataset) -> Config:
     except ValueError as error:
         raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
     field_config = config.field
-    if "scene_aabb" in changes:  # the grid field covers the scene box
-        grid = dataclasses.replace(field_config.grid, aabb=list(changes["scene_aabb"]))
-        field_config = dataclasses.replace(field_config, grid=grid)
+    if "scene_aabb" in changes:  # the grid and hash fields cover the scene box
+        box = list(changes["scene_aabb"])
+        field_config = dataclasses.replace(
+            field_config,
+            grid=dataclasses.replace(field_config.grid, aabb=box),
+            hash=dataclasses.replace(field_config.hash, aabb=list(box)),
+        )
     return dataclasses.replace(config, render=render, field=field_config)

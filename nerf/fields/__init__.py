@@ -7,6 +7,7 @@ passes fused, in C or on AMX tiles.
 """
 
 from nerf.fields.grid import GridField, GridFieldOptions
+from nerf.fields.hash import HashField, HashFieldOptions
 from nerf.fields.mlp import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
 from nerf.fields.protocol import FieldBase, RadianceField
 
@@ -15,6 +16,8 @@ __all__ = [
     "FieldBase",
     "GridField",
     "GridFieldOptions",
+    "HashField",
+    "HashFieldOptions",
     "NeRFField",
     "NeRFFieldOptions",
     "RadianceField",

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from nerf.fields.grid import GridField
+from nerf.fields.hash import HashField
 from nerf.fields.mlp import NeRFField
 from nerf.fields.protocol import RadianceField
 
@@ -60,3 +61,8 @@ def _build_mlp(config: Any) -> RadianceField:
 @register_field("grid")
 def _build_grid(config: Any) -> RadianceField:
     return GridField(config.grid)
+
+
+@register_field("hash")
+def _build_hash(config: Any) -> RadianceField:
+    return HashField(config.hash)

@@ -10,7 +10,8 @@ gives the estimate and names the keys it comes from.
 The estimates (float32 throughout, so an upper bound for bf16 runs):
 
 * the fields: every parameter four times -- the value, its gradient and Adam's two moments --
-  for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution;
+  for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution,
+  plus the one-byte-a-row masks of row-sparse tables (the voxel grids, the hash table);
 * a training step: ``sampling.rays_per_batch`` rays times the samples per ray (``render.n_coarse
   + render.n_fine``, or ``occupancy.grid.n_steps``, the marching cap, with an occupancy grid)
   times the bytes one sample keeps for the backward pass (its activations and their gradients,
@@ -46,6 +47,8 @@ MEMORY_FRACTION = 0.8
 PyTorch's caches, the operating system)."""
 _RENDERER_BYTES = 64
 """Per sample, the renderer's own tensors: positions, directions, intervals, alpha, weights."""
+_BYTES_PER_PARAMETER = 16
+"""float32 value, gradient and Adam's two moments."""
 _OCCUPANCY_BYTES_PER_CELL = 5
 """float32 density estimate + bool occupancy."""
 
@@ -53,6 +56,7 @@ _OCCUPANCY_BYTES_PER_CELL = 5
 _SIZE_KEYS = {
     "mlp": ("depth", "width", "head_width", "position_frequencies", "direction_frequencies"),
     "grid": ("resolution", "n_features", "mlp_width", "mlp_depth", "direction_frequencies"),
+    "hash": ("n_levels", "n_features", "log2_hashmap_size", "finest_resolution"),
 }
 """The options of each built-in field kind that its parameter count grows with."""
 
@@ -68,7 +72,18 @@ def field_bytes(config: Config) -> tuple[int, str]:
         f"field.{field.kind}.{name}={getattr(options, name)}" for name in _SIZE_KEYS[field.kind]
     )
     networks = 2 if field.separate_fine else 1
-    return 4 * 4 * n_params * networks, f"{networks} x {n_params:,} parameters ({keys})"
+    need = _BYTES_PER_PARAMETER * n_params + _row_sparse_bytes(field)
+    return need * networks, f"{networks} x {n_params:,} parameters ({keys})"
+
+
+def _row_sparse_bytes(field) -> int:
+    """The ``touched_rows`` masks of row-sparse tables (:mod:`nerf.fields.sparse`), one byte a
+    row."""
+    if field.kind == "grid" and field.grid.sparse_updates:
+        return 2 * field.grid.resolution**3  # the density and the feature table
+    if field.kind == "hash" and field.hash.sparse_updates:
+        return field.hash.table_rows()
+    return 0
 
 
 def samples_per_ray(config: Config) -> tuple[int, str]:
@@ -93,6 +108,17 @@ def bytes_per_sample(config: Config, *, backward: bool) -> int:
         gathered = 8 * (12 + 4 * (1 + grid.n_features))  # corner index + weight + values
         layers = grid.mlp_depth if backward else min(grid.mlp_depth, 2)
         activations = gathered + 4 * layers * grid.mlp_width
+    elif field.kind == "hash":
+        opts = field.hash
+        # The unit point and its encoding (the kernels keep no corner indices), the density
+        # MLP's layers and outputs, the colour MLP's input and layers.
+        encoded = 3 + opts.n_levels * opts.n_features
+        color_in = opts.geo_features + 3 + 6 * opts.direction_frequencies
+        widths = [opts.density_width] * opts.density_depth + [1 + opts.geo_features, color_in]
+        widths += [opts.color_width] * opts.color_depth
+        if not backward:
+            widths = sorted(widths)[-2:]
+        activations = 4 * (encoded + sum(widths))
     else:
         mlp = field.mlp
         encoded = 3 + 6 * mlp.position_frequencies + 3 + 6 * mlp.direction_frequencies

@@ -13,6 +13,9 @@ backward passes accumulate straight into a persistent ``.grad`` and mark the row
 for the touched rows ``r`` ("lazy" Adam, as TensorFlow's LazyAdam and DVGO's masked Adam: rows
 without gradient keep their moments and do not drift with stale momentum). ``t`` counts the
 optimiser's steps. Parameters without ``touched_rows`` (the colour MLP) get ordinary dense Adam.
+Where the native kernels compiled, a float32 table's update is one pass over its rows in C
+(:func:`nerf.fields.kernels.native.row_sparse_adam_`, the same update; a table whose rows are
+nearly all touched -- a hash table's -- costs a gather and a scatter of every row otherwise).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from nerf.fields.kernels import native
 from nerf.fields.protocol import RadianceField
 from nerf.fields.sparse import is_row_sparse
 
@@ -86,6 +90,19 @@ class RowSparseAdam(torch.optim.Optimizer):
                 t = float(state["step"])
                 bias1, bias2 = 1.0 - b1**t, 1.0 - b2**t
                 m, v = state["exp_avg"], state["exp_avg_sq"]
+                if is_row_sparse(p) and native.row_sparse_adam_(
+                    p.detach(),
+                    p.grad,
+                    m,
+                    v,
+                    p.touched_rows,
+                    step_size=lr / bias1,
+                    betas=(b1, b2),
+                    eps=eps,
+                    bias2=bias2,
+                    weight_decay=wd,
+                ):
+                    continue  # one native pass over the rows (nerf.fields.kernels.native)
                 if is_row_sparse(p):
                     rows = p.touched_rows.nonzero()[:, 0]
                     if rows.numel() == 0:

@@ -104,9 +104,13 @@ def build_fields(config: Config) -> tuple[RadianceField, RadianceField | None]:
 
 
 def scene_aabb(config: Config) -> list[float]:
-    """The scene box ``[x0, y0, z0, x1, y1, z1]``: ``render.scene_aabb``, else the grid's."""
+    """The scene box ``[x0, y0, z0, x1, y1, z1]``: ``render.scene_aabb``, else the box of the
+    field's options (the grid's for a field kind without one)."""
     box = config.render.scene_aabb
-    return list(box) if box is not None else list(config.field.grid.aabb)
+    if box is not None:
+        return list(box)
+    options = getattr(config.field, config.field.kind, None)
+    return list(getattr(options, "aabb", None) or config.field.grid.aabb)
 
 
 def create_state(config: Config, images: ImageSet | None = None) -> TrainState:

@@ -49,6 +49,11 @@ FUNCTIONS = frozenset(
         "nerf_amx_init",
         "nerf_amx_forward",
         "nerf_amx_backward",
+        "nerf_hash_encode_f32",
+        "nerf_hash_encode_f64",
+        "nerf_hash_encode_backward_f32",
+        "nerf_hash_encode_backward_f64",
+        "nerf_row_sparse_adam_f32",
     }
 )
 """The functions Python calls; the library's table must declare every one of them."""

@@ -9,7 +9,11 @@ products in a few elementwise passes that PyTorch runs as several passes over me
 * :func:`frequency_encode`: the positional encoding written straight into a bfloat16 matrix;
 * :func:`relu_` and :func:`row_dot`: an in-place bfloat16 ReLU and a one-output linear layer;
 * :func:`amx_run`: a whole MLP, forward or backward, tile by tile on AMX
-  (:mod:`nerf.fields.kernels.tiled`), where the CPU has AMX-BF16.
+  (:mod:`nerf.fields.kernels.tiled`), where the CPU has AMX-BF16 (and ``NERF_AMX`` is not ``0``);
+* :func:`hash_encode` and :func:`hash_encode_backward`: the multiresolution hash encoding of
+  :mod:`nerf.fields.hashgrid`, without index tensors;
+* :func:`row_sparse_adam_`: lazy Adam over the touched rows of a table in one pass
+  (:class:`nerf.train.optim.RowSparseAdam`).
 
 The library is compiled on first use (:mod:`nerf.fields.kernels.build`) and its ABI checked
 against the C file's own declaration (:mod:`nerf.fields.kernels.abi`). Where it is not available
@@ -21,6 +25,7 @@ kernels is ``field.mlp.kernel`` (:class:`~nerf.fields.mlp.NeRFFieldOptions`), no
 from __future__ import annotations
 
 import ctypes
+import os
 import threading
 
 import torch
@@ -38,6 +43,9 @@ __all__ = [
     "amx_run",
     "available",
     "frequency_encode",
+    "hash_encode",
+    "hash_encode_backward",
+    "row_sparse_adam_",
     "relu_",
     "relu_grad_colsum",
     "row_dot",
@@ -209,14 +217,149 @@ def frequency_encode(
     return out if status == 0 else None  # out of memory for the kernel's tiles
 
 
+_HASH_DTYPES = {torch.float32: "f32", torch.float64: "f64"}
+
+
+def hash_encode(
+    unit: torch.Tensor, table: torch.Tensor, levels: torch.Tensor
+) -> torch.Tensor | None:
+    """The multiresolution hash encoding of ``(n, 3)`` points in the unit cube: ``(n, L F)``
+    (level-major), or ``None`` where the native kernel does not apply.
+
+    Args:
+        unit: ``(n, 3)`` contiguous points in ``[0, 1]^3``, the table's dtype.
+        table: ``(rows, F)`` contiguous feature table (float32 or float64).
+        levels: ``(L, 3)`` int64: cells a side, rows and first row of each level's table
+            (:class:`nerf.fields.hashgrid.HashEncoding` gives the layout).
+    """
+    library = _get()
+    suffix = _HASH_DTYPES.get(table.dtype)
+    if library is None or suffix is None or not _hash_inputs_plain(unit, table, levels):
+        return None
+    n, n_levels, n_features = unit.shape[0], levels.shape[0], table.shape[1]
+    out = torch.empty(n, n_levels * n_features, dtype=table.dtype)
+    status = getattr(library, f"nerf_hash_encode_{suffix}")(
+        unit.data_ptr(),
+        table.data_ptr(),
+        out.data_ptr(),
+        n,
+        levels.data_ptr(),
+        n_levels,
+        n_features,
+        torch.get_num_threads(),
+    )
+    return out if status == 0 else None
+
+
+def hash_encode_backward(
+    unit: torch.Tensor,
+    grad_out: torch.Tensor,
+    grad_table: torch.Tensor,
+    touched: torch.Tensor | None,
+    levels: torch.Tensor,
+) -> bool:
+    """``grad_table += d(encoding)/d(table)^T grad_out`` in place, and ``touched[rows] = True``
+    for every row read (``touched``: ``(rows,)`` bool, or ``None``). Returns whether the native
+    kernel ran (``False``: nothing written)."""
+    library = _get()
+    suffix = _HASH_DTYPES.get(grad_table.dtype)
+    if (
+        library is None
+        or suffix is None
+        or not _hash_inputs_plain(unit, grad_table, levels)
+        or grad_out.dtype != grad_table.dtype
+        or not _plain(grad_out)
+        or grad_out.shape != (unit.shape[0], levels.shape[0] * grad_table.shape[1])
+        or (touched is not None and (touched.dtype != torch.bool or not _plain(touched)))
+    ):
+        return False
+    status = getattr(library, f"nerf_hash_encode_backward_{suffix}")(
+        unit.data_ptr(),
+        grad_out.data_ptr(),
+        grad_table.data_ptr(),
+        None if touched is None else touched.data_ptr(),
+        unit.shape[0],
+        levels.data_ptr(),
+        levels.shape[0],
+        grad_table.shape[1],
+        torch.get_num_threads(),
+    )
+    return status == 0
+
+
+def row_sparse_adam_(
+    param: torch.Tensor,
+    grad: torch.Tensor,
+    exp_avg: torch.Tensor,
+    exp_avg_sq: torch.Tensor,
+    touched: torch.Tensor,
+    *,
+    step_size: float,
+    betas: tuple[float, float],
+    eps: float,
+    bias2: float,
+    weight_decay: float,
+) -> bool:
+    """Lazy Adam in place on the rows of ``(rows, C)`` float32 tables marked in ``touched``
+    (``(rows,)`` bool), their gradient rows and marks zeroed: :class:`RowSparseAdam`'s update
+    with ``step_size = lr / (1 - b1^t)`` and ``bias2 = 1 - b2^t``. Returns whether the native
+    kernel ran (``False``: nothing written)."""
+    library = _get()
+    tables = (param, grad, exp_avg, exp_avg_sq)
+    if (
+        library is None
+        or param.dim() != 2
+        or touched.dtype != torch.bool
+        or touched.shape != param.shape[:1]
+        or not touched.is_contiguous()
+        or any(
+            t.dtype != torch.float32
+            or t.shape != param.shape
+            or t.device.type != "cpu"
+            or not t.is_contiguous()
+            for t in tables
+        )
+    ):
+        return False
+    hyper = torch.tensor([step_size, *betas, eps, bias2, weight_decay], dtype=torch.float32)
+    status = library.nerf_row_sparse_adam_f32(
+        *(t.data_ptr() for t in tables),
+        touched.data_ptr(),
+        param.shape[0],
+        param.shape[1],
+        hyper.data_ptr(),
+        torch.get_num_threads(),
+    )
+    return status == 0
+
+
+def _hash_inputs_plain(unit: torch.Tensor, table: torch.Tensor, levels: torch.Tensor) -> bool:
+    return (
+        unit.dim() == 2
+        and unit.shape[1] == 3
+        and unit.dtype == table.dtype
+        and table.dim() == 2
+        and levels.dtype == torch.int64
+        and levels.dim() == 2
+        and levels.shape[1] == 3
+        and _plain(unit)
+        and table.device.type == "cpu"
+        and table.is_contiguous()
+        and _plain(levels)
+    )
+
+
 _amx_ready: bool | None = None
 
 
 def amx_available() -> bool:
     """Whether the tiled AMX network pass (:mod:`nerf.fields.kernels.tiled`) can run: the
-    kernels are loaded, were compiled for a CPU with AMX-BF16, and the Linux kernel grants the
-    tile state."""
+    kernels are loaded, were compiled for a CPU with AMX-BF16, the Linux kernel grants the
+    tile state, and the environment does not switch it off (``NERF_AMX=0``, e.g. to stand in
+    for a CPU without AMX)."""
     global _amx_ready
+    if os.environ.get("NERF_AMX", "").strip() == "0":
+        return False
     library = _get()
     if library is None:
         return False

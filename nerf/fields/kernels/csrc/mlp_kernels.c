@@ -9,6 +9,11 @@
  * - nerf_frequency_encode: NeRF's positional encoding [p, sin(f_0 p), cos(f_0 p), ...] written
  *   straight into a bfloat16 or float32 matrix (PyTorch: a broadcast multiply, sin, cos, a stack,
  *   a concatenation and a cast).
+ * - nerf_hash_encode_*: instant-ngp's multiresolution hash encoding (nerf/fields/hashgrid.py)
+ *   and its backward pass, in float32 and float64: the eight corners of every level recomputed
+ *   from the points (no index tensors), the table gathered and the gradient scattered row by row.
+ * - nerf_row_sparse_adam_f32: lazy Adam on the touched rows of a table (nerf/train/optim.py) in
+ *   one pass over the rows, their gradient and mark zeroed, instead of gathers and scatters.
  *
  * bfloat16 is stored as uint16_t (the upper half of an IEEE float32). The ReLU keeps what
  * PyTorch's keeps -- x > 0 and NaN of either sign (x <= 0 ? 0 : x) -- tested on the bits, since
@@ -97,7 +102,17 @@ typedef struct {
     X(int, nerf_amx_forward, (const nerf_amx_buffer *, int, const nerf_amx_layer *, int, int64_t, \
                               int64_t, int))                                                      \
     X(int, nerf_amx_backward,                                                                     \
-      (const nerf_amx_buffer *, int, nerf_amx_layer *, int, int64_t, int64_t, int))
+      (const nerf_amx_buffer *, int, nerf_amx_layer *, int, int64_t, int64_t, int))              \
+    X(int, nerf_hash_encode_f32, (const float *, const float *, float *, int64_t,                 \
+                                  const int64_t *, int, int, int))                                \
+    X(int, nerf_hash_encode_f64, (const double *, const double *, double *, int64_t,              \
+                                  const int64_t *, int, int, int))                                \
+    X(int, nerf_hash_encode_backward_f32, (const float *, const float *, float *, uint8_t *,      \
+                                           int64_t, const int64_t *, int, int, int))              \
+    X(int, nerf_hash_encode_backward_f64, (const double *, const double *, double *, uint8_t *,   \
+                                           int64_t, const int64_t *, int, int, int))              \
+    X(int, nerf_row_sparse_adam_f32, (float *, float *, float *, float *, uint8_t *, int64_t,     \
+                                      int64_t, const float *, int))
 
 #define NERF_STRUCTS(X) X(nerf_amx_buffer) X(nerf_amx_layer)
 
@@ -1021,3 +1036,196 @@ int nerf_amx_backward(const nerf_amx_buffer *bufs, int n_bufs, nerf_amx_layer *l
     return -1;
 }
 #endif
+
+/* ------------------------------------------------------------------------------------------
+ * Multiresolution hash encoding (instant-ngp), the kernels of nerf/fields/hashgrid.py.
+ *
+ * Points come normalised to the unit cube, [0, 1]^3 (clamped by the caller). Level l has N_l
+ * cells a side and N_l + 1 vertices; levels[3 l .. 3 l + 2] = {N_l, rows of its table, first row
+ * of its table in the one (total rows, F) table}. A level is dense when its rows are (N_l + 1)^3:
+ * vertex (i, j, k) is row i + (N_l + 1) (j + (N_l + 1) k); otherwise its rows are a power of two
+ * and the vertex is row (i ^ j * 2654435761 ^ k * 805459861) mod rows, in uint32 arithmetic.
+ * Corner c = 4 dx + 2 dy + dz of the cell containing the point has weight
+ * prod_a (d_a ? f_a : 1 - f_a) for the point's fractional position f in the cell.
+ *
+ * The forward pass runs over (level, block of points) tasks; the backward pass over levels only,
+ * each thread adding into the rows of its own levels in the order of the points, so its sums
+ * are the same on every run and thread count (levels own disjoint rows: no atomics).
+ * ------------------------------------------------------------------------------------------ */
+#define HASH_PRIME_Y 2654435761u
+#define HASH_PRIME_Z 805459861u
+#define HASH_BLOCK 256
+
+static int hash_levels_valid(const int64_t *levels, int n_levels, int n_features)
+{
+    if (n_levels < 1 || n_features < 1)
+        return 0;
+    for (int l = 0; l < n_levels; ++l) {
+        int64_t res = levels[3 * l], rows = levels[3 * l + 1];
+        if (res < 1 || rows < 1 || rows > ((int64_t)1 << 31) || levels[3 * l + 2] < 0)
+            return 0;
+        int64_t side = res + 1;
+        if (rows != side * side * side && (rows & (rows - 1)) != 0)
+            return 0;
+    }
+    return 1;
+}
+
+/*
+ * The corners of a block of points in one level: row[c][i] (within the level's table) and
+ * weight[c][i]. Per axis the two vertex coordinates' terms are formed once -- i, j (N+1),
+ * k (N+1)^2 for a dense level, i, j * PY, k * PZ for a hashed one -- and each corner combines
+ * three of them (a sum, or a xor and a mask): loops over the block's points that vectorise.
+ */
+#define HASH_KERNELS(T, SUFFIX)                                                                 \
+    static void hash_block_##SUFFIX(const T *unit, int64_t n, const int64_t *level,             \
+                                    uint32_t row[8][HASH_BLOCK], T weight[8][HASH_BLOCK])      \
+    {                                                                                           \
+        int64_t res = level[0], rows = level[1], side = res + 1;                                \
+        int dense = rows == side * side * side;                                                 \
+        uint32_t mul[3] = {1u, dense ? (uint32_t)side : HASH_PRIME_Y,                           \
+                           dense ? (uint32_t)(side * side) : HASH_PRIME_Z};                     \
+        uint32_t mask = (uint32_t)(rows - 1);                                                   \
+        uint32_t term[3][2][HASH_BLOCK];                                                        \
+        T w[3][2][HASH_BLOCK];                                                                  \
+        for (int a = 0; a < 3; ++a) {                                                           \
+            _Pragma("omp simd") for (int64_t i = 0; i < n; ++i)                                 \
+            {                                                                                   \
+                T x = unit[3 * i + a] * (T)res;                                                 \
+                x = x < (T)0 ? (T)0 : (x > (T)res ? (T)res : x);                                \
+                int32_t b = (int32_t)x;                                                         \
+                b = b > (int32_t)res - 1 ? (int32_t)res - 1 : b;                                \
+                T f = x - (T)b;                                                                 \
+                term[a][0][i] = (uint32_t)b * mul[a];                                           \
+                term[a][1][i] = (uint32_t)(b + 1) * mul[a];                                     \
+                w[a][0][i] = (T)1 - f;                                                          \
+                w[a][1][i] = f;                                                                 \
+            }                                                                                   \
+        }                                                                                       \
+        for (int c = 0; c < 8; ++c) {                                                           \
+            int dx = (c >> 2) & 1, dy = (c >> 1) & 1, dz = c & 1;                               \
+            if (dense) {                                                                        \
+                _Pragma("omp simd") for (int64_t i = 0; i < n; ++i) row[c][i] =                 \
+                    term[0][dx][i] + term[1][dy][i] + term[2][dz][i];                           \
+            } else {                                                                            \
+                _Pragma("omp simd") for (int64_t i = 0; i < n; ++i) row[c][i] =                 \
+                    (term[0][dx][i] ^ term[1][dy][i] ^ term[2][dz][i]) & mask;                  \
+            }                                                                                   \
+            _Pragma("omp simd") for (int64_t i = 0; i < n; ++i) weight[c][i] =                  \
+                w[0][dx][i] * w[1][dy][i] * w[2][dz][i];                                        \
+        }                                                                                       \
+    }                                                                                           \
+                                                                                                \
+    int nerf_hash_encode_##SUFFIX(const T *unit, const T *table, T *out, int64_t n,             \
+                                  const int64_t *levels, int n_levels, int n_features,         \
+                                  int threads)                                                  \
+    {                                                                                           \
+        if (n < 0 || threads < 1 || !hash_levels_valid(levels, n_levels, n_features))           \
+            return -1;                                                                          \
+        int64_t blocks = (n + HASH_BLOCK - 1) / HASH_BLOCK, width = (int64_t)n_levels * n_features; \
+        PARALLEL(threads)                                                                       \
+        {                                                                                       \
+            int t, nt;                                                                          \
+            thread_index(&t, &nt);                                                              \
+            uint32_t row[8][HASH_BLOCK];                                                        \
+            T weight[8][HASH_BLOCK];                                                            \
+            /* Thread t takes a contiguous run of (level, block) tasks: one level's table at a  \
+               time in its cache. */                                                            \
+            int64_t tasks = blocks * n_levels;                                                  \
+            for (int64_t task = tasks * t / nt; task < tasks * (t + 1) / nt; ++task) {          \
+                int64_t l = task / blocks, lo = (task % blocks) * HASH_BLOCK;                   \
+                int64_t m = lo + HASH_BLOCK < n ? HASH_BLOCK : n - lo;                          \
+                const int64_t *level = levels + 3 * l;                                          \
+                hash_block_##SUFFIX(unit + 3 * lo, m, level, row, weight);                      \
+                const T *base = table + level[2] * n_features;                                  \
+                T *dst = out + lo * width + l * n_features;                                     \
+                for (int64_t i = 0; i < m; ++i) {                                               \
+                    for (int f = 0; f < n_features; ++f) {                                      \
+                        T acc = (T)0;                                                           \
+                        for (int c = 0; c < 8; ++c)                                             \
+                            acc += weight[c][i] * base[(int64_t)row[c][i] * n_features + f];    \
+                        dst[i * width + f] = acc;                                               \
+                    }                                                                           \
+                }                                                                               \
+            }                                                                                   \
+        }                                                                                       \
+        return 0;                                                                               \
+    }                                                                                           \
+                                                                                                \
+    int nerf_hash_encode_backward_##SUFFIX(const T *unit, const T *grad_out, T *grad_table,     \
+                                           uint8_t *touched, int64_t n, const int64_t *levels,  \
+                                           int n_levels, int n_features, int threads)           \
+    {                                                                                           \
+        if (n < 0 || threads < 1 || !hash_levels_valid(levels, n_levels, n_features))           \
+            return -1;                                                                          \
+        int64_t width = (int64_t)n_levels * n_features;                                         \
+        PARALLEL(threads)                                                                       \
+        {                                                                                       \
+            int t, nt;                                                                          \
+            thread_index(&t, &nt);                                                              \
+            uint32_t row[8][HASH_BLOCK];                                                        \
+            T weight[8][HASH_BLOCK];                                                            \
+            for (int l = t; l < n_levels; l += nt) {                                            \
+                const int64_t *level = levels + 3 * l;                                          \
+                T *base = grad_table + level[2] * n_features;                                   \
+                uint8_t *mark = touched ? touched + level[2] : NULL;                            \
+                for (int64_t lo = 0; lo < n; lo += HASH_BLOCK) {                                \
+                    int64_t m = lo + HASH_BLOCK < n ? HASH_BLOCK : n - lo;                      \
+                    hash_block_##SUFFIX(unit + 3 * lo, m, level, row, weight);                  \
+                    const T *g = grad_out + lo * width + (int64_t)l * n_features;               \
+                    for (int64_t i = 0; i < m; ++i) {                                           \
+                        for (int c = 0; c < 8; ++c) {                                           \
+                            T *dst = base + (int64_t)row[c][i] * n_features;                    \
+                            for (int f = 0; f < n_features; ++f)                                \
+                                dst[f] += weight[c][i] * g[i * width + f];                      \
+                        }                                                                       \
+                    }                                                                           \
+                    if (mark)                                                                   \
+                        for (int c = 0; c < 8; ++c)                                             \
+                            for (int64_t i = 0; i < m; ++i)                                     \
+                                mark[row[c][i]] = 1;                                            \
+                }                                                                               \
+            }                                                                                   \
+        }                                                                                       \
+        return 0;                                                                               \
+    }
+
+HASH_KERNELS(float, f32)
+HASH_KERNELS(double, f64)
+
+/* ------------------------------------------------------------------------------------------
+ * Row-sparse ("lazy") Adam, nerf/train/optim.py: for every row r with touched[r],
+ *   g = grad_r + wd p_r,  m_r += (1 - b1) (g - m_r),  v_r = b2 v_r + (1 - b2) g^2,
+ *   p_r -= step m_r / (sqrt(v_r / bias2) + eps),  grad_r = 0,  touched[r] = 0,
+ * where hyper = {step = lr / bias1, b1, b2, eps, bias2, wd}. Other rows are not read past their
+ * mark: one streaming pass, whatever the share of rows touched.
+ * ------------------------------------------------------------------------------------------ */
+int nerf_row_sparse_adam_f32(float *param, float *grad, float *m, float *v, uint8_t *touched,
+                             int64_t rows, int64_t width, const float *hyper, int threads)
+{
+    if (rows < 0 || width < 1 || threads < 1)
+        return -1;
+    float step = hyper[0], b1 = hyper[1], b2 = hyper[2], eps = hyper[3], bias2 = hyper[4];
+    float wd = hyper[5];
+    PARALLEL(threads)
+    {
+        int64_t lo, hi;
+        int t;
+        thread_rows(rows, &lo, &hi, &t);
+        for (int64_t r = lo; r < hi; ++r) {
+            if (!touched[r])
+                continue;
+            touched[r] = 0;
+            float *p_r = param + r * width, *g_r = grad + r * width;
+            float *m_r = m + r * width, *v_r = v + r * width;
+            for (int64_t c = 0; c < width; ++c) {
+                float g = g_r[c] + wd * p_r[c];
+                m_r[c] += (1.0f - b1) * (g - m_r[c]);
+                v_r[c] = b2 * v_r[c] + (1.0f - b2) * g * g;
+                p_r[c] -= step * m_r[c] / (sqrtf(v_r[c] / bias2) + eps);
+                g_r[c] = 0.0f;
+            }
+        }
+    }
+    return 0;
+}
