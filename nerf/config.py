@@ -101,7 +101,8 @@ class DataConfig:
     ``render.near``/``render.far``/``render.scene_aabb``; the values used go into the run's
     resolved config."""
     max_memory_gb: float = 8.0
-    """Refuse to load a dataset whose in-memory tensors (16 bytes per pixel) need more than this
+    """Refuse to load a dataset whose in-memory images (4 bytes a pixel for 8-bit files at their
+    size, 8 for float sources and downscaled images; ``nerf.data.dataset``) need more than this
     many GiB, or more than the memory available."""
     split_every: int = 8
     """A nerfstudio ``transforms.json`` without ``train_filenames`` / ``test_filenames`` holds

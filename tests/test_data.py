@@ -253,11 +253,37 @@ def test_missing_camera_and_frames(blob_copy):
 def test_a_dataset_too_large_for_memory_is_refused(blob_dataset):
     with pytest.raises(
         DatasetError,
-        match=r"needs 0\.2 MiB in memory \(26 images of 24x24.*over data\.max_memory_gb",
+        match=r"needs 0\.1 MiB in memory \(26 images of 24x24 at 4 bytes/pixel\).*over "
+        r"data\.max_memory_gb",
     ):
-        load_dataset(blob_dataset, max_memory_gb=1e-4)
-    # the same data fits once downscaled
-    assert load_dataset(blob_dataset, max_memory_gb=1e-4, downscale=3).train.width == 8
+        load_dataset(blob_dataset, max_memory_gb=4e-5)
+    # the same data fits once downscaled (float32 then: 26 x 8 x 8 x 16 bytes)
+    assert load_dataset(blob_dataset, max_memory_gb=4e-5, downscale=3).train.width == 8
+
+
+def test_images_are_stored_compactly_and_decode_to_the_files_values(blob_dataset):
+    """8-bit PNGs stay uint8 straight RGBA (4 bytes a pixel) and decode, premultiplied, to
+    exactly what premultiplying the decoded file gives; downscaled images are float32."""
+    images = load_split(blob_dataset, "test")
+    assert images.pixels.dtype == torch.uint8 and images.pixels.shape == (4, 24, 24, 4)
+    png = read_image(blob_dataset / "test" / "r_2.png")
+    assert torch.equal(images.rgb[2], png[..., :3] * png[..., 3:])
+    assert torch.equal(images.alpha[2], png[..., 3])
+    rows, cols = torch.tensor([0, 5, 23]), torch.tensor([3, 12, 23])
+    rgb, alpha = images.pixels_at(torch.tensor([2, 2, 2]), rows, cols)
+    assert torch.equal(rgb, images.rgb[2, rows, cols]) and torch.equal(alpha, png[rows, cols, 3])
+    assert load_split(blob_dataset, "test", downscale=2).pixels.dtype == torch.float32
+
+
+def test_a_float_image_among_8bit_ones_switches_the_split_to_float16(blob_copy):
+    png = read_image(blob_copy / "test" / "r_1.png")
+    write_image(blob_copy / "test" / "r_1.exr", png * 0.999)  # no longer 8-bit values
+    _edit_json(blob_copy, "test", lambda m: m["frames"][1].update(file_path="./test/r_1.exr"))
+    images = load_split(blob_copy, "test")
+    assert images.pixels.dtype == torch.float16
+    straight = read_image(blob_copy / "test" / "r_0.png")
+    expected = straight[..., :3] * straight[..., 3:]
+    torch.testing.assert_close(images.rgb[0], expected, rtol=2**-11, atol=0)
 
 
 def test_draws_from_a_pixel_subset_are_uniform_over_it(blob_dataset):

@@ -126,3 +126,34 @@ def test_total_variation_on_given_vertices():
     (g_subset,) = torch.autograd.grad(subset, table)
     (g_expected,) = torch.autograd.grad(expected, table)
     torch.testing.assert_close(g_subset, g_expected)
+
+
+def test_native_row_sparse_adam_matches_the_torch_update_at_every_gradient_scale(monkeypatch):
+    """The one-pass native update against the gather/scatter one, over gradients from 1e-30 to
+    1e2 and exact zeros on touched rows (where a fast-math square root would give NaN)."""
+    from nerf.fields.kernels import native
+
+    if not native.available():
+        pytest.skip("native kernels unavailable")
+    torch.manual_seed(0)
+    rows = 4000
+    start = torch.randn(rows, 12)
+    scales = torch.logspace(-30, 2, rows)[:, None]
+    results = []
+    for use_native in (True, False):
+        if not use_native:
+            monkeypatch.setattr(native, "row_sparse_adam_", lambda *a, **k: False)
+        table = mark_row_sparse(torch.nn.Parameter(start.clone()))
+        optimizer = RowSparseAdam([table], lr=0.5, betas=(0.9, 0.99), eps=1e-15)
+        generator = torch.Generator().manual_seed(1)
+        for _ in range(4):
+            touched = torch.rand(rows, generator=generator) < 0.5
+            grad = torch.randn(rows, 12, generator=generator) * scales
+            grad[::7] = 0.0
+            accumulate_rows_(table, touched.nonzero()[:, 0], grad[touched])
+            optimizer.step()
+            assert not table.touched_rows.any() and not table.grad.any()
+        results.append(table.detach().clone())
+    assert results[0].isfinite().all()
+    # Flush-to-zero of denormal moments in C moves a few updates by ~1e-6.
+    torch.testing.assert_close(results[0], results[1], rtol=1e-5, atol=1e-5)

@@ -78,4 +78,5 @@ def sample_ray_batch(
         rows, cols = top + pixel // crop_w, left + pixel % crop_w
     offsets = torch.rand(n_rays, 2, generator=generator) if jitter else None
     rays = rays_for_pixels(images.c2w[index], cameras[index], rows, cols, offsets)
-    return RayBatch(rays, images.rgb[index, rows, cols], images.alpha[index, rows, cols])
+    rgb, alpha = images.pixels_at(index, rows, cols)
+    return RayBatch(rays, rgb, alpha)

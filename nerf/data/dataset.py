@@ -2,11 +2,19 @@
 
 :mod:`nerf.data.layouts` says which frames, cameras and bounds a split has (the Blender
 ``transforms_{split}.json`` files, or one nerfstudio ``transforms.json``); this module reads the
-images. They are kept as *premultiplied* colour ``rgb = alpha * colour`` plus ``alpha``.
+images. Their values are *premultiplied* colour ``rgb = alpha * colour`` plus ``alpha``.
 Compositing on a background ``b`` is then ``rgb + (1 - alpha) b`` -- the same formula the
 renderer uses -- and downscaling by area averaging commutes with compositing, so it is exact for
 any background. PNG values are used as stored (sRGB-encoded, as NeRF does), EXR values as stored
 (linear).
+
+In memory the images stay compact (100 views at 800x800 are 64 M pixels): 8-bit images at
+their own size as the file stores them, straight RGBA ``uint8`` (4 bytes a pixel, premultiplied
+when a batch is drawn: the same float32 values as premultiplying the decoded file); float or
+16-bit sources at their own size as premultiplied RGBA ``float16`` (8 bytes a pixel, a relative
+rounding of at most ``2^-11``); downscaled images as premultiplied RGBA ``float32``, so the area
+average stays exact (16 bytes a pixel of the smaller image, at most 4 a pixel of the file's at
+``data.downscale >= 2``). Batches convert only the pixels they draw (:meth:`ImageSet.pixels_at`).
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from nerf.cameras import Intrinsics, Rays, pixel_rays
 from nerf.data.layouts import (
@@ -42,12 +51,17 @@ __all__ = [
     "Dataset",
     "ImageSet",
     "composite",
+    "decode_pixels",
     "load_dataset",
     "load_split",
 ]
 
-BYTES_PER_PIXEL = 16
-"""In-memory cost of one pixel: float32 premultiplied RGB plus float32 alpha."""
+BYTES_PER_PIXEL = {torch.uint8: 4, torch.float16: 8, torch.float32: 16}
+"""In-memory cost of one pixel by storage dtype: straight RGBA uint8 (8-bit sources at their
+size), premultiplied RGBA float16 (other sources at their size) or float32 (downscaled)."""
+
+_UINT8_VALUES = torch.arange(256, dtype=torch.float32) * (1.0 / 255.0)
+"""The float32 values an 8-bit file decodes to (``k * (1 / 255)``, OpenImageIO's conversion)."""
 
 
 MIN_IMAGE_SIDE = 8
@@ -60,8 +74,9 @@ class ImageSet:
 
     Attributes:
         name: split name (``train``, ``val``, ``test``).
-        rgb: ``(n_images, H, W, 3)`` premultiplied colour, float32.
-        alpha: ``(n_images, H, W)`` opacity in ``[0, 1]`` (ones for RGB images).
+        pixels: ``(n_images, H, W, 4)``: straight RGBA ``uint8`` or premultiplied RGBA
+            ``float16`` / ``float32`` (see the module); :attr:`rgb`, :attr:`alpha`, :meth:`pixels_at` and
+            :meth:`image` decode it to premultiplied float32.
         c2w: ``(n_images, 4, 4)`` camera-to-world poses, float32.
         intrinsics: one :class:`Intrinsics` per image, all ``W x H``.
         files: the image files, for messages and reports.
@@ -74,8 +89,7 @@ class ImageSet:
     """
 
     name: str
-    rgb: torch.Tensor
-    alpha: torch.Tensor
+    pixels: torch.Tensor
     c2w: torch.Tensor
     intrinsics: list[Intrinsics]
     files: list[str]
@@ -87,23 +101,43 @@ class ImageSet:
     valid: torch.Tensor | None = None
 
     def __len__(self) -> int:
-        return self.rgb.shape[0]
+        return self.pixels.shape[0]
 
     @property
     def height(self) -> int:
-        return self.rgb.shape[1]
+        return self.pixels.shape[1]
 
     @property
     def width(self) -> int:
-        return self.rgb.shape[2]
+        return self.pixels.shape[2]
 
     @property
     def has_alpha(self) -> bool:
-        return bool((self.alpha < 1).any())
+        opaque = 255 if self.pixels.dtype == torch.uint8 else 1.0
+        return bool((self.pixels[..., 3] < opaque).any())
+
+    @property
+    def rgb(self) -> torch.Tensor:
+        """``(n_images, H, W, 3)`` premultiplied colour, float32 (decoded in full: batches use
+        :meth:`pixels_at`)."""
+        return decode_pixels(self.pixels)[0]
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """``(n_images, H, W)`` opacity in ``[0, 1]``, float32 (ones for RGB images)."""
+        return decode_pixels(self.pixels[..., 3:])[1]
+
+    def pixels_at(
+        self, index: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Premultiplied ``rgb (n, 3)`` and ``alpha (n,)`` (float32) of the pixels
+        ``(index, rows, cols)`` (each ``(n,)``), converted from the compact storage."""
+        return decode_pixels(self.pixels[index, rows, cols])
 
     def image(self, index: int, background: torch.Tensor) -> torch.Tensor:
         """Image ``index`` composited over ``background`` ``(3,)``: ``(H, W, 3)``."""
-        return composite(self.rgb[index], self.alpha[index], background)
+        rgb, alpha = decode_pixels(self.pixels[index])
+        return composite(rgb, alpha, background)
 
     def psnr(self, index: int, pred: torch.Tensor, background: torch.Tensor) -> float:
         """PSNR (dB) of ``pred`` ``(H, W, 3)`` against image ``index`` over ``background``,
@@ -147,6 +181,31 @@ class Dataset:
     val: ImageSet | None
 
 
+def decode_pixels(pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Premultiplied float32 ``rgb (..., 3)`` and ``alpha (...)`` of stored pixels ``(..., 4)``
+    (:attr:`ImageSet.pixels`); ``(..., 1)``: the alpha alone (``rgb`` is then empty)."""
+    if pixels.dtype == torch.uint8:
+        values = _UINT8_VALUES[pixels.long()]
+        alpha = values[..., -1]
+        return values[..., :-1] * alpha[..., None], alpha
+    values = pixels.float()
+    return values[..., :-1], values[..., -1]
+
+
+def _encode_pixels(image: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A decoded ``(H, W, 4)`` image (straight alpha for uint8, premultiplied otherwise) in the
+    storage dtype."""
+    if dtype == torch.uint8:
+        return (image * 255.0).round_().to(torch.uint8)
+    return image.to(dtype)
+
+
+def _is_8bit(image: torch.Tensor) -> bool:
+    """Whether every value of a decoded image is one an 8-bit file decodes to."""
+    codes = (image * 255.0).round().clamp(0, 255).long()
+    return bool(torch.equal(_UINT8_VALUES[codes], image))
+
+
 def composite(rgb: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
     """Premultiplied colour over a background, ``rgb + (1 - alpha) background``.
 
@@ -171,11 +230,13 @@ def _downscaled(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return F.interpolate(planes, size=(height, width), mode="area")[0].permute(1, 2, 0)
 
 
-def _check_memory(n_images: int, height: int, width: int, max_gb: float, root: Path) -> None:
-    need = n_images * height * width * BYTES_PER_PIXEL
+def _check_memory(
+    n_images: int, height: int, width: int, dtype: torch.dtype, max_gb: float, root: Path
+) -> None:
+    need = n_images * height * width * BYTES_PER_PIXEL[dtype]
     limit = max_gb * 2**30
     available = available_memory_bytes()
-    what = f"{n_images} images of {width}x{height} at {BYTES_PER_PIXEL} bytes/pixel"
+    what = f"{n_images} images of {width}x{height} at {BYTES_PER_PIXEL[dtype]} bytes/pixel"
     if need > limit:
         raise DatasetError(
             f"{root}: the dataset needs {format_bytes(need)} in memory ({what}), over "
@@ -196,6 +257,7 @@ def load_split(
     max_memory_gb: float = 8.0,
     extra_images: int = 0,
     split_every: int = 8,
+    progress: bool = False,
 ) -> ImageSet:
     """Loads one split and its images, in either layout (:mod:`nerf.data.layouts`).
 
@@ -206,6 +268,7 @@ def load_split(
         max_memory_gb: refuse datasets whose tensors exceed this.
         extra_images: images of other splits to be loaded too, counted in the memory check.
         split_every: the hold-out rule of a nerfstudio file without split lists.
+        progress: show a progress bar (tqdm, on stderr) while the images load.
 
     Raises:
         DatasetError: a missing folder or json, malformed json, missing keys, an unsupported
@@ -235,11 +298,13 @@ def load_split(
                 "units, so the bounds come from the cameras"
             )
 
-    rgb = alpha = valid = None
+    pixels = valid = None
     intrinsics: list[Intrinsics] = []
     files: list[str] = []
     first_size = None
-    for i, frame in enumerate(frames):
+    n_images = len(frames) + extra_images
+    bar = tqdm(frames, desc=f"loading {split}", unit="image", disable=not progress, leave=False)
+    for i, frame in enumerate(bar):
         file = image_file(root, frame.get("file_path"), path, i)
         image = read_image(file)  # (H, W, 3 or 4)
         size = tuple(image.shape[:2])
@@ -258,9 +323,14 @@ def load_split(
                     f"{path}: data.downscale={downscale:g} makes the {size[1]}x{size[0]} images "
                     f"{width}x{height}; at least {MIN_IMAGE_SIDE} pixels a side are needed"
                 )
-            _check_memory(len(frames) + extra_images, height, width, max_memory_gb, root)
-            rgb = torch.empty(len(frames), height, width, 3)
-            alpha = torch.empty(len(frames), height, width)
+            # 8-bit files at their own size are kept as stored, other files at their size as
+            # float16, downscaled images as float32 (their area average kept exact).
+            full_size = (height, width) == size
+            dtype = torch.float32
+            if full_size:
+                dtype = torch.uint8 if _is_8bit(image) else torch.float16
+            _check_memory(n_images, height, width, dtype, max_memory_gb, root)
+            pixels = torch.empty(len(frames), height, width, 4, dtype=dtype)
         elif size != first_size:
             raise DatasetError(
                 f"{path}: images of mixed sizes: {files[0]} is {first_size[1]}x{first_size[0]}, "
@@ -273,12 +343,20 @@ def load_split(
                 f"{os.path.relpath(file, root)} is {names[image.shape[-1]]}"
             )
         if image.shape[-1] == 4:
-            a = image[..., 3:].clamp(0.0, 1.0)
-            premultiplied = torch.cat([image[..., :3] * a, a], dim=-1)
+            straight = torch.cat([image[..., :3], image[..., 3:].clamp(0.0, 1.0)], dim=-1)
         else:
-            premultiplied = torch.cat([image, torch.ones_like(image[..., :1])], dim=-1)
-        small = _downscaled(premultiplied, height, width)
-        rgb[i], alpha[i] = small[..., :3], small[..., 3]
+            straight = torch.cat([image, torch.ones_like(image[..., :1])], dim=-1)
+        if pixels.dtype == torch.uint8 and not _is_8bit(straight):
+            # A file of another depth among 8-bit ones: the split is float16 from here on.
+            _check_memory(n_images, height, width, torch.float16, max_memory_gb, root)
+            rgb, alpha = decode_pixels(pixels)
+            pixels = torch.cat([rgb, alpha[..., None]], dim=-1).to(torch.float16)
+        if pixels.dtype == torch.uint8:
+            pixels[i] = _encode_pixels(straight, torch.uint8)
+        else:
+            a = straight[..., 3:]
+            premultiplied = torch.cat([straight[..., :3] * a, a], dim=-1)
+            pixels[i] = _downscaled(premultiplied, height, width).to(pixels.dtype)
         if frame.get("mask_path"):
             mask = read_mask(image_file(root, frame["mask_path"], path, i))
             if tuple(mask.shape) != size:
@@ -295,7 +373,7 @@ def load_split(
         files.append(os.path.relpath(file, root))
     c2w = torch.stack(poses).to(torch.float32)
     return ImageSet(
-        split, rgb, alpha, c2w, intrinsics, files, near, far, aabb, source.layout, notes, valid
+        split, pixels, c2w, intrinsics, files, near, far, aabb, source.layout, notes, valid
     )
 
 
@@ -308,6 +386,7 @@ def load_dataset(
     downscale: float = 1.0,
     max_memory_gb: float = 8.0,
     split_every: int = 8,
+    progress: bool = False,
 ) -> Dataset:
     """The training split and a validation split (``val_split``, else ``fallback_val_split``
     when the dataset has it, else none). Errors as :func:`load_split`."""
@@ -321,7 +400,12 @@ def load_dataset(
     n_val = 0
     if val_name is not None:
         n_val = len(split_source(root, val_name, split_every=split_every).frames)
-    options = {"downscale": downscale, "max_memory_gb": max_memory_gb, "split_every": split_every}
+    options = {
+        "downscale": downscale,
+        "max_memory_gb": max_memory_gb,
+        "split_every": split_every,
+        "progress": progress,
+    }
     train = load_split(root, train_split, extra_images=n_val, **options)
     val = None
     if val_name is not None:

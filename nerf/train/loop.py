@@ -209,7 +209,7 @@ def train(
             )
     check_training_memory(config)
     check_run_folder_path(run_dir)
-    dataset = load_training_data(config)
+    dataset = load_training_data(config, progress=config.logging.progress_bar)
     config = resolve_config(config, dataset)
     created = not run_dir.exists()
     try:

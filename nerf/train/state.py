@@ -302,9 +302,12 @@ def loop_step(
     return train_step(state, batch, lr), lr
 
 
-def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
+def load_training_data(
+    config: Config, *, validation: bool = True, progress: bool = False
+) -> Dataset:
     """The dataset a run trains on: the training split and, with ``validation``, the validation
-    split (else the test split when that is missing, else none)."""
+    split (else the test split when that is missing, else none); ``progress``: a progress bar
+    while the images load."""
     data = config.data
     return load_dataset(
         data.path,
@@ -314,6 +317,7 @@ def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
         downscale=data.downscale,
         max_memory_gb=data.max_memory_gb,
         split_every=data.split_every,
+        progress=progress,
     )
 
 

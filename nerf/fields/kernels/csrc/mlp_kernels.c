@@ -25,6 +25,7 @@
  * Threads come from the OpenMP runtime PyTorch itself uses (libgomp, loaded by torch before this
  * library), sized by the caller to torch.get_num_threads().
  */
+#include <float.h>
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
@@ -1222,7 +1223,11 @@ int nerf_row_sparse_adam_f32(float *param, float *grad, float *m, float *v, uint
                 float g = g_r[c] + wd * p_r[c];
                 m_r[c] += (1.0f - b1) * (g - m_r[c]);
                 v_r[c] = b2 * v_r[c] + (1.0f - b2) * g * g;
-                p_r[c] -= step * m_r[c] / (sqrtf(v_r[c] / bias2) + eps);
+                /* -ffast-math takes sqrt(x) as x rsqrt(x): NaN at 0 and at denormals (flushed to
+                   zero), which a zero or tiny gradient gives. From FLT_MIN up it is exact; the
+                   root of FLT_MIN, 1e-19, is far below any eps Adam is run with. */
+                float root = sqrtf(fmaxf(v_r[c] / bias2, FLT_MIN));
+                p_r[c] -= step * m_r[c] / (root + eps);
                 g_r[c] = 0.0f;
             }
         }
