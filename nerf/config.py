@@ -102,8 +102,10 @@ class DataConfig:
     resolved config."""
     max_memory_gb: float = 8.0
     """Refuse to load a dataset whose in-memory images (4 bytes a pixel for 8-bit files at their
-    size, 8 for float sources and downscaled images; ``nerf.data.dataset``) need more than this
-    many GiB, or more than the memory available."""
+    size, 8 for float sources, 16 for downscaled images; ``nerf.data.dataset``) need more than
+    this many GiB, or more than the memory available; and refuse, before anything is allocated,
+    a run whose fields with their optimiser state plus a training step need more
+    (``nerf.train.budget``: 16 bytes a parameter, e.g. ~180 MB for ``fast`` and ``hash``)."""
     split_every: int = 8
     """A nerfstudio ``transforms.json`` without ``train_filenames`` / ``test_filenames`` holds
     out every ``split_every``-th frame (0, 8, 16, ...) for test and validation; the rule used is

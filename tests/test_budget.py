@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from nerf.config import config_from_dict
 from nerf.errors import ConfigError
@@ -65,7 +66,12 @@ def test_an_oversized_step_is_refused_with_the_estimate_and_the_keys(monkeypatch
     assert f"{step / 2**30:.2f} GiB a training step: sampling.rays_per_batch=1048576" in message
     assert "render.n_coarse=64 + render.n_fine=128" in message and "\n" not in message
     monkeypatch.setattr(budget, "available_memory_bytes", lambda: None)
-    budget.check_training_memory(config)  # unknown memory: no refusal
+    with pytest.raises(ConfigError, match=r"over data\.max_memory_gb=8"):
+        budget.check_training_memory(config)  # unknown memory: the configured limit still holds
+    roomy = config_from_dict(
+        {**small, "sampling": {"rays_per_batch": 2**20}, "data": {"max_memory_gb": 1000.0}}
+    )
+    budget.check_training_memory(roomy)  # unknown memory, a limit it fits: no refusal
 
 
 def test_the_occupancy_cap_and_the_render_chunk_are_counted(monkeypatch):
@@ -76,3 +82,68 @@ def test_the_occupancy_cap_and_the_render_chunk_are_counted(monkeypatch):
     config = config_from_dict({"eval": {"chunk": 2**22}})
     with pytest.raises(ConfigError, match=r"eval\.chunk=4194304"):
         budget.check_render_memory(config)
+
+
+def _allocated_field_bytes(state) -> int:
+    """Bytes the fields and the optimiser hold after a step: parameters, gradients, the
+    row-sparse tables' masks, and Adam's moments."""
+    seen: set[int] = set()
+    total = 0
+    for p in state.parameters():
+        for t in (p, p.grad, getattr(p, "touched_rows", None)):
+            if t is not None and t.data_ptr() not in seen:
+                seen.add(t.data_ptr())
+                total += t.numel() * t.element_size()
+    for param_state in state.optimizer.state.values():
+        for t in param_state.values():
+            if torch.is_tensor(t) and t.numel() > 1:
+                total += t.numel() * t.element_size()
+    return total
+
+
+@pytest.mark.parametrize(
+    "field",
+    [
+        {"kind": "hash", "hash": {"n_levels": 6, "log2_hashmap_size": 14, "finest_resolution": 96}},
+        {"kind": "hash", "hash": {"n_levels": 4, "n_features": 4, "sparse_updates": False}},
+        {"kind": "grid", "grid": {"resolution": 40, "initial_resolution": 40}},
+        {"kind": "mlp", "mlp": {"depth": 3, "width": 64, "skips": []}},
+    ],
+    ids=["hash", "hash-dense-adam", "grid", "mlp"],
+)
+def test_the_field_estimate_is_what_a_training_step_allocates(field, blob_dataset):
+    """``field_bytes`` (stated in the config docs, checked before training) against the bytes
+    the fields and Adam hold after a real step, within 10 %."""
+    from nerf.data import load_split
+    from nerf.train.state import create_state, next_batch, train_step
+
+    config = config_from_dict(
+        {
+            "field": {"separate_fine": False, **field},
+            "sampling": {"rays_per_batch": 64},
+            "render": {"n_coarse": 8, "n_fine": 0, "near": 2.0, "far": 6.0},
+        }
+    )
+    images = load_split(blob_dataset, "train")
+    state = create_state(config)
+    peak = {}
+    zero_grad = state.optimizer.zero_grad
+
+    def measured_zero_grad(*args, **kwargs):  # after the update, before dense grads are dropped
+        peak["bytes"] = _allocated_field_bytes(state)
+        return zero_grad(*args, **kwargs)
+
+    state.optimizer.zero_grad = measured_zero_grad
+    train_step(state, next_batch(state, images), lr=1e-3)
+    estimate = budget.field_bytes(config)[0]
+    allocated = peak["bytes"]
+    assert abs(estimate - allocated) <= 0.1 * allocated, (estimate, allocated)
+
+
+def test_fields_over_data_max_memory_gb_are_refused_before_training():
+    config = config_from_dict(
+        {"data": {"max_memory_gb": 0.1}, "field": {"kind": "hash", "separate_fine": False}}
+    )
+    with pytest.raises(ConfigError, match=r"fields with gradients.*over data\.max_memory_gb=0\.1"):
+        budget.check_training_memory(config)
+    budget.check_training_memory(config_from_dict({"field": {"kind": "hash"}}))

@@ -30,9 +30,10 @@ field:
     color_width: 64
     color_depth: 2
     direction_frequencies: 4
-    initial_alpha: 1.0e-6
-    table_lr: 1.0e-2
-    mlp_lr: 1.0e-2
+    initial_alpha: 1.0e-2
+    # Five times instant-ngp's rates: a budget of minutes, not 35k steps.
+    table_lr: 5.0e-2
+    mlp_lr: 5.0e-2
 render:
   n_coarse: 64
   n_fine: 0
@@ -50,12 +51,12 @@ occupancy:
     alpha_threshold: 0.01
     early_stop_eps: 1.0e-3
 optimiser:
-  lr: 1.0e-2
+  lr: 5.0e-2
   betas: [0.9, 0.99]
   eps: 1.0e-15
 schedule:
   kind: exponential
-  lr_final: 3.3e-3
+  lr_final: 1.5e-2
 train:
   max_steps: null
   max_seconds: 60

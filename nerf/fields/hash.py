@@ -79,8 +79,9 @@ class HashFieldOptions:
     """Colour depends on the view direction; otherwise only on the geometry features."""
     direction_frequencies: int = 4
     """Octaves of the view-direction encoding fed to the colour MLP."""
-    initial_alpha: float = 1e-4
-    """Opacity of one ``initial_step`` interval at initialisation (sets the density shift)."""
+    initial_alpha: float = 1e-2
+    """Opacity of one ``initial_step`` interval at initialisation (sets the density shift; the
+    default makes it ~0: instant-ngp's start at ``sigma ~ 1``)."""
     initial_step: float = 0.01
     """Interval length (scene units) that ``initial_alpha`` refers to."""
     table_lr: float = 1e-2

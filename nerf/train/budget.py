@@ -4,8 +4,9 @@ A size typed one digit too long (``sampling.rays_per_batch=10000000``, ``render.
 ``field.grid.resolution=4096``) would otherwise end in the allocator's traceback -- or in the
 kernel's out-of-memory killer -- minutes into a run. :func:`check_training_memory` and
 :func:`check_render_memory` compare an estimate with the memory the machine has available
-(:func:`nerf.runtime.available_memory_bytes`) and raise a one-line :class:`ConfigError` that
-gives the estimate and names the keys it comes from.
+(:func:`nerf.runtime.available_memory_bytes`) -- a training run also with
+``data.max_memory_gb`` -- and raise a one-line :class:`ConfigError` that gives the estimate and
+names the keys it comes from.
 
 The estimates (float32 throughout, so an upper bound for bf16 runs):
 
@@ -127,14 +128,18 @@ def bytes_per_sample(config: Config, *, backward: bool) -> int:
     return (2 if backward else 1) * activations + _RENDERER_BYTES
 
 
-def _check(need: int, parts: list[str], advice: str) -> None:
+def _check(need: int, parts: list[str], advice: str, max_gb: float | None = None) -> None:
     available = available_memory_bytes()
-    if available is None or need <= MEMORY_FRACTION * available:
-        return
-    raise ConfigError(
-        f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}) but "
-        f"{format_bytes(available)} is available; {advice}"
-    )
+    if available is not None and need > MEMORY_FRACTION * available:
+        raise ConfigError(
+            f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}) but "
+            f"{format_bytes(available)} is available; {advice}"
+        )
+    if max_gb is not None and need > max_gb * 2**30:
+        raise ConfigError(
+            f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}), over "
+            f"data.max_memory_gb={max_gb:g}; {advice} or raise the limit"
+        )
 
 
 def _occupancy_bytes(config: Config) -> tuple[int, list[str]]:
@@ -146,8 +151,9 @@ def _occupancy_bytes(config: Config) -> tuple[int, list[str]]:
 
 
 def check_training_memory(config: Config) -> None:
-    """Raises :class:`ConfigError` when a training run of ``config`` would not fit in memory
-    (see the module for the estimate)."""
+    """Raises :class:`ConfigError` when a training run of ``config`` would need more than
+    ``data.max_memory_gb`` or would not fit in the memory available (see the module for the
+    estimate)."""
     fields, fields_from = field_bytes(config)
     samples, samples_from = samples_per_ray(config)
     rays = config.sampling.rays_per_batch
@@ -166,6 +172,7 @@ def check_training_memory(config: Config) -> None:
         fields + max(step, chunk) + occupancy,
         parts,
         "lower the largest of these",
+        config.data.max_memory_gb,
     )
 
 

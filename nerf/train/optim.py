@@ -159,17 +159,17 @@ def make_optimizer(
 def gradients_finite(loss: torch.Tensor, params: Iterable[torch.Tensor]) -> bool:
     """Whether ``loss`` and every gradient are finite (no NaN, no inf).
 
-    One reduction per parameter (of the touched rows only for row-sparse tables) and one host
-    read: a sum is non-finite exactly when an element is (or, for absurd gradients near the
-    float32 limit, when it overflows -- a step worth skipping too).
+    One reduction per parameter and one host read: a sum is non-finite exactly when an element
+    is (or, for absurd gradients near the float32 limit, when it overflows -- a step worth
+    skipping too). The untouched rows of a row-sparse table's gradient are zero, so its whole
+    buffer is summed: one streaming pass, cheaper than gathering the touched rows of a table
+    most of whose rows a step touches (a hash table's).
     """
     sums = [loss.detach().float().reshape(())]
     for p in params:
         grad = p.grad
         if grad is None:
             continue
-        if is_row_sparse(p):
-            grad = grad.index_select(0, p.touched_rows.nonzero()[:, 0])
         sums.append(grad.sum(dtype=torch.float32))
     return bool(torch.stack(sums).isfinite().all())
 

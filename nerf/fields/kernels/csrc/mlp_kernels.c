@@ -1117,6 +1117,40 @@ static int hash_levels_valid(const int64_t *levels, int n_levels, int n_features
         }                                                                                       \
     }                                                                                           \
                                                                                                 \
+    static inline __attribute__((always_inline)) void hash_gather_##SUFFIX(                    \
+        const T *base, uint32_t row[8][HASH_BLOCK], T weight[8][HASH_BLOCK], int64_t m, T *dst, \
+        int64_t width, int n_features)                                                          \
+    {                                                                                           \
+        for (int64_t i = 0; i < m; ++i) {                                                       \
+            T acc[8] = {0};                                                                     \
+            for (int c = 0; c < 8; ++c) {                                                       \
+                const T *src = base + (int64_t)row[c][i] * n_features;                          \
+                for (int f = 0; f < n_features && f < 8; ++f)                                   \
+                    acc[f] += weight[c][i] * src[f];                                            \
+            }                                                                                   \
+            for (int f = 0; f < n_features && f < 8; ++f)                                       \
+                dst[i * width + f] = acc[f];                                                    \
+            for (int f = 8; f < n_features; ++f) {                                              \
+                T sum = (T)0;                                                                   \
+                for (int c = 0; c < 8; ++c)                                                     \
+                    sum += weight[c][i] * base[(int64_t)row[c][i] * n_features + f];            \
+                dst[i * width + f] = sum;                                                       \
+            }                                                                                   \
+        }                                                                                       \
+    }                                                                                           \
+                                                                                                \
+    static inline __attribute__((always_inline)) void hash_scatter_##SUFFIX(                   \
+        T *base, uint32_t row[8][HASH_BLOCK], T weight[8][HASH_BLOCK], int64_t m, const T *g,   \
+        int64_t width, int n_features)                                                          \
+    {                                                                                           \
+        for (int64_t i = 0; i < m; ++i)                                                         \
+            for (int c = 0; c < 8; ++c) {                                                       \
+                T *dst = base + (int64_t)row[c][i] * n_features;                                \
+                for (int f = 0; f < n_features; ++f)                                            \
+                    dst[f] += weight[c][i] * g[i * width + f];                                  \
+            }                                                                                   \
+    }                                                                                           \
+                                                                                                \
     int nerf_hash_encode_##SUFFIX(const T *unit, const T *table, T *out, int64_t n,             \
                                   const int64_t *levels, int n_levels, int n_features,         \
                                   int threads)                                                  \
@@ -1140,13 +1174,11 @@ static int hash_levels_valid(const int64_t *levels, int n_levels, int n_features
                 hash_block_##SUFFIX(unit + 3 * lo, m, level, row, weight);                      \
                 const T *base = table + level[2] * n_features;                                  \
                 T *dst = out + lo * width + l * n_features;                                     \
-                for (int64_t i = 0; i < m; ++i) {                                               \
-                    for (int f = 0; f < n_features; ++f) {                                      \
-                        T acc = (T)0;                                                           \
-                        for (int c = 0; c < 8; ++c)                                             \
-                            acc += weight[c][i] * base[(int64_t)row[c][i] * n_features + f];    \
-                        dst[i * width + f] = acc;                                               \
-                    }                                                                           \
+                /* The common feature counts as constants, so the row loop unrolls. */         \
+                switch (n_features) {                                                           \
+                case 2: hash_gather_##SUFFIX(base, row, weight, m, dst, width, 2); break;       \
+                case 4: hash_gather_##SUFFIX(base, row, weight, m, dst, width, 4); break;       \
+                default: hash_gather_##SUFFIX(base, row, weight, m, dst, width, n_features);    \
                 }                                                                               \
             }                                                                                   \
         }                                                                                       \
@@ -1174,12 +1206,10 @@ static int hash_levels_valid(const int64_t *levels, int n_levels, int n_features
                     int64_t m = lo + HASH_BLOCK < n ? HASH_BLOCK : n - lo;                      \
                     hash_block_##SUFFIX(unit + 3 * lo, m, level, row, weight);                  \
                     const T *g = grad_out + lo * width + (int64_t)l * n_features;               \
-                    for (int64_t i = 0; i < m; ++i) {                                           \
-                        for (int c = 0; c < 8; ++c) {                                           \
-                            T *dst = base + (int64_t)row[c][i] * n_features;                    \
-                            for (int f = 0; f < n_features; ++f)                                \
-                                dst[f] += weight[c][i] * g[i * width + f];                      \
-                        }                                                                       \
+                    switch (n_features) {                                                       \
+                    case 2: hash_scatter_##SUFFIX(base, row, weight, m, g, width, 2); break;    \
+                    case 4: hash_scatter_##SUFFIX(base, row, weight, m, g, width, 4); break;    \
+                    default: hash_scatter_##SUFFIX(base, row, weight, m, g, width, n_features); \
                     }                                                                           \
                     if (mark)                                                                   \
                         for (int c = 0; c < 8; ++c)                                             \
