@@ -3,6 +3,7 @@ exact parameter count, the config checks, and a real training run through the oc
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -153,7 +154,7 @@ def test_colliding_vertices_share_their_row_and_distinct_rows_stay_apart(use_nat
 def test_level_resolutions_grow_geometrically_to_the_finest():
     levels = level_resolutions(16, 16, 1024)
     assert levels[0] == 16 and levels[-1] == 1024
-    ratios = [b / a for a, b in zip(levels, levels[1:], strict=False)]
+    ratios = [b / a for a, b in itertools.pairwise(levels)]
     assert max(ratios) / min(ratios) < 1.1
 
 

@@ -135,9 +135,7 @@ class HashFieldOptions:
 
     def level_layout(self) -> list[tuple[int, int, int]]:
         """``(cells a side, rows, first row)`` of each level (:func:`level_layout`)."""
-        resolutions = level_resolutions(
-            self.n_levels, self.base_resolution, self.finest_resolution
-        )
+        resolutions = level_resolutions(self.n_levels, self.base_resolution, self.finest_resolution)
         return level_layout(resolutions, self.log2_hashmap_size)
 
     def table_rows(self) -> int:

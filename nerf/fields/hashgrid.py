@@ -109,9 +109,7 @@ def _encode_torch(unit: torch.Tensor, table: torch.Tensor, layout) -> torch.Tens
     parts = []
     for res, rows, first in layout:
         index, weights = hash_corners(unit, res, rows)
-        parts.append(
-            F.embedding_bag(index + first, table, per_sample_weights=weights, mode="sum")
-        )
+        parts.append(F.embedding_bag(index + first, table, per_sample_weights=weights, mode="sum"))
     return torch.cat(parts, dim=-1)  # (N, L F)
 
 

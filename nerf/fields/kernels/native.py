@@ -45,10 +45,10 @@ __all__ = [
     "frequency_encode",
     "hash_encode",
     "hash_encode_backward",
-    "row_sparse_adam_",
     "relu_",
     "relu_grad_colsum",
     "row_dot",
+    "row_sparse_adam_",
 ]
 
 _lock = threading.Lock()
