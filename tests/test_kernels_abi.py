@@ -4,6 +4,7 @@ the fallback to PyTorch ops when there is no library to load."""
 import ctypes
 import json
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -156,3 +157,44 @@ def test_a_failing_compilation_leaves_pytorch_ops_with_one_warning(tmp_path):
     assert len(caught) == 1 and caught[0][0] == "RuntimeWarning"
     assert "this compiler compiles nothing" in caught[0][1] and "\n" not in caught[0][1]
     assert not list((tmp_path / "cache").glob("*.so"))  # nothing half-written was left
+
+
+_CLANG = """
+import json, warnings
+import torch
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from nerf.fields.kernels import native
+    available = native.available()
+from nerf import NeRFField, NeRFFieldOptions
+from nerf.fields.hashgrid import HashEncoding
+field = NeRFField(NeRFFieldOptions(depth=2, width=16, skips=[], head_width=8))
+x, d = torch.rand(50, 3), torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
+rgb, sigma = field(x, d)
+field.options.kernel = "torch"
+rgb_t, sigma_t = field(x, d)
+encoding = HashEncoding(6, 2, 10, 4, 64)
+native_out = encoding(x)
+encoding.use_native = False
+close = [
+    torch.allclose(rgb, rgb_t, atol=1e-5) and torch.allclose(sigma, sigma_t, rtol=1e-4, atol=1e-5),
+    torch.allclose(native_out, encoding(x), atol=1e-7),
+]
+print(json.dumps([available, [str(w.message) for w in caught], close]))
+"""
+
+
+@pytest.mark.skipif(shutil.which("clang") is None, reason="clang is not installed")
+def test_the_kernels_build_with_clang_on_gccs_openmp_runtime(tmp_path):
+    """CC=clang compiles and loads the kernels (``-fopenmp=libgomp``: PyTorch's runtime, not a
+    second thread pool); the MLP's fused pass and the hash encoding then agree with their
+    PyTorch-op paths to rounding."""
+    env = {**os.environ, "NERF_CACHE_DIR": str(tmp_path / "cache"), "CC": "clang"}
+    out = subprocess.run(
+        [sys.executable, "-c", _CLANG], env=env, capture_output=True, text=True, check=True
+    )
+    available, caught, close = json.loads(out.stdout)
+    assert available and caught == [] and close == [True, True]
+    (library,) = (tmp_path / "cache").glob("mlp_kernels-*.so")
+    linked = subprocess.run(["ldd", str(library)], capture_output=True, text=True).stdout
+    assert "libgomp" in linked and "libomp." not in linked

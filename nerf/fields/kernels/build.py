@@ -2,14 +2,17 @@
 
 The C file is compiled once per machine (C compiler, flags, CPU features and source hash) into a
 cache folder -- ``$NERF_CACHE_DIR``, else ``$XDG_CACHE_HOME/nerf``, else ``~/.cache/nerf`` -- with
-``-O3 -march=native`` (AVX-512 where the CPU has it) and GCC's OpenMP, whose runtime (libgomp)
-resolves to the one PyTorch already loaded, so both share one thread pool. The compiled library
-is written atomically, and a cache entry that does not load is built again. Before anything
-calls it, :func:`nerf.fields.kernels.abi.bind` checks its ABI against the Python side.
+``-O3 -march=native`` (AVX-512 where the CPU has it) and GCC's OpenMP runtime (libgomp), which
+resolves to the one PyTorch already loaded, so both share one thread pool. GCC links it with
+``-fopenmp``; clang with ``-fopenmp=libgomp`` (its own runtime, libomp, would be a second pool
+whose spinning workers compete with PyTorch's). ``$CC`` picks the compiler (default: ``gcc``,
+else ``cc``). The compiled library is written atomically, and a cache entry that does not load is
+built again. Before anything calls it, :func:`nerf.fields.kernels.abi.bind` checks its ABI
+against the Python side.
 
-Where there is no GCC (clang links a second OpenMP runtime, whose spinning workers would compete
-with PyTorch's), no OpenMP PyTorch, the compilation fails or the ABI disagrees, :func:`load`
-returns ``None`` with a one-line :class:`RuntimeWarning` saying why, and callers use PyTorch ops.
+Where there is no C compiler, no OpenMP PyTorch, the compilation fails (e.g. a clang without
+GCC's ``omp.h``) or the ABI disagrees, :func:`load` returns ``None`` with a one-line
+:class:`RuntimeWarning` saying why, and callers use PyTorch ops.
 """
 
 from __future__ import annotations
@@ -47,29 +50,37 @@ def _openmp_pytorch() -> bool:
     return "OpenMP" in torch.__config__.parallel_info().split("ATen parallel backend:")[-1]
 
 
-def _compile_flags() -> list[str]:
+def _openmp_flag(clang: bool) -> str:
+    """GCC's OpenMP runtime, the one PyTorch loads, from either compiler."""
+    return "-fopenmp=libgomp" if clang else "-fopenmp"
+
+
+def _compile_flags(clang: bool = False) -> list[str]:
     # On x86, -march=native brings AVX-512 where the CPU has it; GCC then still prefers 256-bit
     # vectors unless told otherwise.
     x86 = platform.machine() in ("x86_64", "AMD64")
     arch = ["-march=native", "-mprefer-vector-width=512"] if x86 else []
-    return ["-O3", *arch, "-fopenmp", "-fPIC", "-ffast-math"]
+    return ["-O3", *arch, _openmp_flag(clang), "-fPIC", "-ffast-math"]
 
 
-_LINK_FLAGS = ["-shared", "-fopenmp", "-lm"]
+def _link_flags(clang: bool = False) -> list[str]:
+    return ["-shared", _openmp_flag(clang), "-lm"]
 
 
-def _compile(compiler: list[str], target: Path) -> None:
+def _compile(compiler: list[str], target: Path, clang: bool = False) -> None:
     """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
     the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
         subprocess.run(
-            [*compiler, *_compile_flags(), "-c", str(SOURCE), "-o", str(obj)],
+            [*compiler, *_compile_flags(clang), "-c", str(SOURCE), "-o", str(obj)],
             check=True,
             capture_output=True,
         )
         subprocess.run(
-            [*compiler, str(obj), "-o", str(lib), *_LINK_FLAGS], check=True, capture_output=True
+            [*compiler, str(obj), "-o", str(lib), *_link_flags(clang)],
+            check=True,
+            capture_output=True,
         )
         os.replace(lib, target)  # atomic: concurrent processes never load a half-written file
 
@@ -101,9 +112,10 @@ def _compiler() -> tuple[list[str], str] | None:
     return command, version
 
 
-def _cache_key(compiler: list[str], version: str) -> str:
+def _cache_key(compiler: list[str], version: str, clang: bool = False) -> str:
     flags = " ".join(sorted(cpu_flags())) or platform.processor()
-    parts = [SOURCE.read_text(), *compiler, version, *_compile_flags(), *_LINK_FLAGS, flags]
+    build = [*_compile_flags(clang), *_link_flags(clang)]
+    parts = [SOURCE.read_text(), *compiler, version, *build, flags]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
 
 
@@ -117,22 +129,20 @@ def load() -> ctypes.CDLL | None:
     if found is None or not SOURCE.exists():
         return None
     compiler, version = found
-    if "clang" in version.lower():
-        _warn(f"{' '.join(compiler)} is clang, whose OpenMP runtime is not PyTorch's; set CC=gcc")
-        return None
+    clang = "clang" in version.lower()  # also Apple's cc, which is clang
     try:
-        target = _cache_dir() / f"mlp_kernels-{_cache_key(compiler, version)}.so"
+        target = _cache_dir() / f"mlp_kernels-{_cache_key(compiler, version, clang)}.so"
     except RuntimeError as error:  # no home directory and no cache variable
         _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
         return None
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         if not target.exists():
-            _compile(compiler, target)
+            _compile(compiler, target, clang)
         try:
             library = ctypes.CDLL(str(target))
         except OSError:  # a damaged cache entry: build it once more
-            _compile(compiler, target)
+            _compile(compiler, target, clang)
             library = ctypes.CDLL(str(target))
     except (OSError, subprocess.CalledProcessError) as error:
         detail = getattr(error, "stderr", b"") or b""
