@@ -132,7 +132,9 @@ class ImageSet:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Premultiplied ``rgb (n, 3)`` and ``alpha (n,)`` (float32) of the pixels
         ``(index, rows, cols)`` (each ``(n,)``), converted from the compact storage."""
-        return decode_pixels(self.pixels[index, rows, cols])
+        flat = (index.long() * self.height + rows) * self.width + cols
+        # One gather of whole 4-channel rows (faster than indexing three dimensions at once).
+        return decode_pixels(self.pixels.view(-1, 4).index_select(0, flat))
 
     def image(self, index: int, background: torch.Tensor) -> torch.Tensor:
         """Image ``index`` composited over ``background`` ``(3,)``: ``(H, W, 3)``."""

@@ -2,8 +2,9 @@
 
 :mod:`~nerf.fields.protocol` says what the rest of the framework calls on a field;
 :mod:`~nerf.fields.registry` maps ``field.kind`` to a builder; :mod:`~nerf.fields.mlp` is the
-NeRF MLP, :mod:`~nerf.fields.grid` the voxel grid; :mod:`~nerf.fields.kernels` runs the MLP's
-passes fused, in C or on AMX tiles.
+NeRF MLP, :mod:`~nerf.fields.grid` the voxel grid, :mod:`~nerf.fields.hash` the hash-grid field
+(its encoding: :mod:`~nerf.fields.hashgrid`); :mod:`~nerf.fields.kernels` runs the MLP's passes
+fused, in C or on AMX tiles, and the hash encoding in C.
 """
 
 from nerf.fields.grid import GridField, GridFieldOptions

@@ -141,7 +141,7 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
                 images.height, images.width, images.c2w, images.intrinsics
             ).reshape(-1)
             if 0 < int(informative.sum()) < informative.numel():
-                state.ray_pixels = informative.nonzero()[:, 0]
+                state.ray_pixels = pixel_indices(informative)
             state.elapsed += time.perf_counter() - started
     if images is not None and images.valid is not None:
         # A capture's masks: draw only the pixels they keep (and, carved, that meet the hull).
@@ -150,8 +150,16 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
             hull = torch.zeros_like(keep)
             hull[state.ray_pixels] = True
             keep &= hull
-        state.ray_pixels = keep.nonzero()[:, 0]
+        state.ray_pixels = pixel_indices(keep)
     return state
+
+
+def pixel_indices(mask: torch.Tensor) -> torch.Tensor:
+    """Flat indices ``(n,)`` of the true entries of a pixel mask, int32 where they fit: 100
+    views at 800x800 are 64 M pixels, 256 MB of int32 indices at most (int64: twice that, kept
+    for the whole run)."""
+    indices = mask.reshape(-1).nonzero()[:, 0]
+    return indices.int() if mask.numel() < 2**31 else indices
 
 
 def run_progress(config: Config, step: int, elapsed: float) -> float:
