@@ -62,11 +62,23 @@ def cpu_model() -> str:
     return _cpuinfo()[0]
 
 
+_ISAS_WITHOUT_BF16 = frozenset(
+    {"sse41", "avx", "avx2", "avx2_vnni", "avx2_vnni_2", "avx512_core", "avx512_core_vnni"}
+)
+"""Values of ``ONEDNN_MAX_CPU_ISA`` that keep oneDNN off the bf16 instructions."""
+
+
 @functools.cache
 def native_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 in hardware (oneDNN's own test: AVX512-BF16 or AMX on
-    x86, the BF16 extension on ARM); elsewhere PyTorch emulates bf16 products, several times
-    slower than float32."""
+    x86, the BF16 extension on ARM) and oneDNN may use it; elsewhere PyTorch emulates bf16
+    products, several times slower than float32. PyTorch's probe reads the CPU's flags only, so
+    a cap of oneDNN's instruction set (``ONEDNN_MAX_CPU_ISA=AVX2``, or the older
+    ``DNNL_MAX_CPU_ISA``) below AVX512-BF16 is honoured here: oneDNN then refuses bf16 inner
+    products outright."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or ""
+    if cap.strip().lower() in _ISAS_WITHOUT_BF16:
+        return False
     probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
     if probe is not None and torch.backends.mkldnn.is_available():
         return bool(probe())

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import torch
 from conftest import REPO
 
 SCRIPT = """
@@ -64,3 +65,21 @@ def test_presets_train_with_amx_off_and_onednn_capped_at_avx2(blob_dataset, tmp_
         assert run["status"] == "finished", (name, run["status"])
     recorded = (tmp_path / "cpu" / "config.yaml").read_text()
     assert "bf16: false" in recorded  # auto resolved to float32 without native bf16
+
+
+def test_an_isa_cap_below_avx512_bf16_means_no_native_bf16(monkeypatch):
+    """PyTorch's bf16 probe reads the CPU flags only; under ``ONEDNN_MAX_CPU_ISA=AVX2`` on an AMX
+    machine it says yes while oneDNN refuses bf16 primitives, so ``train.bf16: auto`` must say
+    no (the crash of the issue)."""
+    from nerf import runtime
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: True, raising=False)
+    runtime.native_bf16.cache_clear()
+    try:
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+        assert runtime.native_bf16() is False
+        runtime.native_bf16.cache_clear()
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")
+        assert runtime.native_bf16() is torch.backends.mkldnn.is_available()
+    finally:
+        runtime.native_bf16.cache_clear()
