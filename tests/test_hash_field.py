@@ -205,8 +205,8 @@ def blob64(tmp_path_factory):
 def test_hash_config_learns_a_64px_blob_far_above_a_constant_colour(blob64, tmp_path):
     """The hash preset, shrunk for CI (8 levels, 2^14 rows, 32-wide MLPs, a 32^3 occupancy
     grid): 100 steps of 256 rays through the occupancy grid and deferred colour beat the best
-    constant colour of the test views by more than 6 dB (measured: 21.7 dB against 13.4 dB, in
-    ~13 s on one thread)."""
+    constant colour of the test views by more than 6 dB (measured: 23.5 dB against 13.4 dB, in
+    ~12 s on one thread)."""
     from nerf.evaluate import evaluate_run
     from nerf.train import train
 

@@ -3,8 +3,8 @@
 # for scenes at 400x400 and 800x800, where the dense grid of fast.yaml caps the detail (one voxel
 # per ~4 pixels at 400x400) and its memory grows with the cube of its resolution.
 #
-# Memory of the field with its optimiser: 16 levels x 2 features, 2^19 rows a hashed level,
-# ~11.4 M parameters, ~190 MB (16 bytes a parameter, checked before training starts).
+# Memory of the field with its optimiser: 8 levels x 4 features, 2^19 rows a hashed level,
+# ~11.2 M parameters, ~175 MB (16 bytes a parameter, checked before training starts).
 #
 #   nerf-train hash data.path=data/solids
 seed: 0
@@ -19,15 +19,18 @@ field:
   kind: hash
   separate_fine: false
   hash:
-    n_levels: 16
-    n_features: 2
+    # Half instant-ngp's 16 levels of 2 features, as 8 of 4, and 32-wide MLPs: the same feature
+    # width for half the corner lookups. On 2 cores it took 361 steps in 60 s (16 x 2, 64 wide:
+    # 120-130) and reached 32.8 dB on solids at 100 px against 27.9-28.5.
+    n_levels: 8
+    n_features: 4
     log2_hashmap_size: 19
     base_resolution: 16
     finest_resolution: 1024
     geo_features: 15
-    density_width: 64
+    density_width: 32
     density_depth: 1
-    color_width: 64
+    color_width: 32
     color_depth: 2
     direction_frequencies: 4
     initial_alpha: 1.0e-2
