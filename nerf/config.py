@@ -39,6 +39,7 @@ import yaml
 from nerf import schema
 from nerf.errors import ConfigError
 from nerf.fields.grid import GridFieldOptions
+from nerf.fields.hash import HashFieldOptions
 from nerf.fields.kernels.dispatch import upgrade_legacy_kernel_keys
 from nerf.fields.mlp import NeRFFieldOptions
 from nerf.fields.registry import field_kinds
@@ -100,8 +101,11 @@ class DataConfig:
     ``render.near``/``render.far``/``render.scene_aabb``; the values used go into the run's
     resolved config."""
     max_memory_gb: float = 8.0
-    """Refuse to load a dataset whose in-memory tensors (16 bytes per pixel) need more than this
-    many GiB, or more than the memory available."""
+    """Refuse to load a dataset whose in-memory images (4 bytes a pixel for 8-bit files at their
+    size, 8 for float sources, 16 for downscaled images; ``nerf.data.dataset``) need more than
+    this many GiB, or more than the memory available; and refuse, before anything is allocated,
+    a run whose fields with their optimiser state plus a training step need more
+    (``nerf.train.budget``: 16 bytes a parameter, e.g. ~180 MB for ``fast`` and ``hash``)."""
     split_every: int = 8
     """A nerfstudio ``transforms.json`` without ``train_filenames`` / ``test_filenames`` holds
     out every ``split_every``-th frame (0, 8, 16, ...) for test and validation; the rule used is
@@ -154,6 +158,10 @@ class FieldConfig:
     grid: GridFieldOptions = field(default_factory=GridFieldOptions)
     """Options of the voxel-grid field for ``kind: grid`` (``nerf.fields.grid.GridFieldOptions``);
     its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+    hash: HashFieldOptions = field(default_factory=HashFieldOptions)
+    """Options of the hash-grid field for ``kind: hash`` (``nerf.fields.hash.HashFieldOptions``,
+    instant-ngp's encoding; memory: 16 bytes per parameter with the optimiser, ~190 MB at the
+    defaults); its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
 
 
 @dataclass
@@ -480,7 +488,11 @@ def resolve_config(config: Config, dataset: Dataset) -> Config:
     except ValueError as error:
         raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
     field_config = config.field
-    if "scene_aabb" in changes:  # the grid field covers the scene box
-        grid = dataclasses.replace(field_config.grid, aabb=list(changes["scene_aabb"]))
-        field_config = dataclasses.replace(field_config, grid=grid)
+    if "scene_aabb" in changes:  # the grid and hash fields cover the scene box
+        box = list(changes["scene_aabb"])
+        field_config = dataclasses.replace(
+            field_config,
+            grid=dataclasses.replace(field_config.grid, aabb=box),
+            hash=dataclasses.replace(field_config.hash, aabb=list(box)),
+        )
     return dataclasses.replace(config, render=render, field=field_config)

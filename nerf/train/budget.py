@@ -4,13 +4,15 @@ A size typed one digit too long (``sampling.rays_per_batch=10000000``, ``render.
 ``field.grid.resolution=4096``) would otherwise end in the allocator's traceback -- or in the
 kernel's out-of-memory killer -- minutes into a run. :func:`check_training_memory` and
 :func:`check_render_memory` compare an estimate with the memory the machine has available
-(:func:`nerf.runtime.available_memory_bytes`) and raise a one-line :class:`ConfigError` that
-gives the estimate and names the keys it comes from.
+(:func:`nerf.runtime.available_memory_bytes`) -- a training run also with
+``data.max_memory_gb`` -- and raise a one-line :class:`ConfigError` that gives the estimate and
+names the keys it comes from.
 
 The estimates (float32 throughout, so an upper bound for bf16 runs):
 
 * the fields: every parameter four times -- the value, its gradient and Adam's two moments --
-  for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution;
+  for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution,
+  plus the one-byte-a-row masks of row-sparse tables (the voxel grids, the hash table);
 * a training step: ``sampling.rays_per_batch`` rays times the samples per ray (``render.n_coarse
   + render.n_fine``, or ``occupancy.grid.n_steps``, the marching cap, with an occupancy grid)
   times the bytes one sample keeps for the backward pass (its activations and their gradients,
@@ -46,6 +48,8 @@ MEMORY_FRACTION = 0.8
 PyTorch's caches, the operating system)."""
 _RENDERER_BYTES = 64
 """Per sample, the renderer's own tensors: positions, directions, intervals, alpha, weights."""
+_BYTES_PER_PARAMETER = 16
+"""float32 value, gradient and Adam's two moments."""
 _OCCUPANCY_BYTES_PER_CELL = 5
 """float32 density estimate + bool occupancy."""
 
@@ -53,6 +57,7 @@ _OCCUPANCY_BYTES_PER_CELL = 5
 _SIZE_KEYS = {
     "mlp": ("depth", "width", "head_width", "position_frequencies", "direction_frequencies"),
     "grid": ("resolution", "n_features", "mlp_width", "mlp_depth", "direction_frequencies"),
+    "hash": ("n_levels", "n_features", "log2_hashmap_size", "finest_resolution"),
 }
 """The options of each built-in field kind that its parameter count grows with."""
 
@@ -68,7 +73,18 @@ def field_bytes(config: Config) -> tuple[int, str]:
         f"field.{field.kind}.{name}={getattr(options, name)}" for name in _SIZE_KEYS[field.kind]
     )
     networks = 2 if field.separate_fine else 1
-    return 4 * 4 * n_params * networks, f"{networks} x {n_params:,} parameters ({keys})"
+    need = _BYTES_PER_PARAMETER * n_params + _row_sparse_bytes(field)
+    return need * networks, f"{networks} x {n_params:,} parameters ({keys})"
+
+
+def _row_sparse_bytes(field) -> int:
+    """The ``touched_rows`` masks of row-sparse tables (:mod:`nerf.fields.sparse`), one byte a
+    row."""
+    if field.kind == "grid" and field.grid.sparse_updates:
+        return 2 * field.grid.resolution**3  # the density and the feature table
+    if field.kind == "hash" and field.hash.sparse_updates:
+        return field.hash.table_rows()
+    return 0
 
 
 def samples_per_ray(config: Config) -> tuple[int, str]:
@@ -93,6 +109,17 @@ def bytes_per_sample(config: Config, *, backward: bool) -> int:
         gathered = 8 * (12 + 4 * (1 + grid.n_features))  # corner index + weight + values
         layers = grid.mlp_depth if backward else min(grid.mlp_depth, 2)
         activations = gathered + 4 * layers * grid.mlp_width
+    elif field.kind == "hash":
+        opts = field.hash
+        # The unit point and its encoding (the kernels keep no corner indices), the density
+        # MLP's layers and outputs, the colour MLP's input and layers.
+        encoded = 3 + opts.n_levels * opts.n_features
+        color_in = opts.geo_features + 3 + 6 * opts.direction_frequencies
+        widths = [opts.density_width] * opts.density_depth + [1 + opts.geo_features, color_in]
+        widths += [opts.color_width] * opts.color_depth
+        if not backward:
+            widths = sorted(widths)[-2:]
+        activations = 4 * (encoded + sum(widths))
     else:
         mlp = field.mlp
         encoded = 3 + 6 * mlp.position_frequencies + 3 + 6 * mlp.direction_frequencies
@@ -101,14 +128,18 @@ def bytes_per_sample(config: Config, *, backward: bool) -> int:
     return (2 if backward else 1) * activations + _RENDERER_BYTES
 
 
-def _check(need: int, parts: list[str], advice: str) -> None:
+def _check(need: int, parts: list[str], advice: str, max_gb: float | None = None) -> None:
     available = available_memory_bytes()
-    if available is None or need <= MEMORY_FRACTION * available:
-        return
-    raise ConfigError(
-        f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}) but "
-        f"{format_bytes(available)} is available; {advice}"
-    )
+    if available is not None and need > MEMORY_FRACTION * available:
+        raise ConfigError(
+            f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}) but "
+            f"{format_bytes(available)} is available; {advice}"
+        )
+    if max_gb is not None and need > max_gb * 2**30:
+        raise ConfigError(
+            f"the config needs about {format_bytes(need)} of memory ({'; '.join(parts)}), over "
+            f"data.max_memory_gb={max_gb:g}; {advice} or raise the limit"
+        )
 
 
 def _occupancy_bytes(config: Config) -> tuple[int, list[str]]:
@@ -120,8 +151,9 @@ def _occupancy_bytes(config: Config) -> tuple[int, list[str]]:
 
 
 def check_training_memory(config: Config) -> None:
-    """Raises :class:`ConfigError` when a training run of ``config`` would not fit in memory
-    (see the module for the estimate)."""
+    """Raises :class:`ConfigError` when a training run of ``config`` would need more than
+    ``data.max_memory_gb`` or would not fit in the memory available (see the module for the
+    estimate)."""
     fields, fields_from = field_bytes(config)
     samples, samples_from = samples_per_ray(config)
     rays = config.sampling.rays_per_batch
@@ -140,6 +172,7 @@ def check_training_memory(config: Config) -> None:
         fields + max(step, chunk) + occupancy,
         parts,
         "lower the largest of these",
+        config.data.max_memory_gb,
     )
 
 

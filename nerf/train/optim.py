@@ -13,6 +13,9 @@ backward passes accumulate straight into a persistent ``.grad`` and mark the row
 for the touched rows ``r`` ("lazy" Adam, as TensorFlow's LazyAdam and DVGO's masked Adam: rows
 without gradient keep their moments and do not drift with stale momentum). ``t`` counts the
 optimiser's steps. Parameters without ``touched_rows`` (the colour MLP) get ordinary dense Adam.
+Where the native kernels compiled, a float32 table's update is one pass over its rows in C
+(:func:`nerf.fields.kernels.native.row_sparse_adam_`, the same update; a table whose rows are
+nearly all touched -- a hash table's -- costs a gather and a scatter of every row otherwise).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from nerf.fields.kernels import native
 from nerf.fields.protocol import RadianceField
 from nerf.fields.sparse import is_row_sparse
 
@@ -86,6 +90,19 @@ class RowSparseAdam(torch.optim.Optimizer):
                 t = float(state["step"])
                 bias1, bias2 = 1.0 - b1**t, 1.0 - b2**t
                 m, v = state["exp_avg"], state["exp_avg_sq"]
+                if is_row_sparse(p) and native.row_sparse_adam_(
+                    p.detach(),
+                    p.grad,
+                    m,
+                    v,
+                    p.touched_rows,
+                    step_size=lr / bias1,
+                    betas=(b1, b2),
+                    eps=eps,
+                    bias2=bias2,
+                    weight_decay=wd,
+                ):
+                    continue  # one native pass over the rows (nerf.fields.kernels.native)
                 if is_row_sparse(p):
                     rows = p.touched_rows.nonzero()[:, 0]
                     if rows.numel() == 0:
@@ -142,17 +159,17 @@ def make_optimizer(
 def gradients_finite(loss: torch.Tensor, params: Iterable[torch.Tensor]) -> bool:
     """Whether ``loss`` and every gradient are finite (no NaN, no inf).
 
-    One reduction per parameter (of the touched rows only for row-sparse tables) and one host
-    read: a sum is non-finite exactly when an element is (or, for absurd gradients near the
-    float32 limit, when it overflows -- a step worth skipping too).
+    One reduction per parameter and one host read: a sum is non-finite exactly when an element
+    is (or, for absurd gradients near the float32 limit, when it overflows -- a step worth
+    skipping too). The untouched rows of a row-sparse table's gradient are zero, so its whole
+    buffer is summed: one streaming pass, cheaper than gathering the touched rows of a table
+    most of whose rows a step touches (a hash table's).
     """
     sums = [loss.detach().float().reshape(())]
     for p in params:
         grad = p.grad
         if grad is None:
             continue
-        if is_row_sparse(p):
-            grad = grad.index_select(0, p.touched_rows.nonzero()[:, 0])
         sums.append(grad.sum(dtype=torch.float32))
     return bool(torch.stack(sums).isfinite().all())
 

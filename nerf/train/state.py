@@ -104,9 +104,13 @@ def build_fields(config: Config) -> tuple[RadianceField, RadianceField | None]:
 
 
 def scene_aabb(config: Config) -> list[float]:
-    """The scene box ``[x0, y0, z0, x1, y1, z1]``: ``render.scene_aabb``, else the grid's."""
+    """The scene box ``[x0, y0, z0, x1, y1, z1]``: ``render.scene_aabb``, else the box of the
+    field's options (the grid's for a field kind without one)."""
     box = config.render.scene_aabb
-    return list(box) if box is not None else list(config.field.grid.aabb)
+    if box is not None:
+        return list(box)
+    options = getattr(config.field, config.field.kind, None)
+    return list(getattr(options, "aabb", None) or config.field.grid.aabb)
 
 
 def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
@@ -137,7 +141,7 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
                 images.height, images.width, images.c2w, images.intrinsics
             ).reshape(-1)
             if 0 < int(informative.sum()) < informative.numel():
-                state.ray_pixels = informative.nonzero()[:, 0]
+                state.ray_pixels = pixel_indices(informative)
             state.elapsed += time.perf_counter() - started
     if images is not None and images.valid is not None:
         # A capture's masks: draw only the pixels they keep (and, carved, that meet the hull).
@@ -146,8 +150,16 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
             hull = torch.zeros_like(keep)
             hull[state.ray_pixels] = True
             keep &= hull
-        state.ray_pixels = keep.nonzero()[:, 0]
+        state.ray_pixels = pixel_indices(keep)
     return state
+
+
+def pixel_indices(mask: torch.Tensor) -> torch.Tensor:
+    """Flat indices ``(n,)`` of the true entries of a pixel mask, int32 where they fit: 100
+    views at 800x800 are 64 M pixels, 256 MB of int32 indices at most (int64: twice that, kept
+    for the whole run)."""
+    indices = mask.reshape(-1).nonzero()[:, 0]
+    return indices.int() if mask.numel() < 2**31 else indices
 
 
 def run_progress(config: Config, step: int, elapsed: float) -> float:
@@ -298,9 +310,12 @@ def loop_step(
     return train_step(state, batch, lr), lr
 
 
-def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
+def load_training_data(
+    config: Config, *, validation: bool = True, progress: bool = False
+) -> Dataset:
     """The dataset a run trains on: the training split and, with ``validation``, the validation
-    split (else the test split when that is missing, else none)."""
+    split (else the test split when that is missing, else none); ``progress``: a progress bar
+    while the images load."""
     data = config.data
     return load_dataset(
         data.path,
@@ -310,6 +325,7 @@ def load_training_data(config: Config, *, validation: bool = True) -> Dataset:
         downscale=data.downscale,
         max_memory_gb=data.max_memory_gb,
         split_every=data.split_every,
+        progress=progress,
     )
 
 
