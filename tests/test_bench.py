@@ -317,5 +317,7 @@ def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
         assert row["efficiency"] == pytest.approx(1 / (row["variance_per_sample"] * per_path), 1e-2)
     assert [v["preset"] for v in renderer["presets"]] == ["solids"]
     assert "## Reference renderer" in (tmp_path / "bench.md").read_text()
-    assert main(["--renderer", "--renderer-presets", "nope", "--out", str(tmp_path)]) == 2
+    out = tmp_path / "bad"
+    assert main(["--renderer", "--renderer-presets", "nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
+    assert not out.exists()  # refused before anything is measured or written

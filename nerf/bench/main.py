@@ -229,6 +229,12 @@ def _bench(args: argparse.Namespace) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     plan = _plan(args)
+    presets = [p.strip() for p in args.renderer_presets.split(",") if p.strip()]
+    if args.renderer:
+        from nerf.scene.description import load_scene_description
+
+        for preset in presets:  # a bad name or file fails before anything is measured
+            load_scene_description(find_preset(preset, "scenes"))
     from nerf.evaluate import noise_psnr_ceiling
 
     seconds_of = {
@@ -246,9 +252,6 @@ def _bench(args: argparse.Namespace) -> int:
         set_memory_retention(True)  # as in training (train.retain_memory)
         report["roofline"], report["fields"] = micro_benchmarks(args.quick)
     if args.renderer:
-        presets = [p.strip() for p in args.renderer_presets.split(",") if p.strip()]
-        for preset in presets:
-            find_preset(preset, "scenes")  # a bad name fails before anything is measured
         job = (args.quick, presets)
         report["renderer"] = _run_renderer(job) if args.isolate else renderer_benchmarks(*job)
         _write(report, args.out)
