@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from nerf import distributed
 from nerf.errors import ConfigError, RunAborted, UserError
 from nerf.resources import find_preset, preset_names
 
@@ -65,11 +66,26 @@ def _fail(prog: str, error: BaseException | str) -> int:
     return EXIT_USAGE
 
 
-def _run(prog: str, body: Callable[[], int]) -> int:
+def _run(prog: str, body: Callable[[], int], *, sharded: bool = False) -> int:
     """Runs ``body``, mapping bad input and unwritable outputs to exit status 2, a run stopped
-    part-way (:class:`~nerf.errors.RunAborted`) to 3 and Ctrl-C to 130."""
+    part-way (:class:`~nerf.errors.RunAborted`) to 3 and Ctrl-C to 130.
+
+    Under ``torchrun`` a ``sharded`` command joins the job (:func:`nerf.distributed.job`);
+    others refuse to run as copies racing on one output. Rank 0 alone prints a job's error.
+    """
     try:
-        return body()
+        world_size = distributed.launched_world_size()
+        if world_size > 1 and not sharded:
+            raise UserError(
+                f"{prog} does not run on several processes (WORLD_SIZE={world_size}); run it "
+                "without torchrun (torchrun: nerf-make-scene, nerf-train, nerf-eval)"
+            )
+        with distributed.job():
+            return body()
+    except distributed.RankFailed as error:
+        if not error.quiet:
+            _fail(prog, error)
+        return EXIT_FAILED if error.kind == "aborted" else EXIT_USAGE
     except UserError as error:
         return _fail(prog, error)
     except RunAborted as error:
@@ -140,6 +156,8 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         config_path, out = _resolve_train_args(args)
         config = load_config(config_path, args.overrides)
         result = train(config, out, resume=args.resume)
+        if not distributed.current().is_main:  # rank 0 reports for the job
+            return {"interrupted": EXIT_INTERRUPTED, "diverged": EXIT_FAILED}.get(result.status, 0)
         if result.status == "interrupted":
             print(
                 f"nerf-train: stopped at step {result.step}; continue with: "
@@ -161,7 +179,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         )
         return 0
 
-    return _run("nerf-train", body)
+    return _run("nerf-train", body, sharded=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -461,18 +479,18 @@ def make_scene_main(argv: Sequence[str] | None = None) -> int:
             spp=args.spp,
             views=views or None,
             overwrite=args.overwrite,
-            progress=not args.quiet,
+            progress=not args.quiet and distributed.current().is_main,
             layout=args.layout,
             workers=args.workers,
         )
-        if not args.quiet:
+        if not args.quiet and distributed.current().is_main:
             print(
                 f"nerf-make-scene: wrote {out} in {time.perf_counter() - start:.1f} s",
                 file=sys.stderr,
             )
         return 0
 
-    return _run("nerf-make-scene", body)
+    return _run("nerf-make-scene", body, sharded=True)
 
 
 def bench_main(argv: Sequence[str] | None = None) -> int:

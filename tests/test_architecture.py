@@ -16,7 +16,7 @@ from conftest import REPO
 PACKAGE = REPO / "nerf"
 
 STAGES = [
-    ("nerf.errors", "nerf.runtime", "nerf.resources", "nerf.schema"),
+    ("nerf.errors", "nerf.runtime", "nerf.resources", "nerf.schema", "nerf.distributed"),
     ("nerf.io", "nerf.cameras", "nerf.distortion", "nerf.metrics"),
     ("nerf.fields", "nerf.reference"),
     ("nerf.render", "nerf.scene"),

@@ -336,9 +336,9 @@ def test_two_trainings_in_one_folder_one_runs_the_other_is_refused(blob_dataset,
 
 def _poison_gradients(monkeypatch, steps: set[int]) -> None:
     """NaN gradients at the given steps (1-based): a hook on every parameter of the fields."""
-    import nerf.train.loop as loop
+    import nerf.train.ranks as ranks
 
-    create = loop.create_state
+    create = ranks.create_state
 
     def create_poisoned(config, images=None):
         state = create(config, images)
@@ -350,7 +350,7 @@ def _poison_gradients(monkeypatch, steps: set[int]) -> None:
             param.register_hook(hook)
         return state
 
-    monkeypatch.setattr(loop, "create_state", create_poisoned)
+    monkeypatch.setattr(ranks, "create_state", create_poisoned)
 
 
 def test_a_nan_gradient_is_skipped_and_counted(blob_dataset, tmp_path, capsys, monkeypatch):

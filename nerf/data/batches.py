@@ -8,6 +8,7 @@ import torch
 
 from nerf.cameras import Rays, rays_for_pixels
 from nerf.data.dataset import ImageSet, composite
+from nerf.render.shards import RandomSource, randint, uniform
 
 __all__ = ["RayBatch", "sample_ray_batch"]
 
@@ -34,7 +35,7 @@ class RayBatch:
 def sample_ray_batch(
     images: ImageSet,
     n_rays: int,
-    generator: torch.Generator,
+    generator: RandomSource,
     *,
     crop_fraction: float | None = None,
     cameras: torch.Tensor | None = None,
@@ -62,21 +63,21 @@ def sample_ray_batch(
     n, height, width = len(images), images.height, images.width
     cameras = images.camera_tensor() if cameras is None else cameras
     if (crop_fraction is None or crop_fraction >= 1.0) and pixels is not None:
-        flat = pixels[torch.randint(pixels.numel(), (n_rays,), generator=generator)]
+        flat = pixels[randint(generator, pixels.numel(), n_rays)]
         index, pixel = flat // (height * width), flat % (height * width)
         rows, cols = pixel // width, pixel % width
     elif crop_fraction is None or crop_fraction >= 1.0:
-        flat = torch.randint(n * height * width, (n_rays,), generator=generator)
+        flat = randint(generator, n * height * width, n_rays)
         index, pixel = flat // (height * width), flat % (height * width)
         rows, cols = pixel // width, pixel % width
     else:
         crop_h = max(1, round(height * crop_fraction))
         crop_w = max(1, round(width * crop_fraction))
         top, left = (height - crop_h) // 2, (width - crop_w) // 2
-        flat = torch.randint(n * crop_h * crop_w, (n_rays,), generator=generator)
+        flat = randint(generator, n * crop_h * crop_w, n_rays)
         index, pixel = flat // (crop_h * crop_w), flat % (crop_h * crop_w)
         rows, cols = top + pixel // crop_w, left + pixel % crop_w
-    offsets = torch.rand(n_rays, 2, generator=generator) if jitter else None
+    offsets = uniform(generator, n_rays, 2) if jitter else None
     rays = rays_for_pixels(images.c2w[index], cameras[index], rows, cols, offsets)
     rgb, alpha = images.pixels_at(index, rows, cols)
     return RayBatch(rays, rgb, alpha)

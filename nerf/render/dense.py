@@ -24,6 +24,7 @@ import torch
 
 from nerf.cameras import Rays, ray_aabb_intersect
 from nerf.render.sampling import hierarchical_samples, interval_midpoints, stratified_samples
+from nerf.render.shards import uniform
 
 __all__ = [
     "BACKGROUNDS",
@@ -173,7 +174,7 @@ def background_color(
         if background == "black":
             return torch.zeros(n_rays, 3, dtype=dtype, device=device)
         if background == "random":
-            return torch.rand(n_rays, 3, generator=generator, dtype=dtype, device=device)
+            return uniform(generator, n_rays, 3, dtype=dtype, device=device)
         raise ValueError(
             f"unknown background {background!r}; use 'white', 'black', 'random' or an RGB triple"
         )

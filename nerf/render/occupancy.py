@@ -35,6 +35,7 @@ from nerf.render.packed import (
     PackedSamples,
     prune_mask,
 )
+from nerf.render.shards import uniform
 
 __all__ = [
     "OccupancyGrid",
@@ -379,7 +380,7 @@ class OccupancyGrid(nn.Module):
         if generator is None:
             u = torch.full((n_rays,), 0.5, device=device)
         else:
-            u = 1.0 - torch.rand(n_rays, generator=generator, device=device)  # (0, 1]
+            u = 1.0 - uniform(generator, n_rays, device=device)  # (0, 1]
         # Interior edges t0 + (k + u) step < t1 for k < m; m + 1 intervals per non-empty ray.
         length = (t1 - t0).clamp_min(0.0)
         m = torch.ceil(length / step - u).clamp_min(0).long()

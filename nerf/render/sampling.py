@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from nerf.render.shards import uniform
+
 __all__ = [
     "hierarchical_samples",
     "interval_midpoints",
@@ -115,7 +117,7 @@ def stratified_samples(
     forward, inverse = _spacing_fns(spacing)
     s = forward(edges)
     half = 0.5 * (s[:, 1:2] - s[:, 0:1])  # (n_rays, 1), signed for disparity
-    u = torch.rand(s.shape[0], n_samples - 1, generator=generator, dtype=dtype, device=s.device)
+    u = uniform(generator, s.shape[0], n_samples - 1, dtype=dtype, device=s.device)
     s_inner = s[:, 1:-1] + (2.0 * u - 1.0) * half
     inner = inverse(s_inner)
     return torch.cat([edges[:, :1], inner, edges[:, -1:]], dim=-1)
@@ -171,9 +173,7 @@ def sample_pdf(
         u = (offsets + 0.5) / n_samples
         u = u.expand(n_rays, n_samples).contiguous()
     else:
-        jitter = torch.rand(
-            n_rays, n_samples, generator=generator, dtype=weights.dtype, device=weights.device
-        )
+        jitter = uniform(generator, n_rays, n_samples, dtype=weights.dtype, device=weights.device)
         u = (offsets + jitter) / n_samples
     idx = torch.searchsorted(cdf, u, right=True).clamp(1, n_intervals)  # (n_rays, n_samples)
     cdf_lo, cdf_hi = cdf.gather(1, idx - 1), cdf.gather(1, idx)

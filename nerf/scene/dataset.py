@@ -41,13 +41,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from nerf import distributed
 from nerf import io as nerf_io
 from nerf.cameras import Intrinsics, Rays, pixel_rays
 from nerf.errors import DatasetError
 
 from .procedural import derive_seed
 from .rig import SPLITS, Rig
-from .workers import fork_available, map_views
+from .workers import fork_available, shard_views
 
 __all__ = [
     "LAYOUTS",
@@ -372,14 +373,23 @@ def write_dataset(
             dataset, if any, is untouched.
     """
     out_dir = Path(out_dir).absolute()
-    _check_destination(out_dir, overwrite)
-    try:
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise DatasetError(f"{out_dir}: cannot create its parent folder: {error}") from None
+    group = distributed.current()
+
+    def check() -> None:
+        if not group.is_main:
+            return  # rank 0 alone writes, into its own file system
+        _check_destination(out_dir, overwrite)
+        try:
+            out_dir.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise DatasetError(f"{out_dir}: cannot create its parent folder: {error}") from None
+        if layout not in LAYOUTS:
+            raise DatasetError(
+                f"{out_dir}: layout must be one of {', '.join(LAYOUTS)}, got {layout!r}"
+            )
+
+    distributed.agree(check, "checking the destination")
     start = time.perf_counter()
-    if layout not in LAYOUTS:
-        raise DatasetError(f"{out_dir}: layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     split_times = dict.fromkeys(SPLITS, 0.0)
     transforms = {split: _transforms(rig, split, aabb) for split in SPLITS}
     tasks = [(split, index) for split in SPLITS for index in range(len(rig.splits[split]))]
@@ -400,13 +410,20 @@ def write_dataset(
         )
         return images, time.perf_counter() - view_start
 
+    processes = group.world_size * (min(workers, len(tasks)) if fork_available() else 1)
+    if not group.is_main:
+        with contextlib.closing(shard_views(render_task, tasks, workers)) as results:
+            for _ in results:
+                pass  # rank 0 receives the views
+        distributed.barrier("waiting for rank 0 to write the dataset")
+        return out_dir
     with nerf_io.atomic_folder(out_dir) as temp:
         for split in SPLITS:
             (temp / split).mkdir()
         bar = tqdm(total=len(tasks), unit="view", disable=not progress, dynamic_ncols=True)
-        bar.set_description(f"rendering ({min(workers, len(tasks))} process(es))")
+        bar.set_description(f"rendering ({processes} process(es))")
         n_rays = 0
-        results = map_views(render_task, tasks, workers)
+        results = shard_views(render_task, tasks, workers)
         with bar, contextlib.closing(results):
             for (split, index), (images, seconds) in results:
                 write_view(temp / split, f"r_{index}", images)
@@ -431,12 +448,14 @@ def write_dataset(
             "aabb": [list(map(float, aabb[0])), list(map(float, aabb[1]))],
             "wall_time_s": round(time.perf_counter() - start, 3),
             "render_time_s": {s: round(t, 3) for s, t in split_times.items()},
-            "render_processes": min(workers, len(tasks)) if fork_available() else 1,
+            "render_processes": processes,
+            **group.describe(),
             "rays_per_s": round(n_rays / max(render_wall, 1e-9), 1),
             "versions": _versions(),
             **(metadata or {}),
         }
         (temp / MANIFEST).write_text(json.dumps(manifest, indent=2, default=_json_default) + "\n")
+    distributed.barrier("waiting for rank 0 to write the dataset")
     return out_dir
 
 

@@ -33,9 +33,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from nerf.errors import RunAborted
+from nerf import distributed
+from nerf.errors import RunAborted, UserError
 
-__all__ = ["available_workers", "fork_available", "map_views"]
+__all__ = ["available_workers", "fork_available", "map_views", "shard_views"]
 
 Task = tuple[Any, ...]
 
@@ -49,11 +50,14 @@ def fork_available() -> bool:
 
 
 def available_workers() -> int:
-    """The CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    """The CPU cores this process may run on (its affinity mask, not the machine's count),
+    shared among the processes ``torchrun`` started on this machine (``LOCAL_WORLD_SIZE``)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # no sched_getaffinity (macOS)
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    local = os.environ.get("LOCAL_WORLD_SIZE", "1")
+    return max(1, cores // max(1, int(local) if local.isdigit() else 1))
 
 
 def _convert(value: Any, leaf: Callable[[Any], Any]) -> Any:
@@ -141,3 +145,58 @@ def map_views(
                 process.terminate()
         executor.shutdown(wait=True, cancel_futures=True)
         _TASK_FN = None
+
+
+def shard_views(
+    fn: Callable[[Task], Any], tasks: Iterable[Task], workers: int
+) -> Iterator[tuple[Task, Any]]:
+    """:func:`map_views` across the ranks of a ``torchrun`` job: rank ``r`` renders tasks
+    ``r, r + W, r + 2W, ...`` (on ``workers`` local processes) and rank 0 receives every
+    ``(task, result)``; the other ranks yield nothing.
+
+    Results travel in rounds of one per rank (gloo, pickled numpy). An error while rendering on
+    any rank is sent in its place, and every rank then raises
+    :class:`~nerf.distributed.RankFailed` with that rank's message, so no rank waits for results
+    that never come. Outside a ``torchrun`` job this is :func:`map_views`.
+    """
+    group = distributed.current()
+    if not group.distributed:
+        yield from map_views(fn, tasks, workers)
+        return
+    tasks = list(tasks)
+    mine = tasks[group.rank :: group.world_size]
+    rounds = -(-len(tasks) // group.world_size)
+    local = map_views(fn, mine, workers)
+    try:
+        for _ in range(rounds):
+            payload: tuple[Any, ...] | None = None
+            failure: BaseException | None = None
+            try:
+                item = next(local, None)
+                if item is not None:
+                    payload = ("ok", item[0], _to_numpy(item[1]))
+            except (UserError, RunAborted) as error:
+                payload = ("user" if isinstance(error, UserError) else "aborted", str(error))
+            except Exception as error:  # a bug: its traceback is printed by this rank
+                payload, failure = ("aborted", f"{type(error).__name__}: {error}"), error
+            gathered = distributed.gather_object(payload, "gathering rendered views")
+            status = None
+            if gathered is not None:
+                status = next(
+                    ((rank, p) for rank, p in enumerate(gathered) if p and p[0] != "ok"), None
+                )
+            status = distributed.broadcast_object(status, "agreeing on the rendered views")
+            if status is not None:
+                rank, (kind, message) = status
+                if failure is not None:
+                    raise failure
+                raise distributed.RankFailed(
+                    f"rank {rank}: {message}", rank, kind, quiet=not group.is_main
+                )
+            for p in gathered or ():
+                if p is not None:
+                    yield p[1], _to_torch(p[2])
+    finally:
+        close = getattr(local, "close", None)
+        if close is not None:
+            close()

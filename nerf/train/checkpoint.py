@@ -43,6 +43,7 @@ def save_checkpoint(state: TrainState, path: str | os.PathLike) -> None:
         "step": state.step,
         "elapsed": state.elapsed,
         "skipped_steps": state.skipped_steps,
+        "world_size": state.world_size,
         "coarse": state.coarse.state_dict(),
         "fine": None if state.fine is None else state.fine.state_dict(),
         "optimizer": state.optimizer.state_dict(),

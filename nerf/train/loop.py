@@ -8,6 +8,7 @@ optimiser and the generator, so it continues exactly where the checkpoint was ta
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import math
 import os
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from nerf import distributed
 from nerf.config import Config, config_to_dict, resolve_config, save_config
 from nerf.data import Dataset, ImageSet
 from nerf.errors import ConfigError, RunAborted, RunFolderError, UserError
@@ -30,7 +32,15 @@ from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
 from nerf.train.budget import check_training_memory
-from nerf.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_state, save_checkpoint
+from nerf.train.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from nerf.train.ranks import (
+    STOP_GRACE_S,
+    agree_clock,
+    check_same_config,
+    create_replica,
+    follow,
+    silent,
+)
 from nerf.train.run import (
     MetricsLog,
     RunLock,
@@ -48,9 +58,9 @@ from nerf.train.run import (
 )
 from nerf.train.state import (
     TrainState,
-    create_state,
     load_training_data,
     loop_step,
+    parameters_finite,
     run_progress,
     trainer_settings,
 )
@@ -169,11 +179,6 @@ class LearningCheck:
             self.echo(f"warning: {message}")
 
 
-def parameters_finite(state: TrainState) -> bool:
-    """Whether every parameter of the fields is finite (checked before each checkpoint)."""
-    return all(bool(p.detach().isfinite().all()) for p in state.parameters())
-
-
 def train(
     config: Config,
     run_dir: str | os.PathLike,
@@ -201,34 +206,61 @@ def train(
         nerf.errors.UserError: bad input (config, dataset, images, run folder).
     """
     run_dir = Path(run_dir)
+    group = distributed.current()
     echo = echo or (lambda message: print(message, file=sys.stderr))
-    if config.logging.tensorboard:
-        if importlib.util.find_spec("tensorboard") is None:
-            raise ConfigError(
-                "logging.tensorboard=true needs the tensorboard package (pip install tensorboard)"
-            )
-    check_training_memory(config)
-    check_run_folder_path(run_dir)
-    dataset = load_training_data(config, progress=config.logging.progress_bar)
-    config = resolve_config(config, dataset)
+    if not group.is_main:
+        echo = silent  # rank 0 speaks for the job
+
+    def setup() -> tuple[Dataset, Config]:
+        if config.logging.tensorboard:
+            if importlib.util.find_spec("tensorboard") is None:
+                raise ConfigError(
+                    "logging.tensorboard=true needs the tensorboard package (pip install "
+                    "tensorboard)"
+                )
+        check_training_memory(config)
+        if group.is_main:
+            check_run_folder_path(run_dir)
+        progress = config.logging.progress_bar and group.is_main
+        dataset = load_training_data(config, progress=progress)
+        return dataset, resolve_config(config, dataset)
+
+    dataset, config = distributed.agree(setup, "loading the dataset")
+    check_same_config(config)
+    if not group.is_main:
+        status, state = follow(config, dataset, run_dir, on_step)
+        return TrainResult(run_dir, status, state.step, state.elapsed, None, None, state)
     created = not run_dir.exists()
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise RunFolderError(
-            f"{run_dir}: cannot create the run folder ({error.strerror})"
-        ) from None
-    try:
-        with RunLock(run_dir):
-            resume = prepare_run_folder(run_dir, resume, echo)
-            checkpoint = load_checkpoint(run_dir / CHECKPOINT_NAME) if resume else None
+        with contextlib.ExitStack() as folder:
+
+            def open_folder() -> tuple[bool, dict | None]:
+                try:
+                    run_dir.mkdir(parents=True, exist_ok=True)
+                except OSError as error:
+                    raise RunFolderError(
+                        f"{run_dir}: cannot create the run folder ({error.strerror})"
+                    ) from None
+                folder.enter_context(RunLock(run_dir))
+                resuming = prepare_run_folder(run_dir, resume, echo)
+                return resuming, load_checkpoint(run_dir / CHECKPOINT_NAME) if resuming else None
+
+            resume, checkpoint = distributed.agree(open_folder, "opening the run folder")
+            distributed.broadcast_object(checkpoint, "sending the checkpoint")
             with trainer_settings(config):
-                state = create_state(config, dataset.train)
                 if checkpoint is not None:
                     differences = config_differences(checkpoint["config"], config_to_dict(config))
                     if differences:
                         echo(f"resuming with a changed config: {', '.join(differences)}")
-                    restore_state(state, checkpoint, str(run_dir / CHECKPOINT_NAME))
+                    made_on = int(checkpoint.get("world_size", 1))
+                    if made_on != group.world_size:
+                        echo(
+                            f"resuming a run trained on {made_on} process(es) on "
+                            f"{group.world_size}: the global batch stays sampling.rays_per_batch, "
+                            "so it continues as it would have (up to the order of floating-point "
+                            "sums)"
+                        )
+                state = create_replica(config, dataset, checkpoint, run_dir)
                 # From here on the folder is this run's: leftovers of killed writers go.
                 remove_stale_temporaries(run_dir)
                 if checkpoint is not None:
@@ -241,7 +273,7 @@ def train(
                 except OSError as error:
                     raise RunAborted(_io_failure(error, run_dir, state)) from None
     except UserError:
-        if created and not any(run_dir.iterdir()):
+        if created and run_dir.is_dir() and not any(run_dir.iterdir()):
             run_dir.rmdir()  # a folder this call made for nothing
         raise
 
@@ -272,6 +304,7 @@ def _loop(
     info = {
         "status": "running",
         "seed": config.seed,
+        **distributed.current().describe(),
         "environment": environment_info(),
         "dataset": dataset_summary(dataset),
         "started_at_step": state.step,
@@ -307,16 +340,18 @@ def _loop(
     n_rays = config.sampling.rays_per_batch
 
     try:
-        with StopRequest(echo if bar is None else bar.write) as stop:
+        grace = STOP_GRACE_S if state.sync is not None else 0.0
+        stopping = False
+        with StopRequest(echo if bar is None else bar.write, grace_seconds=grace) as stop:
             while True:
                 progress = run_progress(config, state.step, state.elapsed)
                 if progress >= 1.0:
                     break
-                if stop.requested:
+                if stop.requested if state.sync is None else stopping:
                     status = "interrupted"
                     break
                 terms, lr = loop_step(state, images, cameras)
-                state.elapsed = time.perf_counter() - clock_origin
+                stopping = agree_clock(state, time.perf_counter() - clock_origin, stop.requested)
                 interval_steps += 1
                 if state.bad_streak:
                     if state.bad_streak == 1 or state.bad_streak == config.train.max_bad_steps:

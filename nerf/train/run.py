@@ -21,6 +21,7 @@ import re
 import shutil
 import signal
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -50,17 +51,23 @@ __all__ = [
 
 
 class StopRequest:
-    """SIGINT sets a flag that the loop checks between steps; a second Ctrl-C aborts at once."""
+    """SIGINT sets a flag that the loop checks between steps; a second Ctrl-C aborts at once
+    (one within ``grace_seconds`` of the first counts as the same request)."""
 
-    def __init__(self, announce: Callable[[str], None]) -> None:
+    def __init__(self, announce: Callable[[str], None], grace_seconds: float = 0.0) -> None:
         self.requested = False
         self._announce = announce
         self._previous = None
+        self._grace = grace_seconds
+        self._first = 0.0
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
+            if time.monotonic() - self._first < self._grace:
+                return
             raise KeyboardInterrupt
         self.requested = True
+        self._first = time.monotonic()
         self._announce("Ctrl-C: saving a checkpoint after this step (press again to abort)")
 
     def __enter__(self) -> StopRequest:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from nerf import distributed
 from nerf.config import Config
 from nerf.data import Dataset, ImageSet, RayBatch, load_dataset, sample_ray_batch
 from nerf.fields.protocol import RadianceField
@@ -27,8 +28,10 @@ from nerf.fields.registry import build_field
 from nerf.losses import LossTerms, nerf_loss
 from nerf.render.image import density_fn, render_batch
 from nerf.render.occupancy import OccupancyGrid
+from nerf.render.shards import RandomSource, RayShard
 from nerf.runtime import set_memory_retention
 from nerf.train.optim import discard_gradients, gradients_finite, make_optimizer
+from nerf.train.parallel import GradientSync
 
 __all__ = [
     "TrainState",
@@ -38,6 +41,8 @@ __all__ = [
     "load_training_data",
     "loop_step",
     "next_batch",
+    "parameters_finite",
+    "ray_source",
     "run_progress",
     "scene_aabb",
     "train_step",
@@ -69,6 +74,9 @@ class TrainState:
         ray_pixels: flat indices of the training pixels whose rays can meet a cell the alpha
             masks did not carve; batches are drawn from these (the others render the background
             exactly and carry no gradient). ``None``: all pixels. Derived from the dataset.
+        rank, world_size: this process's place in a data-parallel job (``0, 1``: alone); it
+            renders its rows of every global batch (:mod:`nerf.train.parallel`).
+        sync: sums the ranks' gradients after each backward pass (``None`` when alone).
     """
 
     config: Config
@@ -84,6 +92,9 @@ class TrainState:
     ray_pixels: torch.Tensor | None = None
     skipped_steps: int = 0
     bad_streak: int = 0
+    rank: int = 0
+    world_size: int = 1
+    sync: GradientSync | None = None
 
     def fields(self) -> tuple[RadianceField, RadianceField | None]:
         return self.coarse, self.fine
@@ -133,6 +144,9 @@ def create_state(config: Config, images: ImageSet | None = None) -> TrainState:
     if config.occupancy.enabled:
         occupancy = OccupancyGrid(scene_aabb(config), config.occupancy.grid)
     state = TrainState(config, coarse, fine, optimizer, generator, occupancy)
+    group = distributed.current()
+    if group.distributed:
+        state.rank, state.world_size, state.sync = group.rank, group.world_size, GradientSync()
     if occupancy is not None and config.occupancy.grid.mask_carving and images is not None:
         if images.has_alpha:
             started = time.perf_counter()
@@ -199,15 +213,26 @@ def next_batch(
     """
     sampling = state.config.sampling
     crop = sampling.precrop_fraction if state.step < sampling.precrop_steps else None
+    source = ray_source(state)
     return sample_ray_batch(
         images,
-        sampling.rays_per_batch,
-        state.generator,
+        source.n_rays if isinstance(source, RayShard) else sampling.rays_per_batch,
+        source,
         crop_fraction=crop,
         cameras=images.camera_tensor() if cameras is None else cameras,
         pixels=state.ray_pixels,
         jitter=sampling.pixel_jitter,
     )
+
+
+def ray_source(state: TrainState) -> RandomSource:
+    """Where the per-ray random numbers of a step come from: the training generator, or in a
+    data-parallel job this rank's rows of the global batch drawn from it
+    (:class:`~nerf.render.shards.RayShard`)."""
+    if state.world_size == 1:
+        return state.generator
+    total = state.config.sampling.rays_per_batch
+    return RayShard.of_rank(state.generator, total, state.rank, state.world_size)
 
 
 def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
@@ -252,7 +277,7 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
         bf16=config.train.bf16,
         occupancy=state.occupancy,
         marching=config.occupancy,
-        generator=state.generator,
+        generator=ray_source(state),
     )
     if state.occupancy is not None:
         state.samples += len(output.samples)
@@ -262,11 +287,21 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
     terms = nerf_loss(
         output, target, kind=config.train.loss, coarse_weight=config.train.coarse_loss_weight
     )
+    baseline = floor_mse(target.detach(), output.background)
     total = terms.total
+    if state.sync is not None:
+        # This rank's share of the global mean; the regularisers are summed W times.
+        share = len(batch.rays) / state.config.sampling.rays_per_batch
+        terms = LossTerms(*(t * share for t in (*_values(terms), baseline)))
+        baseline, total = terms.baseline_mse, terms.total
     if state.coarse.regularized:
-        total = total + state.coarse.regularization(state.regularized_vertices)
+        regularization = state.coarse.regularization(state.regularized_vertices)
+        total = total + regularization / state.world_size
     total.backward()
     state.step += 1
+    if state.sync is not None:
+        terms = state.sync.reduce(state.parameters(), terms)
+        baseline, total = terms.baseline_mse, terms.total
     if not gradients_finite(total, state.parameters()):
         # A NaN or inf would poison every parameter it reaches through Adam: no update.
         discard_gradients(state.optimizer)
@@ -283,8 +318,17 @@ def train_step(state: TrainState, batch: RayBatch, lr: float) -> LossTerms:
         terms.fine.detach(),
         terms.coarse.detach(),
         terms.mse_fine,
-        floor_mse(target.detach(), output.background),
+        baseline,
     )
+
+
+def _values(terms: LossTerms) -> tuple[torch.Tensor, ...]:
+    return terms.total, terms.fine, terms.coarse, terms.mse_fine
+
+
+def parameters_finite(state: TrainState) -> bool:
+    """Whether every parameter of the fields is finite (checked before each checkpoint)."""
+    return all(bool(p.detach().isfinite().all()) for p in state.parameters())
 
 
 def floor_mse(target: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
