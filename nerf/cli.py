@@ -207,22 +207,9 @@ def _eval_parser() -> argparse.ArgumentParser:
 
 
 def _print_report(report: dict) -> None:
-    mean = report["mean"]
-    print(
-        f"{report['split']}: PSNR {mean['psnr']:.2f} dB, SSIM {mean['ssim']:.4f} over "
-        f"{report['n_views']} views (best constant colour: "
-        f"{report['baseline_constant_colour_psnr']:.2f} dB"
-        + (
-            ""
-            if report.get("noise_ceiling_psnr") is None
-            else f", ground-truth noise ceiling: {report['noise_ceiling_psnr']:.2f} dB"
-        )
-        + f"); report {report['path']}"
-    )
-    if report.get("geometry") is not None:
-        from nerf.geometry.evaluation import summary_line
+    from nerf.evaluate import report_summary
 
-        print(summary_line(report["geometry"]))
+    print(report_summary(report))
 
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
@@ -232,17 +219,19 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     def body() -> int:
         from nerf.evaluate import evaluate_run
 
+        progress = not args.quiet and distributed.current().is_main
         report = evaluate_run(
             args.run_dir,
             args.split,
             max_views=args.max_views,
             video_frames=args.video_frames,
-            progress=not args.quiet,
+            progress=progress,
         )
-        _print_report(report)
+        if report:  # rank 0's (the other ranks rendered their share)
+            _print_report(report)
         return 0
 
-    return _run("nerf-eval", body)
+    return _run("nerf-eval", body, sharded=True)
 
 
 # --------------------------------------------------------------------------------------------

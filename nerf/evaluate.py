@@ -28,17 +28,19 @@ density), or says why it cannot (:func:`nerf.geometry.evaluate_geometry`).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from nerf.cameras import orbit_poses, pixel_rays
+from nerf import distributed
+from nerf.cameras import Rays, orbit_poses, pixel_rays
 from nerf.config import MAX_VIDEO_FRAMES, Config, config_to_dict, load_config
 from nerf.data import ImageSet, load_split
 from nerf.data.layouts import IMAGE_SUFFIXES, split_source
@@ -59,6 +61,7 @@ from nerf.metrics import psnr
 from nerf.render.dense import background_color
 from nerf.render.image import render_image
 from nerf.runtime import environment_info
+from nerf.scene.workers import shard_views
 from nerf.train.budget import check_render_memory
 from nerf.train.checkpoint import load_trained
 
@@ -68,6 +71,7 @@ __all__ = [
     "metrics_path",
     "noise_psnr_ceiling",
     "orbit_cameras",
+    "report_summary",
 ]
 
 _ERROR_VMAX = 0.25
@@ -195,22 +199,32 @@ def evaluate_run(
         raise ConfigError(f"--max-views must be >= 1, got {max_views}")
     if video_frames is not None and not 0 <= video_frames <= MAX_VIDEO_FRAMES:
         raise ConfigError(f"--video-frames must be in 0..{MAX_VIDEO_FRAMES}, got {video_frames}")
-    config = _load_run_config(run_dir)
-    check_render_memory(config)
-    split = split or config.data.test_split
-    images = load_split(
-        config.data.path,
-        split,
-        downscale=config.data.downscale,
-        max_memory_gb=config.data.max_memory_gb,
-        split_every=config.data.split_every,
-    )
-    coarse, fine, occupancy, step = load_trained(run_dir, config)
+
+    def setup() -> tuple[Config, str, ImageSet, tuple]:
+        config = _load_run_config(run_dir)
+        check_render_memory(config)
+        chosen = split or config.data.test_split
+        images = load_split(
+            config.data.path,
+            chosen,
+            downscale=config.data.downscale,
+            max_memory_gb=config.data.max_memory_gb,
+            split_every=config.data.split_every,
+        )
+        return config, chosen, images, load_trained(run_dir, config)
+
+    config, split, images, trained = distributed.agree(setup, "loading the run")
+    coarse, fine, occupancy, step = trained
     eval_cfg = config.eval
     max_views = eval_cfg.max_views if max_views is None else max_views
     n_views = len(images) if max_views is None else min(max_views, len(images))
     n_frames = eval_cfg.video_frames if video_frames is None else video_frames
     final_dir = run_dir / "eval" / split
+    if not distributed.current().is_main:  # render this rank's share of the views for rank 0
+        _evaluate(
+            run_dir, config, split, images, trained, n_views, n_frames, None, None, False, echo
+        )
+        return {}
     try:
         final_dir.parent.mkdir(exist_ok=True)
     except OSError as error:
@@ -235,6 +249,37 @@ def evaluate_run(
     return report
 
 
+def _orbit(config: Config, images: ImageSet, n_frames: int) -> torch.Tensor:
+    """The orbit video's cameras, around the scene box's centre (else the origin)."""
+    target = (0.0, 0.0, 0.0)
+    if config.render.scene_aabb is not None:
+        box = torch.tensor(config.render.scene_aabb, dtype=torch.float64)
+        target = tuple(float(v) for v in 0.5 * (box[:3] + box[3:]))
+    return orbit_cameras(images, n_frames, target) if n_frames else torch.empty(0, 4, 4)
+
+
+def _orbit_rays(images: ImageSet, c2w: torch.Tensor) -> Callable[[], Rays]:
+    return lambda: pixel_rays(images.intrinsics[0], c2w)
+
+
+def _rendered(
+    coarse, fine, config: Config, options: dict, ray_sets: list[Callable[[], Rays]]
+) -> Iterator[tuple[int, dict[str, torch.Tensor]]]:
+    """``(i, render)`` of every ray set ``i`` (``ray_sets[i]()``: the rays): here in order; in a ``torchrun`` job rank ``r`` renders sets ``r, r + W, ...`` and
+    rank 0 receives all of them (:func:`nerf.scene.workers.shard_views`; the others yield
+    nothing). Rendering is deterministic, so the scores do not depend on the ranks."""
+
+    def render(i: int) -> dict[str, torch.Tensor]:
+        out = render_image(coarse, fine, ray_sets[i](), config.render, **options)
+        return {k: out[k] for k in ("rgb", "depth", "opacity")}
+
+    if not distributed.current().distributed:
+        for i in range(len(ray_sets)):
+            yield i, render(i)
+        return
+    yield from shard_views(render, range(len(ray_sets)), 1)
+
+
 def _evaluate(
     run_dir: Path,
     config: Config,
@@ -243,12 +288,16 @@ def _evaluate(
     trained: tuple,
     n_views: int,
     n_frames: int,
-    out_dir: Path,
-    final_dir: Path,
+    out_dir: Path | None,
+    final_dir: Path | None,
     progress: bool,
     echo: Callable[[str], None],
 ) -> dict[str, Any]:
-    """Renders, scores and draws the views into ``out_dir`` (which becomes ``final_dir``)."""
+    """Renders, scores and draws the views into ``out_dir`` (which becomes ``final_dir``).
+
+    In a ``torchrun`` job the views and orbit frames are rendered by all ranks
+    (:func:`_rendered`); rank 0 scores and writes them, the others (``out_dir=None``) return
+    after rendering their share."""
     coarse, fine, occupancy, step = trained
     eval_cfg = config.eval
     background = background_color(eval_cfg.background, 1)[0]
@@ -272,9 +321,22 @@ def _evaluate(
             dynamic_ncols=True,
         )
     start = time.perf_counter()
-    views, rows, truths = [], [], []
-    for index in range(n_views):
-        out = render_image(coarse, fine, images.rays(index), config.render, **render_opts)
+    renders = _rendered(
+        coarse,
+        fine,
+        config,
+        render_opts,
+        [functools.partial(images.rays, i) for i in range(n_views)],
+    )
+    if out_dir is None:
+        frame_rays = [_orbit_rays(images, c2w) for c2w in _orbit(config, images, n_frames)]
+        for _ in renders:
+            pass
+        for _ in _rendered(coarse, fine, config, render_opts, frame_rays):
+            pass
+        return {}
+    scored: dict[int, tuple[dict, list, torch.Tensor]] = {}
+    for index, out in renders:
         truth = images.image(index, background)
         pred, non_finite = finite_for_display(out["rgb"])
         if non_finite:
@@ -284,18 +346,16 @@ def _evaluate(
             )
         value_psnr = images.psnr(index, pred, background)
         value_ssim = images.ssim(index, pred, background)
-        views.append(
-            {"index": index, "file": images.files[index], "psnr": value_psnr, "ssim": value_ssim}
-        )
+        view = {"index": index, "file": images.files[index], "psnr": value_psnr, "ssim": value_ssim}
         if non_finite:
-            views[-1]["non_finite_values"] = non_finite
-        truths.append(truth)
+            view["non_finite_values"] = non_finite
+        scored[index] = (view, [], truth)
         if eval_cfg.save_images:
             error = apply_colormap(
                 (pred - truth).abs().mean(-1), "inferno", vmin=0.0, vmax=_ERROR_VMAX
             )
             row = image_grid([truth, pred, error], ncols=3)
-            rows.append([truth, pred, error])
+            scored[index][1].extend([truth, pred, error])
             write_image(out_dir / f"view_{index:03d}.png", row)
             write_image(out_dir / f"rgb_{index:03d}.png", pred)
             write_image(
@@ -313,6 +373,9 @@ def _evaluate(
             bar.set_postfix_str(f"psnr {value_psnr:.2f} ssim {value_ssim:.3f}")
             bar.update(1)
     render_seconds = time.perf_counter() - start
+    views = [scored[i][0] for i in sorted(scored)]
+    rows = [scored[i][1] for i in sorted(scored) if scored[i][1]]
+    truths = [scored[i][2] for i in sorted(scored)]
     files: dict[str, str] = {}
     if rows:
         grid = image_grid([tile for row in rows for tile in row], ncols=3)
@@ -320,17 +383,13 @@ def _evaluate(
         files["grid"] = str((final_dir / "grid.png").relative_to(run_dir))
 
     if n_frames:
-        target = (0.0, 0.0, 0.0)
-        if config.render.scene_aabb is not None:
-            box = torch.tensor(config.render.scene_aabb, dtype=torch.float64)
-            target = tuple(float(v) for v in 0.5 * (box[:3] + box[3:]))
-        frames = []
-        for c2w in orbit_cameras(images, n_frames, target):
-            rays = pixel_rays(images.intrinsics[0], c2w)
-            frame = render_image(coarse, fine, rays, config.render, **render_opts)["rgb"]
-            frames.append(finite_for_display(frame)[0])
+        frame_rays = [_orbit_rays(images, c2w) for c2w in _orbit(config, images, n_frames)]
+        frames_at = {}
+        for index, out in _rendered(coarse, fine, config, render_opts, frame_rays):
+            frames_at[index] = finite_for_display(out["rgb"])[0]
             if bar is not None:
                 bar.update(1)
+        frames = [frames_at[i] for i in sorted(frames_at)]
         suffix = ".gif" if eval_cfg.video_format == "gif" else ".mp4"
         written = save_video_or_gif(out_dir / f"orbit{suffix}", frames, fps=eval_cfg.video_fps)
         files["video"] = str((final_dir / written.name).relative_to(run_dir))
@@ -374,3 +433,21 @@ def _evaluate(
         "environment": environment_info(),
     }
     return report
+
+
+def report_summary(report: dict[str, Any]) -> str:
+    """What ``nerf-eval`` prints of a report: the means, the floor and ceiling, the geometry."""
+    mean = report["mean"]
+    ceiling = report.get("noise_ceiling_psnr")
+    line = (
+        f"{report['split']}: PSNR {mean['psnr']:.2f} dB, SSIM {mean['ssim']:.4f} over "
+        f"{report['n_views']} views (best constant colour: "
+        f"{report['baseline_constant_colour_psnr']:.2f} dB"
+        + ("" if ceiling is None else f", ground-truth noise ceiling: {ceiling:.2f} dB")
+        + f"); report {report['path']}"
+    )
+    if report.get("geometry") is not None:
+        from nerf.geometry.evaluation import summary_line
+
+        line += "\n" + summary_line(report["geometry"])
+    return line

@@ -1,7 +1,7 @@
 """A rank of a torchrun job for the tests: a command line, with faults injected on one rank.
 
 ``torchrun ... tests/rank_driver.py COMMAND MODE arguments...``; COMMAND is ``train``
-(``nerf-train``), ``make-scene`` or ``export``; MODE:
+(``nerf-train``), ``make-scene``, ``eval`` or ``export``; MODE:
 
 - ``plain``: the command as it is.
 - ``bad-data``: rank 1 gets ``data.path`` of a folder that does not exist.
@@ -38,5 +38,10 @@ elif mode.startswith("sigint-at-") and rank == 1:
         return step(state, images, cameras)
 
     ranks.loop_step = interrupted_step
-main = {"train": cli.train_main, "make-scene": cli.make_scene_main, "export": cli.export_main}
+main = {
+    "train": cli.train_main,
+    "make-scene": cli.make_scene_main,
+    "eval": cli.eval_main,
+    "export": cli.export_main,
+}
 sys.exit(main[command](args))

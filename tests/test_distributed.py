@@ -163,6 +163,15 @@ def test_two_ranks_train_the_parameters_of_one_process(tiny_dataset, tmp_path, a
     records = [json.loads(line) for line in (tmp_path / "two" / "metrics.jsonl").open()]
     steps = [r["step"] for r in records if r["kind"] == "train"]
     assert steps and steps == sorted(set(steps))
+    if args is MLP:  # nerf-eval sharded over 2 ranks scores exactly what one process scores
+        alone = single("eval", "one", "--quiet", cwd=tmp_path)
+        assert alone.returncode == 0, alone.stderr
+        expected = json.loads((tmp_path / "one" / "metrics.json").read_text())
+        (tmp_path / "one" / "metrics.json").unlink()
+        sharded = torchrun("eval", "one", "--quiet", cwd=tmp_path)
+        assert sharded.returncode == 0, sharded.stderr
+        got = json.loads((tmp_path / "one" / "metrics.json").read_text())
+        assert got["views"] == expected["views"] and got["n_views"] == 3
 
 
 def test_ctrl_c_on_one_rank_stops_the_job_and_a_resume_ends_as_an_uninterrupted_run(
