@@ -159,9 +159,11 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         if not distributed.current().is_main:  # rank 0 reports for the job
             return {"interrupted": EXIT_INTERRUPTED, "diverged": EXIT_FAILED}.get(result.status, 0)
         if result.status == "interrupted":
+            world = distributed.current().world_size
+            launcher = f"torchrun --nproc-per-node {world} --no-python " if world > 1 else ""
             print(
                 f"nerf-train: stopped at step {result.step}; continue with: "
-                f"nerf-train {out} --resume",
+                f"{launcher}nerf-train {out} --resume",
                 file=sys.stderr,
             )
             return EXIT_INTERRUPTED

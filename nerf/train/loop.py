@@ -456,6 +456,7 @@ def _loop(
         train_psnr=train_psnr,
         val_psnr=val_psnr,
         skipped_steps=state.skipped_steps,
+        gradient_bytes_per_step=None if state.sync is None else state.sync.bytes_per_step,
         warnings=learning.warnings,
         **speed,
     )

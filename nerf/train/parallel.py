@@ -19,17 +19,19 @@ thread share the same cores) buys little.
 
 Row-sparse tables (``sparse_sync``): ``"rows"`` first sums the ranks' touched-row masks, then
 sums only the gradient rows touched on some rank (the union); ``"dense"`` sums the whole
-gradient buffer. The first moves ``rows x 1`` bytes plus the touched rows, the second the
-whole table every step; ``scripts/distributed_study.py`` measures both.
+gradient buffer. The first moves one byte a row plus the touched rows, the second the whole
+table every step; ``scripts/distributed_study.py`` measures both (``NERF_SPARSE_SYNC``).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
 
 from nerf import distributed
+from nerf.errors import ConfigError
 from nerf.fields.sparse import is_row_sparse
 from nerf.losses import LossTerms
 
@@ -42,12 +44,14 @@ class GradientSync:
     """Sums the gradients (and the step's losses) of all ranks, in place.
 
     Args:
-        sparse_sync: ``"rows"`` or ``"dense"`` for row-sparse tables (see the module docstring).
+        sparse_sync: ``"rows"`` or ``"dense"`` for row-sparse tables (see the module docstring;
+            default: the ``NERF_SPARSE_SYNC`` environment variable, else ``"rows"``).
     """
 
-    def __init__(self, sparse_sync: str = "rows") -> None:
+    def __init__(self, sparse_sync: str | None = None) -> None:
+        sparse_sync = sparse_sync or os.environ.get("NERF_SPARSE_SYNC", "rows")
         if sparse_sync not in SPARSE_SYNC:
-            raise ValueError(f"sparse_sync must be one of {SPARSE_SYNC}, got {sparse_sync!r}")
+            raise ConfigError(f"NERF_SPARSE_SYNC must be one of {SPARSE_SYNC}, got {sparse_sync!r}")
         self.sparse_sync = sparse_sync
         self.bytes_per_step = 0
         """Bytes this rank contributed to the last step's all-reduces."""
@@ -64,9 +68,11 @@ class GradientSync:
         sent = 0
         union: list[torch.Tensor] = []
         if sparse:
-            masks = torch.cat([p.touched_rows.to(torch.int32) for p in sparse])
+            # One byte a row counts up to 255 ranks.
+            count = torch.uint8 if distributed.current().world_size < 256 else torch.int32
+            masks = torch.cat([p.touched_rows.to(count) for p in sparse])
             distributed.all_reduce_(masks, "summing the touched rows")
-            sent += masks.numel() * 4
+            sent += masks.numel() * masks.element_size()
             offset = 0
             for p in sparse:
                 rows = p.shape[0]
