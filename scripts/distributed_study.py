@@ -10,8 +10,10 @@ configurations of one repetition interleaved:
   measured faster than two), one process with two render workers (``--workers 2``) and a
   ``torchrun`` job of two ranks: wall time and rays per second;
 - **training** of ``fast`` and ``cpu`` on a ``solids`` dataset for ``--seconds``: one process with
-  two threads against two ranks of one thread each (the same global batch): steps per second
-  and the seconds to reach 28 dB of training-batch PSNR (``None``: not reached);
+  two threads against two ranks of one thread each (the same global batch), and for ``fast``
+  two ranks summing the grid tables' whole gradients (``NERF_SPARSE_SYNC=dense``) instead of
+  the touched rows: steps per second and the seconds to reach 28 dB of training-batch PSNR
+  (``None``: not reached);
 - **all-reduce** cost of each config's gradient (``run.json``'s ``gradient_bytes_per_step``)
   over gloo on localhost, and from it a projection for ``N`` machines: a ring all-reduce moves
   ``2 (N - 1) / N`` times the gradient per rank per step, so at network bandwidth ``beta`` a
@@ -106,11 +108,12 @@ def training_runs(out: Path, data: Path, seconds: float, repeats: int) -> list[d
     records = []
     for repeat in range(repeats):
         for config in ("fast", "cpu"):
-            for name, ranks in (
-                ("1 process x 2 threads", None),
-                ("torchrun 2 ranks x 1 thread", 2),
-            ):
-                run = out / "runs" / f"{config}-{ranks or 1}-{repeat}"
+            variants = [("1 process x 2 threads", None, {}), ("torchrun 2 ranks x 1 thread", 2, {})]
+            if config == "fast":  # the grid's tables: the whole gradient instead of its rows
+                dense = {"NERF_SPARSE_SYNC": "dense"}
+                variants.append(("torchrun 2 ranks, dense table sums", 2, dense))
+            for index, (name, ranks, env) in enumerate(variants):
+                run = out / "runs" / f"{config}-{index}-{repeat}"
                 shutil.rmtree(run, ignore_errors=True)
                 threads = "train.threads=1" if ranks else "train.threads=2"
                 command = ["nerf-train", config, "--out", str(run), f"data.path={data}"]
@@ -119,7 +122,7 @@ def training_runs(out: Path, data: Path, seconds: float, repeats: int) -> list[d
                 if ranks:
                     command = _torchrun(ranks) + command
                 load = _load()
-                _timed(command)
+                _timed(command, env)
                 info = json.loads((run / "run.json").read_text())
                 records.append(
                     {
@@ -144,7 +147,13 @@ def projection(training: list[dict]) -> list[dict]:
     rows = []
     for config in sorted({r["config"] for r in training}):
         alone = [r for r in training if r["config"] == config and r["variant"].startswith("1")]
-        ranked = [r for r in training if r["config"] == config and r["gradient_bytes_per_step"]]
+        ranked = [
+            r
+            for r in training
+            if r["config"] == config
+            and r["gradient_bytes_per_step"]
+            and "dense" not in r["variant"]
+        ]
         if not alone or not ranked:
             continue
         step_s = 1.0 / max(r["steps_per_s"] for r in alone)
