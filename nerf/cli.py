@@ -153,8 +153,9 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         from nerf.config import load_config
         from nerf.train import train
 
-        config_path, out = _resolve_train_args(args)
-        config = load_config(config_path, args.overrides)
+        # Every rank reads the config; a bad one is reported once (by rank 0) in a job.
+        config_path, out = distributed.agree(lambda: _resolve_train_args(args), "reading args")
+        config = distributed.agree(lambda: load_config(config_path, args.overrides), "config")
         result = train(config, out, resume=args.resume)
         if not distributed.current().is_main:  # rank 0 reports for the job
             return {"interrupted": EXIT_INTERRUPTED, "diverged": EXIT_FAILED}.get(result.status, 0)

@@ -189,7 +189,8 @@ class RankFailed(UserError):
 
 def agree(step: Callable[[], T], what: str) -> T:
     """Runs ``step`` on every rank; if it raised a user error (or :class:`RunAborted`) on any
-    rank, raises :class:`RankFailed` on all of them with the first failing rank's message.
+    rank, raises :class:`RankFailed` on all of them with the first failing rank's message
+    (prefixed by ``rank R:`` unless every rank failed alike).
 
     With one process this is ``step()`` (its errors propagate unchanged).
     """
@@ -207,7 +208,9 @@ def agree(step: Callable[[], T], what: str) -> T:
     for rank, outcome in enumerate(outcomes):
         if outcome is not None:
             kind, message = outcome
-            raise RankFailed(f"rank {rank}: {message}", rank, kind, quiet=not _current.is_main)
+            if any(other != outcome for other in outcomes):  # not every rank: say which
+                message = f"rank {rank}: {message}"
+            raise RankFailed(message, rank, kind, quiet=not _current.is_main)
     return result  # type: ignore[return-value]
 
 

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 import trimesh
 
+from nerf import distributed
+
 from .build import BuiltScene, build_scene, make_render_fn
 from .dataset import RenderFn, write_dataset
 from .description import (
@@ -135,12 +137,17 @@ def make_dataset(
         SceneError: the scene file is missing or invalid, or an override is.
         DatasetError: ``out_dir`` exists and may not be replaced.
     """
-    if isinstance(scene_yaml, SceneDescription):
-        description = scene_yaml
-    else:
-        description = load_scene_description(scene_yaml)
-    description = resolve(description, seed=seed, resolution=resolution, spp=spp, views=views)
-    built = build_scene(description)
+
+    def load() -> tuple[SceneDescription, BuiltScene]:
+        if isinstance(scene_yaml, SceneDescription):
+            loaded = scene_yaml
+        else:
+            loaded = load_scene_description(scene_yaml)
+        loaded = resolve(loaded, seed=seed, resolution=resolution, spp=spp, views=views)
+        return loaded, build_scene(loaded)
+
+    # In a torchrun job every rank loads the scene; a bad file is reported once, by rank 0.
+    description, built = distributed.agree(load, "loading the scene")
     rig = make_rig(description.camera, description.bbox, description.seed)
     settings_render = description.render
     pixel_samples = settings_render.pixel_samples
