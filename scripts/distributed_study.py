@@ -57,6 +57,11 @@ def _timed(command: list[str], env: dict[str, str] | None = None) -> float:
     return time.perf_counter() - start
 
 
+def _checkpoint(out: Path, records: list[dict]) -> None:
+    """The records so far (a study cut short keeps what it measured)."""
+    atomic_write_json(out / "partial.json", records)
+
+
 def _load() -> float:
     return os.getloadavg()[0]
 
@@ -93,6 +98,7 @@ def dataset_runs(out: Path, views: int, repeats: int) -> list[dict]:
                     }
                 )
                 print(records[-1], file=sys.stderr)
+                _checkpoint(out, records)
     return records
 
 
@@ -138,6 +144,7 @@ def training_runs(out: Path, data: Path, seconds: float, repeats: int) -> list[d
                     }
                 )
                 print(records[-1], file=sys.stderr)
+                _checkpoint(out, records)
     return records
 
 
