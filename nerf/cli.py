@@ -12,6 +12,8 @@ The contract (kept stable; documented in the README)::
                 [--resolution N] [--level auto|opacity|SIGMA] [--crop] [--min-component N]
 
 CONFIG and SCENE are preset names (``nerf-train fast``) or files; see :mod:`nerf.resources`.
+Under ``torchrun``, nerf-make-scene, nerf-train and nerf-eval run as one job of several
+processes (:mod:`nerf.distributed`); the other commands refuse to.
 
 Exit status: 0 on success; 2 on bad input -- a config, dataset, image or argument, or an output
 path that cannot be written -- with a one-line ``PROG: error: ...`` on stderr naming the file and
