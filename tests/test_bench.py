@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from nerf.bench import CONFIGS, BenchConfig, linear_flops, main, matmul_roofline, training_matmuls
+from nerf.bench import CONFIGS, BenchConfig, linear_flops, main, matmul_rates, training_matmuls
 from nerf.fields import NeRFField, NeRFFieldOptions
 
 needs_kernel_option = pytest.mark.skipif(
@@ -45,12 +45,14 @@ def test_training_matmuls_are_the_products_autograd_runs():
     assert len(products) == 14
 
 
-def test_roofline_reports_both_dtypes_best_and_median():
-    (record,) = matmul_roofline([(64, 32, 16)], min_run_time=1e-3)
+def test_matmul_rates_report_both_dtypes_with_their_spread():
+    (record,) = matmul_rates([(64, 32, 16)], min_run_time=1e-3)
     assert record["shape"] == [64, 32, 16]
     for dtype in ("fp32", "bf16"):
-        # The best time is never slower than the median.
-        assert record[f"{dtype}_gflops"] >= record[f"{dtype}_gflops_median"] > 0
+        seconds = record[f"{dtype}_seconds"]
+        assert 0 < seconds["min"] <= seconds["median"] <= seconds["max"]
+        assert seconds["runs"] >= 5  # at least five timed blocks after the warm-up
+        assert record[f"{dtype}_gflops"] == pytest.approx(2 * 64 * 32 * 16 / seconds["median"] / 1e9)
 
 
 def test_named_configs_name_their_baseline_and_budget():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -14,10 +15,12 @@ import torch
 
 from nerf.bench.configs import BUDGET_GROUPS, CONFIGS, BenchConfig, bench_config
 from nerf.bench.machine import machine_info
-from nerf.bench.micro import micro_benchmarks
+from nerf.bench.peaks import reference_loop
 from nerf.bench.quality import measure
 from nerf.bench.renderer import renderer_benchmarks
+from nerf.bench.repeat import MIN_REPETITIONS, run_schedule, schedule
 from nerf.bench.report import markdown, plot_curves
+from nerf.bench.rounds import micro_benchmarks
 from nerf.errors import DatasetError, UserError
 from nerf.io import atomic_write_json, atomic_write_text
 from nerf.resources import find_preset
@@ -64,8 +67,9 @@ _EPILOG = (
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
-        description="Measure the matmul roofline, field throughput, time to quality and render "
-        "speed on this machine; writes bench.json, bench.md and psnr_vs_time.png into --out.",
+        description="Measure this machine's ceilings (FMA and AMX peaks, memory bandwidth), "
+        "PyTorch's matmul rates and the field passes against their roofline, time to quality "
+        "and render speed; writes bench.json, bench.md and psnr_vs_time.png into --out.",
         epilog="configurations (--configs):\n"
         + _config_table()
         + "\n\n"
@@ -163,7 +167,35 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="config override applied to every config (repeatable), e.g. render.n_fine=32",
     )
-    p.add_argument("--skip-micro", action="store_true", help="no roofline / field timings")
+    p.add_argument("--skip-micro", action="store_true", help="no ceilings, matmul or field timings")
+    p.add_argument(
+        "--repeats",
+        type=_positive(int),
+        default=MIN_REPETITIONS,
+        metavar="N",
+        help="rounds of the micro-benchmarks, every configuration once per round in a random "
+        "order (default: %(default)s)",
+    )
+    p.add_argument(
+        "--quality-repeats",
+        type=_positive(int),
+        default=1,
+        metavar="N",
+        help="rounds of the training runs, interleaved like --repeats (default: %(default)s)",
+    )
+    p.add_argument(
+        "--micro-presets",
+        default="paper,cpu",
+        metavar="NAMES",
+        help="training presets whose MLPs the micro-benchmarks time (default: %(default)s)",
+    )
+    p.add_argument(
+        "--micro-points",
+        type=_positive(int),
+        default=None,
+        metavar="N",
+        help="points per field pass of the micro-benchmarks (default: 65536; 4096 with --quick)",
+    )
     p.add_argument(
         "--renderer",
         action="store_true",
@@ -229,6 +261,11 @@ def _bench(args: argparse.Namespace) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     plan = _plan(args)
+    micro_presets = tuple(p.strip() for p in args.micro_presets.split(",") if p.strip())
+    if not args.skip_micro:
+        for preset in micro_presets:  # a bad name fails before anything is measured
+            if not find_preset(preset, "train").is_file():
+                raise UserError(f"--micro-presets: no training preset {preset!r}")
     presets = [p.strip() for p in args.renderer_presets.split(",") if p.strip()]
     if args.renderer:
         from nerf.scene.description import load_scene_description
@@ -245,47 +282,82 @@ def _bench(args: argparse.Namespace) -> int:
     if args.quick:
         seconds_of = dict.fromkeys(BUDGET_GROUPS, QUICK_SECONDS)
     args.out.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"machine": machine_info(), "roofline": [], "fields": [], "runs": []}
+    report: dict[str, Any] = {"machine": machine_info(), "matmuls": [], "fields": [], "runs": []}
     report["arguments"] = {k: str(v) for k, v in vars(args).items()}
     report["budgets"] = seconds_of
     if not args.skip_micro:
         set_memory_retention(True)  # as in training (train.retain_memory)
-        report["roofline"], report["fields"] = micro_benchmarks(args.quick)
+
+        def progress(record: dict[str, Any]) -> None:
+            print(f"micro round {record['round']}: {record['name']}", file=sys.stderr)
+
+        report.update(
+            micro_benchmarks(
+                args.quick,
+                args.repeats,
+                # --quick: the test suite's tiny case, in this process (a fresh one per job
+                # would cost more than the measurements).
+                isolate=args.isolate and not args.quick,
+                seed=args.seed,
+                mlp_presets=micro_presets,
+                n_points=args.micro_points,
+                on_record=progress,
+            )
+        )
+        _write(report, args.out)
     if args.renderer:
         job = (args.quick, presets)
         report["renderer"] = _run_renderer(job) if args.isolate else renderer_benchmarks(*job)
         _write(report, args.out)
+    jobs = {}
     for data_path in args.datasets:
         ceiling = noise_psnr_ceiling(data_path)
         for name, bench, overrides in plan:
-            job = {
-                "name": name,
-                "preset": bench.preset,
-                "overrides": overrides,
-                "data_path": str(data_path),
-                "quick": args.quick,
-                "budget": seconds_of[bench.budget],
-                "seed": args.seed,
-                "eval_every": args.eval_every,
-                "max_views": 1 if args.quick else None,
-                "curve_views": args.curve_views,
-                "eval_growth": args.eval_growth,
-                "threads": torch.get_num_threads(),
-            }
-            run = _run_isolated(job) if args.isolate else measure(job)
-            run.update(
-                baseline=bench.baseline,
-                budget_group=bench.budget,
-                budget_seconds=job["budget"],
-                noise_ceiling_db=ceiling,
+            jobs[f"{data_path}::{name}"] = (
+                ceiling,
+                bench,
+                {
+                    "name": name,
+                    "preset": bench.preset,
+                    "overrides": overrides,
+                    "data_path": str(data_path),
+                    "quick": args.quick,
+                    "budget": seconds_of[bench.budget],
+                    "seed": args.seed,
+                    "eval_every": args.eval_every,
+                    "max_views": 1 if args.quick else None,
+                    "curve_views": args.curve_views,
+                    "eval_growth": args.eval_growth,
+                    "threads": torch.get_num_threads(),
+                },
             )
-            report["runs"].append(run)
-            _write(report, args.out)  # after every run: an interrupted benchmark keeps it
-            print(
-                f"{run['dataset']} {name}: {run['final_psnr']:.2f} dB after {run['steps']} "
-                f"steps / {run['train_seconds']:.1f} s; time to {run['time_to']}",
-                file=sys.stderr,
-            )
+
+    def train(key: str) -> dict[str, Any]:
+        ceiling, bench, job = jobs[key]
+        run = _run_isolated(job) if args.isolate else measure(job)
+        run.update(
+            baseline=bench.baseline,
+            budget_group=bench.budget,
+            budget_seconds=job["budget"],
+            noise_ceiling_db=ceiling,
+        )
+        return run
+
+    def done(record: dict[str, Any]) -> None:
+        run = {**record["result"], "round": record["round"], "probes": record["probes"]}
+        report["runs"].append(run)
+        _write(report, args.out)  # after every run: an interrupted benchmark keeps it
+        print(
+            f"{run['dataset']} {run['config']} (round {run['round']}): {run['final_psnr']:.2f} dB "
+            f"after {run['steps']} steps / {run['train_seconds']:.1f} s; time to {run['time_to']}",
+            file=sys.stderr,
+        )
+
+    if jobs:
+        order = schedule(list(jobs), args.quality_repeats, args.seed)
+        records = run_schedule(order, train, reference_loop(), os.cpu_count() or 1, done)
+        for run, record in zip(report["runs"], records, strict=True):
+            run["busy"] = record["busy"]
     _write(report, args.out)
     atomic_write_text(args.out / "bench.md", markdown(report))
     if report["runs"]:

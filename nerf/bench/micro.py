@@ -1,15 +1,15 @@
-"""Micro-benchmarks: the matmul roofline, field forward + backward throughput, and the matrix
-products of a NeRF MLP's training pass (what the roofline is measured at).
+"""Micro-benchmarks: PyTorch's matmul rates, field forward + backward throughput, and the
+matrix products of a NeRF MLP's training pass (what the roofline counts).
 
-Timings come from :class:`torch.utils.benchmark.Timer` (``blocked_autorange``, at the current
-thread count); every record keeps the median and the best time per call. The best is the figure
-least disturbed by other processes on a shared machine, the median the typical one.
+Timings come from :class:`torch.utils.benchmark.Timer` (``blocked_autorange`` after its warm-up,
+at the current thread count, at least :data:`~nerf.bench.repeat.MIN_REPETITIONS` blocks); every
+record keeps the median, best and worst time per call. :mod:`nerf.bench.rounds` repeats them in
+fresh processes and holds them against the machine's ceilings (:mod:`nerf.bench.roofline`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -18,54 +18,57 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils import benchmark
 
-from nerf.fields.grid import GridField, GridFieldOptions
+from nerf.bench.repeat import MIN_REPETITIONS, spread
 from nerf.fields.kernels import native
-from nerf.fields.mlp import NeRFField, NeRFFieldOptions
+from nerf.fields.mlp import NeRFField
 
 __all__ = [
     "field_throughput",
     "linear_flops",
-    "matmul_roofline",
-    "micro_benchmarks",
+    "matmul_rates",
     "mlp_kernels",
     "time_call",
     "training_matmuls",
 ]
 
 
-def time_call(fn: Callable[[], object], min_run_time: float) -> dict[str, float]:
+def time_call(
+    fn: Callable[[], object], min_run_time: float, repetitions: int = MIN_REPETITIONS
+) -> dict[str, float]:
     """Seconds per call of ``fn``: :meth:`torch.utils.benchmark.Timer.blocked_autorange`
-    (which warms up while it sizes its blocks) at the current torch thread count.
+    (which warms up while it sizes its blocks) at the current thread count, then more blocks of
+    the same size until there are ``repetitions``.
 
     Args:
         fn: the call to time.
-        min_run_time: seconds of measurement at least (at least one block is timed).
+        min_run_time: seconds of measurement at least (at least ``repetitions`` blocks).
+        repetitions: timed blocks at least.
 
     Returns:
-        ``{"median": s, "min": s, "runs": n}``: the median and the best time per call over the
-        ``n`` timed blocks.
+        ``{"median", "min", "max": s, "runs": n}``: the median, best and worst time per call
+        over the ``n`` timed blocks.
     """
     timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
     measurement = timer.blocked_autorange(min_run_time=min_run_time)
-    return {
-        "median": measurement.median,
-        "min": min(measurement.times),
-        "runs": len(measurement.times),
-    }
+    times = list(measurement.times)
+    while len(times) < repetitions:
+        times += timer.timeit(measurement.number_per_run).times
+    return {**spread(times), "runs": len(times)}
 
 
-def matmul_roofline(
+def matmul_rates(
     shapes: Sequence[tuple[int, int, int]], min_run_time: float = 0.3
 ) -> list[dict[str, Any]]:
-    """GFLOP/s of ``(M, K) @ (K, N)`` in fp32 and bf16 (oneDNN; AMX tiles where available).
+    """PyTorch's GFLOP/s of ``(M, K) @ (K, N)`` in fp32 and bf16 (oneDNN; AMX tiles where
+    available): the library's speed, a separate figure from the machine's ceiling.
 
     Args:
         shapes: ``(M, K, N)`` triples.
         min_run_time: seconds of measurement per shape and dtype.
 
     Returns:
-        One record per shape: ``fp32_gflops`` and ``bf16_gflops`` (from the best time) and
-        ``*_gflops_median`` (from the median time).
+        One record per shape: ``shape`` and per dtype ``fp32_seconds`` / ``bf16_seconds`` (the
+        :func:`time_call` spread) and ``fp32_gflops`` / ``bf16_gflops`` (from the median time).
     """
     records = []
     for m, k, n in shapes:
@@ -78,8 +81,8 @@ def matmul_roofline(
             b = torch.randn(k, n).to(dtype)
             out = torch.empty(m, n, dtype=dtype)
             t = time_call(lambda a=a, b=b, out=out: torch.mm(a, b, out=out), min_run_time)
-            record[f"{name}_gflops"] = flops / t["min"] / 1e9
-            record[f"{name}_gflops_median"] = flops / t["median"] / 1e9
+            record[f"{name}_seconds"] = t
+            record[f"{name}_gflops"] = flops / t["median"] / 1e9
         records.append(record)
     return records
 
@@ -142,8 +145,9 @@ def field_throughput(
         aabb: the box the points are drawn from, ``[x0, y0, z0, x1, y1, z1]``.
 
     Returns:
-        ``seconds`` (median) and ``seconds_min`` (best) per pass, ``points_per_second`` (from the
-        median), ``linear_gflops``, and for a NeRF MLP its ``kernel`` option.
+        ``seconds`` (the :func:`time_call` spread per pass), ``points_per_second`` and
+        ``linear_gflops`` (from the median), ``products`` (the ``(M, K, N)`` products counted),
+        and for a NeRF MLP its ``kernel`` option.
     """
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
@@ -162,18 +166,22 @@ def field_throughput(
 
     t = time_call(step, min_run_time)
     if isinstance(field_module, NeRFField):
-        flops = sum(2.0 * m * k * n for m, k, n in training_matmuls(field_module, n_points))
-    else:
-        flops = 3 * linear_flops(field_module, n_points)[0]
+        products = training_matmuls(field_module, n_points)
+    else:  # forward X W^T, weight gradient G^T X, input gradient G W of every layer
+        products = [
+            shape
+            for m, k, n in linear_flops(field_module, n_points)[1]
+            for shape in ((m, k, n), (n, m, k), (m, n, k))
+        ]
+    flops = sum(2.0 * m * k * n for m, k, n in products)
     return {
         "n_points": n_points,
         "bf16": bf16,
         "kernel": field_module.options.kernel if isinstance(field_module, NeRFField) else None,
-        "seconds": t["median"],
-        "seconds_min": t["min"],
-        "runs": t["runs"],
+        "seconds": t,
         "points_per_second": n_points / t["median"],
         "linear_gflops": flops / t["median"] / 1e9 if flops else None,
+        "products": [list(shape) for shape in products],
     }
 
 
@@ -187,67 +195,3 @@ def mlp_kernels() -> list[tuple[bool, str]]:
         if native.amx_available():
             variants.append((True, "amx"))
     return variants
-
-
-def micro_benchmarks(
-    quick: bool, mlp_options: dict[str, NeRFFieldOptions] | None = None
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """The roofline at every matrix product the MLPs' training pass runs, and field timings.
-
-    Args:
-        quick: tiny sizes and short measurements (for the test suite).
-        mlp_options: the MLPs to time, by name (default: the networks of the ``paper`` and
-            ``cpu`` training presets; a tiny one when ``quick``).
-
-    Returns:
-        ``(roofline, fields)``: the records of :func:`matmul_roofline` and of
-        :func:`field_throughput` (each with its ``name``; MLP records also with the time of their
-        matrix products at the bf16 roofline and its fraction of the measured time).
-    """
-    n = 4096 if quick else 65536
-    if mlp_options is None and quick:
-        mlp_options = {"mlp 2x32": NeRFFieldOptions(depth=2, width=32, skips=[], head_width=16)}
-    elif mlp_options is None:
-        from nerf.config import load_config
-
-        mlp_options = {}
-        for preset in ("paper", "cpu"):
-            options = load_config(preset).field.mlp
-            mlp_options[f"mlp {options.depth}x{options.width} ({preset})"] = options
-    matmul_time = 0.02 if quick else 0.3
-    field_time = 0.02 if quick else 2.0
-    products = {}
-    for name, options in mlp_options.items():
-        products[name] = training_matmuls(NeRFField(dataclasses.replace(options)), n)
-    shapes = sorted({shape for shapes_ in products.values() for shape in shapes_})
-    roofline_before = matmul_roofline(shapes, matmul_time)
-    fields = []
-    for name, options in mlp_options.items():
-        for bf16, kernel in mlp_kernels():
-            torch.manual_seed(0)  # the same weights for every variant
-            module = NeRFField(dataclasses.replace(options, kernel=kernel))
-            record = field_throughput(module, n, bf16=bf16, min_run_time=field_time)
-            fields.append({"name": name, **record})
-    res = 24 if quick else 128
-    grid = GridField(GridFieldOptions(initial_resolution=res, resolution=res, upsample_steps=[]))
-    for bf16 in (False, True):
-        record = field_throughput(grid, n, bf16=bf16, min_run_time=field_time)
-        fields.append({"name": f"grid {res}^3", **record})
-    # The roofline is measured twice, around the field timings, and each shape keeps its best
-    # rate: on a shared machine one measurement window can be much slower than the next, which
-    # would flatter the fractions below.
-    roofline = matmul_roofline(shapes, matmul_time)
-    for record, again in zip(roofline, roofline_before, strict=True):
-        for key in ("fp32_gflops", "bf16_gflops", "fp32_gflops_median", "bf16_gflops_median"):
-            record[key] = max(record[key], again[key])
-    best = {tuple(r["shape"]): r["bf16_gflops"] for r in roofline}
-    for record in fields:
-        if record["name"] in products:
-            # The roofline time of the pass: every product at the best bf16 rate of its shape.
-            seconds = sum(
-                2.0 * m * k * n_ / (best[(m, k, n_)] * 1e9) for m, k, n_ in products[record["name"]]
-            )
-            record["roofline_seconds"] = seconds
-            record["roofline_fraction"] = seconds / record["seconds"]
-            record["roofline_fraction_best"] = seconds / record["seconds_min"]
-    return roofline, fields

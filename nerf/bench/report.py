@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from nerf.bench.quality import THRESHOLDS_DB
+from nerf.bench.repeat import REFERENCE_SLOWDOWN
 from nerf.io.atomic import atomic_write
 
 __all__ = ["lever_speedups", "markdown", "plot_curves", "psnr_at"]
@@ -28,8 +29,9 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
     """Speed-up bounds to ``db`` of every run over its baseline on the same dataset.
 
     A run's baseline is its record's ``baseline`` (a configuration name, from
-    :attr:`nerf.bench.configs.BenchConfig.baseline`); runs without one, or whose baseline was
-    not measured on that dataset, get no row. With the crossing of the run in ``(a, t]`` and
+    :attr:`nerf.bench.configs.BenchConfig.baseline`), measured in the same round (``round``;
+    a paired run); runs without one, or whose baseline was not measured on that dataset in
+    that round, get no row. With the crossing of the run in ``(a, t]`` and
     the baseline's in ``(A, T]``, the speed-up lies in ``[A / t, T / a]`` (``high`` is ``None``
     for ``a = 0``); a baseline that never got there gives the lower bound ``(its last
     evaluation) / t`` only.
@@ -39,10 +41,10 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
         ``low``, ``high`` and ``equal_time`` (both PSNR curves at the run's last evaluation).
     """
     key = f"{db:g}"
-    by_name = {(r["dataset"], r["config"]): r for r in runs}
+    by_name = {(r["dataset"], r["config"], r.get("round", 0)): r for r in runs}
     rows = []
     for run in runs:
-        base = by_name.get((run["dataset"], run.get("baseline")))
+        base = by_name.get((run["dataset"], run.get("baseline"), run.get("round", 0)))
         if base is None or base is run:
             continue
         # Quality at equal wall time: both curves (the same test views) at the run's budget.
@@ -66,6 +68,8 @@ def lever_speedups(runs: Sequence[dict[str, Any]], db: float = THRESHOLDS_DB[0])
             {
                 "dataset": run["dataset"],
                 "config": run["config"],
+                "round": run.get("round", 0),
+                "busy": bool(run.get("busy") or base.get("busy")),
                 "baseline": base["config"],
                 "low": low,
                 "high": high,
@@ -86,44 +90,126 @@ def _crossing(run: dict[str, Any], db: float) -> str:
     return f"{hit:.1f}" if after is None else f"{after:.1f}-{hit:.1f}"
 
 
-def _roofline_lines(report: dict[str, Any]) -> list[str]:
+def _range(spread: dict[str, float] | None, scale: float = 1.0, digits: int = 0) -> str:
+    """``median (min-max)`` of a spread, times ``scale``."""
+    if not spread:
+        return "-"
+    m, lo, hi = (scale * spread[k] for k in ("median", "min", "max"))
+    return f"{m:.{digits}f} ({lo:.{digits}f}-{hi:.{digits}f})"
+
+
+def _busy(row: dict[str, Any], rounds: int | None = None) -> str:
+    count = row.get("busy_rounds", 0)
+    return f"busy {count}/{rounds}" if count else ""
+
+
+def _ceiling_lines(report: dict[str, Any]) -> list[str]:
+    c = report["ceilings"]
     lines = [
-        "## Roofline (matmul GFLOP/s, best of repeats)",
+        "## Hardware ceilings (measured by the bench)",
         "",
-        "| M x K x N | fp32 | bf16 | bf16 / fp32 |",
-        "|---|---|---|---|",
+        "| ceiling | unit | threads | median | range | samples |",
+        "|---|---|---|---|---|---|",
     ]
-    for r in report["roofline"]:
-        m, k, n = r["shape"]
-        ratio = r["bf16_gflops"] / r["fp32_gflops"]
+    names = {
+        "fma_core": "FMA fp32 peak, one core (GFLOP/s)",
+        "fma_all": "FMA fp32 peak, every thread (GFLOP/s)",
+        "amx": "AMX bf16 peak (GFLOP/s)",
+        "bandwidth": "memory bandwidth, triad (GB/s)",
+    }
+    for key, label in names.items():
+        r = c[key]
+        if "median" not in r:
+            lines.append(f"| {label} | {r.get('unit', '-')} | - | {r['unavailable']} | - | - |")
+            continue
+        unit = r.get("unit") or f"{3 * r['n_bytes'] / 2**20 / 3:.0f} MiB x 3"
         lines.append(
-            f"| {m} x {k} x {n} | {r['fp32_gflops']:.0f} | {r['bf16_gflops']:.0f} | {ratio:.1f} |"
+            f"| {label} | {unit} | {r['threads']} | {r['median']:.1f} "
+            f"| {r['min']:.1f}-{r['max']:.1f} | {r['n']} in {r['rounds']} rounds |"
         )
+    peak, bw = c["fma_all"].get("median"), c["bandwidth"].get("median")
+    lines += [
+        "",
+        "Each ceiling: the median over rounds of each round's median, and the range of every",
+        "sample. FMA: independent FMAs on vector registers, no memory traffic (the CPU's widest",
+        "unit). Bandwidth: STREAM's triad a = b + s c over buffers far larger than the last-level",
+        "cache, 16 bytes counted per element (write-allocate included).",
+    ]
+    if peak and bw:
+        lines.append(f"Ridge point of the fp32 roofline: {peak / bw:.1f} FLOP/byte.")
+    if c.get("busy_rounds"):
+        lines.append(f"Busy rounds of the ceilings: {c['busy_rounds']}.")
+    return lines
+
+
+def _matmul_lines(report: dict[str, Any]) -> list[str]:
+    peaks = report["peaks"]
+    lines = [
+        "## Matrix products: PyTorch's rate (library) against the roofline",
+        "",
+        f"fp32 ceiling: {peaks['fp32']['note']}; bf16 ceiling: {peaks['bf16']['note']}. "
+        "GFLOP/s and % of the ceiling: median (range) over rounds.",
+        "",
+        "| M x K x N | dtype | FLOP/byte | bound | ceiling GFLOP/s | library GFLOP/s "
+        "| % of ceiling | |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report["matmuls"]:
+        m, k, n = r["shape"]
+        for dtype in ("fp32", "bf16"):
+            p = r[dtype]
+            ceiling = f"{p['ceiling']['median']:.0f}" if p["ceiling"] else "-"
+            lines.append(
+                f"| {m} x {k} x {n} | {dtype} | {p['intensity']:.1f} | {p['bound'] or '-'} "
+                f"| {ceiling} | {_range(p['gflops'])} | {_range(p['fraction'], 100)} "
+                f"| {_busy(r, r.get('rounds'))} |"
+            )
     return lines
 
 
 def _field_lines(report: dict[str, Any]) -> list[str]:
     lines = [
-        "## Field forward + backward",
+        "## Field forward + backward against the roofline",
         "",
-        "Matmul GFLOP/s count the products the pass needs (forward, weight and hidden-input"
-        " gradients); the roofline is the time of those products at the best bf16 rate of"
-        " each shape (table above). Times are medians (best in brackets). Kernel: the MLP's"
-        " `field.mlp.kernel`.",
+        "GFLOP/s count the matrix products the pass needs (forward, weight and hidden-input"
+        " gradients); FLOP/byte counts each product reading its operands and writing its"
+        " result once (`nerf.bench.roofline`). ms, GFLOP/s, % of the ceiling and the speed-up"
+        " over the same network's fp32 module pass (per-round ratios): median (range) over"
+        " rounds, each round a fresh process. Kernel: the MLP's `field.mlp.kernel`.",
         "",
-        "| field | bf16 | kernel | points | ms | Mpoints/s | matmul GFLOP/s | % of bf16 roofline |",
-        "|---|---|---|---|---|---|---|---|",
+        "| field | bf16 | kernel | points | ms | matmul GFLOP/s | FLOP/byte | ceiling "
+        "| % of ceiling | speed-up | |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["fields"]:
-        gf = r["linear_gflops"]
-        frac = "-"
-        if r.get("roofline_fraction"):
-            frac = f"{100 * r['roofline_fraction']:.0f} ({100 * r['roofline_fraction_best']:.0f})"
+        ceiling = f"{r['ceiling']['median']:.0f} ({r['bound']})" if r.get("ceiling") else "-"
         lines.append(
             f"| {r['name']} | {r['bf16']} | {r.get('kernel') or '-'} | {r['n_points']} "
-            f"| {1e3 * r['seconds']:.0f} ({1e3 * r['seconds_min']:.0f}) "
-            f"| {r['points_per_second'] / 1e6:.2f} | {f'{gf:.0f}' if gf else '-'} | {frac} |"
+            f"| {_range(r['seconds'], 1e3)} | {_range(r['gflops'])} | {r['intensity']:.0f} "
+            f"| {ceiling} | {_range(r['fraction'], 100)} "
+            f"| {_range(r.get('speedup'), 1, 2)} | {_busy(r, r['rounds'])} |"
         )
+    lines += [
+        "",
+        f"Ceilings: fp32 {report['peaks']['fp32']['note']}; bf16 "
+        f"{report['peaks']['bf16']['note']}.",
+    ]
+    return lines
+
+
+def _noise_lines(report: dict[str, Any]) -> list[str]:
+    flagged = [r for r in report.get("records", []) if r["busy"]]
+    lines = [
+        "## Noise",
+        "",
+        "Before and after every configuration the bench reads the load average, the other",
+        "processes' runnable threads (`/proc/loadavg`) and times a reference FMA loop on every",
+        "thread; a configuration is busy when other threads runnable exceed cores - 0.5 or the",
+        f"reference ran > {100 * REFERENCE_SLOWDOWN:.0f} % slower than the benchmark's best.",
+        f"Busy: {len(flagged)} of {len(report.get('records', []))} measurements.",
+    ]
+    for r in flagged:
+        lines.append(f"- round {r['round']}, {r['name']}: {'; '.join(sorted(set(r['busy'])))}")
     return lines
 
 
@@ -131,10 +217,13 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
     lines = [
         "## Training: time to quality (training seconds; evaluation excluded)",
         "",
-        "| dataset | config | budget | steps | rays/s | samples/s | "
+        "| dataset | config | round | budget | steps | rays/s | samples/s | "
         + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB)
-        + " | final PSNR | depth RMSE | Chamfer | GT noise ceiling | setup s | render ms/frame |",
-        "|---|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB) + "---|---|---|---|---|---|",
+        + " | final PSNR | depth RMSE | Chamfer | GT noise ceiling | setup s | render ms/frame "
+        "| |",
+        "|---|---|---|---|---|---|---|"
+        + "---|" * len(THRESHOLDS_DB)
+        + "---|---|---|---|---|---|---|",
     ]
     for run in report["runs"]:
         times = " | ".join(_crossing(run, db) for db in THRESHOLDS_DB)
@@ -142,11 +231,13 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
             f"{run['budget_group']} {run['budget_seconds']:g} s" if "budget_group" in run else "-"
         )
         lines.append(
-            f"| {run['dataset']} | {run['config']} | {budget} | {run['steps']} "
+            f"| {run['dataset']} | {run['config']} | {run.get('round', 0)} | {budget} "
+            f"| {run['steps']} "
             f"| {run['rays_per_second']:.0f} | {run['samples_per_second']:.0f} | {times} "
             f"| {run['final_psnr']:.2f} | {_geometry(run, 'depth_rmse')} "
             f"| {_geometry(run, 'chamfer')} | {_db(run.get('noise_ceiling_db'))} "
-            f"| {run.get('setup_seconds', 0.0):.1f} | {run['render_ms_per_frame']:.0f} |"
+            f"| {run.get('setup_seconds', 0.0):.1f} | {run['render_ms_per_frame']:.0f} "
+            f"| {'busy' if run.get('busy') else ''} |"
         )
     lines += [
         "",
@@ -155,7 +246,8 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
         "would score against the test images, whose own Monte Carlo error (`*_stderr.exr`) it",
         "cannot reproduce (`nerf.evaluate.noise_psnr_ceiling`; '-' for deterministic renders).",
         "Setup: seconds spent before the first step (carving the occupancy grid), counted in the",
-        "training time. Depth RMSE (expected ray distance against the ground truth's, on pixels",
+        "training time. Busy: the machine was busy before or after the run (## Noise rule).",
+        "Depth RMSE (expected ray distance against the ground truth's, on pixels",
         "both call opaque) and Chamfer distance (exported mesh against surfaces.ply), in scene",
         "units, of the final state (`nerf.geometry`); '-' where the dataset has no ground truth.",
     ]
@@ -171,8 +263,9 @@ def _speedup_lines(speedups: list[dict]) -> list[str]:
     lines = [
         f"## Speed-up to {THRESHOLDS_DB[0]:g} dB over each configuration's baseline",
         "",
-        "| dataset | config | baseline | speed-up | at equal time: s | PSNR | baseline PSNR |",
-        "|---|---|---|---|---|---|---|",
+        "| dataset | config | baseline | round | speed-up | at equal time: s | PSNR "
+        "| baseline PSNR | |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in speedups:
         low, high = row["low"], row["high"]
@@ -182,11 +275,13 @@ def _speedup_lines(speedups: list[dict]) -> list[str]:
             value = f"> {low:.1f}x" if high is None else f"{low:.1f}x - {high:.1f}x"
         equal = row["equal_time"]
         lines.append(
-            f"| {row['dataset']} | {row['config']} | {row['baseline']} | {value} "
-            f"| {equal['seconds']:.0f} | {_db(equal['psnr'])} | {_db(equal['baseline_psnr'])} |"
+            f"| {row['dataset']} | {row['config']} | {row['baseline']} | {row['round']} "
+            f"| {value} | {equal['seconds']:.0f} | {_db(equal['psnr'])} "
+            f"| {_db(equal['baseline_psnr'])} | {'busy' if row['busy'] else ''} |"
         )
     lines += [
         "",
+        "Each row pairs a config with its baseline from the same round (--quality-repeats).",
         "Bounds from the evaluation times on both sides; '> x' when the baseline never reached",
         "the threshold (its whole budget over the config's upper bound). At equal time: the",
         "PSNR curves (same test views) of the config and its baseline at the config's last",
@@ -236,8 +331,8 @@ def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
 
 
 def markdown(report: dict[str, Any]) -> str:
-    """``bench.md``: the machine, the roofline, field throughput, time to quality and the
-    speed-ups of a report (the contents of ``bench.json``)."""
+    """``bench.md``: the machine, its ceilings, the matmul and field rooflines, the noise
+    flags, time to quality and the speed-ups of a report (the contents of ``bench.json``)."""
     m = report["machine"]
     lines = [
         "# nerf-bench",
@@ -246,10 +341,14 @@ def markdown(report: dict[str, Any]) -> str:
         f"{m['threads']} threads; load average at start {m['load_average']}",
         "",
     ]
-    if report.get("roofline"):
-        lines += [*_roofline_lines(report), ""]
+    if report.get("ceilings"):
+        lines += [*_ceiling_lines(report), ""]
+    if report.get("matmuls"):
+        lines += [*_matmul_lines(report), ""]
     if report.get("fields"):
         lines += [*_field_lines(report), ""]
+    if report.get("records"):
+        lines += [*_noise_lines(report), ""]
     if report.get("renderer"):
         lines += [*_renderer_lines(report["renderer"]), ""]
     if report.get("runs") or not report.get("renderer"):

@@ -13,6 +13,10 @@ against the Python side.
 Where there is no C compiler, no OpenMP PyTorch, the compilation fails (e.g. a clang without
 GCC's ``omp.h``) or the ABI disagrees, :func:`load` returns ``None`` with a one-line
 :class:`RuntimeWarning` saying why, and callers use PyTorch ops.
+
+:func:`compile_library` is the same build for another C file of the package (the benchmark's
+hardware ceilings, ``nerf/bench/csrc/peaks.c``), and :func:`compiler_accepts` asks the compiler
+whether it takes a snippet with given flags (e.g. the AMX targets) before a file relies on them.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -33,7 +38,7 @@ import torch
 from nerf.fields.kernels import abi
 from nerf.runtime import cpu_flags
 
-__all__ = ["SOURCE", "load"]
+__all__ = ["SOURCE", "BuildError", "compile_library", "compiler_accepts", "load"]
 
 SOURCE = Path(__file__).with_name("csrc") / "mlp_kernels.c"
 """The C source of the kernels."""
@@ -67,13 +72,15 @@ def _link_flags(clang: bool = False) -> list[str]:
     return ["-shared", _openmp_flag(clang), "-lm"]
 
 
-def _compile(compiler: list[str], target: Path, clang: bool = False) -> None:
+def _compile(
+    compiler: list[str], source: Path, target: Path, clang: bool, defines: Sequence[str] = ()
+) -> None:
     """Compile, then link without ``-ffast-math`` (linking with it would set flush-to-zero for
     the whole process); the object is built with it so that ``sinf``/``cosf`` vectorise."""
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         obj, lib = Path(tmp) / "kernels.o", Path(tmp) / "kernels.so"
         subprocess.run(
-            [*compiler, *_compile_flags(clang), "-c", str(SOURCE), "-o", str(obj)],
+            [*compiler, *_compile_flags(clang), *defines, "-c", str(source), "-o", str(obj)],
             check=True,
             capture_output=True,
         )
@@ -112,42 +119,88 @@ def _compiler() -> tuple[list[str], str] | None:
     return command, version
 
 
-def _cache_key(compiler: list[str], version: str, clang: bool = False) -> str:
+def _cache_key(
+    compiler: list[str],
+    version: str,
+    clang: bool = False,
+    source: Path = SOURCE,
+    defines: Sequence[str] = (),
+) -> str:
     flags = " ".join(sorted(cpu_flags())) or platform.processor()
-    build = [*_compile_flags(clang), *_link_flags(clang)]
-    parts = [SOURCE.read_text(), *compiler, version, *build, flags]
+    build = [*_compile_flags(clang), *_link_flags(clang), *defines]
+    parts = [source.read_text(), *compiler, version, *build, flags]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+
+
+class BuildError(RuntimeError):
+    """A C file of the package cannot be compiled or loaded here; the message is one line."""
+
+
+def compiler_accepts(code: str, flags: Sequence[str] = ()) -> bool:
+    """Whether the C compiler compiles ``code`` (an object file, thrown away) with ``flags``."""
+    found = _compiler()
+    if found is None:
+        return False
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "probe.c"
+        src.write_text(code)
+        done = subprocess.run(
+            [*found[0], *_compile_flags(), *flags, "-c", str(src), "-o", str(Path(tmp) / "p.o")],
+            capture_output=True,
+        )
+    return done.returncode == 0
+
+
+def compile_library(
+    source: Path, stem: str, defines: Sequence[str] = ()
+) -> tuple[ctypes.CDLL, Path]:
+    """Compile ``source`` once per cache key (as :func:`load` does, ``defines`` such as
+    ``-DNAME=1`` added) into ``<cache>/<stem>-<key>.so`` and load it.
+
+    Raises:
+        BuildError: no C compiler, no OpenMP PyTorch, no cache folder, or the compilation
+            failed (the compiler's last line of output).
+    """
+    if not _openmp_pytorch():
+        raise BuildError("PyTorch is not built with OpenMP")
+    found = _compiler()
+    if found is None:
+        raise BuildError("no C compiler (set CC)")
+    compiler, version = found
+    clang = "clang" in version.lower()  # also Apple's cc, which is clang
+    try:
+        key = _cache_key(compiler, version, clang, source, defines)
+        target = _cache_dir() / f"{stem}-{key}.so"
+    except RuntimeError as error:  # no home directory and no cache variable
+        raise BuildError(f"no cache folder: {error}; set NERF_CACHE_DIR") from None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not target.exists():
+            _compile(compiler, source, target, clang, defines)
+        try:
+            return ctypes.CDLL(str(target)), target
+        except OSError:  # a damaged cache entry: build it once more
+            _compile(compiler, source, target, clang, defines)
+            return ctypes.CDLL(str(target)), target
+    except (OSError, subprocess.CalledProcessError) as error:
+        detail = getattr(error, "stderr", b"") or b""
+        detail = detail.decode(errors="replace").strip().splitlines()
+        raise BuildError(detail[-1] if detail else str(error)) from None
 
 
 def load() -> ctypes.CDLL | None:
     """Compile (once per cache key) and load the kernels, their ABI checked and their functions
     declared; ``None`` (with a one-line warning where something is wrong) where they cannot be
     used."""
-    if not _openmp_pytorch():
+    if not _openmp_pytorch() or not SOURCE.exists():
         return None
     found = _compiler()
-    if found is None or not SOURCE.exists():
-        return None
-    compiler, version = found
-    clang = "clang" in version.lower()  # also Apple's cc, which is clang
-    try:
-        target = _cache_dir() / f"mlp_kernels-{_cache_key(compiler, version, clang)}.so"
-    except RuntimeError as error:  # no home directory and no cache variable
-        _warn(f"no cache folder: {error}; set NERF_CACHE_DIR")
+    if found is None:
         return None
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        if not target.exists():
-            _compile(compiler, target, clang)
-        try:
-            library = ctypes.CDLL(str(target))
-        except OSError:  # a damaged cache entry: build it once more
-            _compile(compiler, target, clang)
-            library = ctypes.CDLL(str(target))
-    except (OSError, subprocess.CalledProcessError) as error:
-        detail = getattr(error, "stderr", b"") or b""
-        detail = detail.decode(errors="replace").strip().splitlines()
-        _warn(detail[-1] if detail else str(error))
+        library, target = compile_library(SOURCE, "mlp_kernels")
+    except BuildError as error:
+        _warn(str(error))
         return None
     try:
         abi.bind(library)
