@@ -52,7 +52,9 @@ def test_matmul_rates_report_both_dtypes_with_their_spread():
         seconds = record[f"{dtype}_seconds"]
         assert 0 < seconds["min"] <= seconds["median"] <= seconds["max"]
         assert seconds["runs"] >= 5  # at least five timed blocks after the warm-up
-        assert record[f"{dtype}_gflops"] == pytest.approx(2 * 64 * 32 * 16 / seconds["median"] / 1e9)
+        assert record[f"{dtype}_gflops"] == pytest.approx(
+            2 * 64 * 32 * 16 / seconds["median"] / 1e9
+        )
 
 
 def test_named_configs_name_their_baseline_and_budget():
@@ -83,7 +85,14 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
         torch.set_num_threads(threads)
     assert status == 0
     report = json.loads((tmp_path / "bench.json").read_text())
-    assert report["machine"]["cores"] >= 1 and report["roofline"] and report["fields"]
+    assert report["machine"]["cores"] >= 1 and report["matmuls"] and report["fields"]
+    assert report["ceilings"]["fma_all"]["n"] >= 5 or "unavailable" in report["ceilings"]["fma_all"]
+    # Two rounds of every micro configuration, each round in its own order; every field pass
+    # with its roofline point and the rounds' spread.
+    assert sorted(name for _, name in report["schedule"]) == sorted(
+        [r["config"] for r in report["fields"]] * 2 + ["ceilings", "matmuls"] * 2
+    )
+    assert all(r["rounds"] == 2 and r["seconds"]["n"] == 2 for r in report["fields"])
     assert {r["kernel"] for r in report["fields"] if r["name"].startswith("mlp")} >= {
         "module",
         "torch",
@@ -94,7 +103,8 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
     assert set(run["time_to"]) == {"25", "28", "30"}
     assert run["curve"][-1][1] == run["steps"]
     table = (tmp_path / "bench.md").read_text()
-    assert "time to quality" in table
+    assert "time to quality" in table and "Hardware ceilings" in table
+    assert "bf16 roofline" not in table
     assert (tmp_path / "psnr_vs_time.png").stat().st_size > 0
     # The blob fixture carries no geometric ground truth: no depth or Chamfer, shown as '-'.
     assert run["geometry"]["depth_rmse"] is None and run["geometry"]["chamfer"] is None

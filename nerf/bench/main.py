@@ -31,6 +31,8 @@ __all__ = ["main"]
 PROG = "nerf-bench"
 QUICK_SECONDS = 1.5
 """The budget of every configuration under ``--quick``."""
+QUICK_REPEATS = 2
+"""Rounds of the micro-benchmarks under ``--quick`` (the test suite's tiny case)."""
 _DEFAULT_SECONDS = {"grid": 60.0, "mlp": 600.0}
 
 
@@ -171,10 +173,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--repeats",
         type=_positive(int),
-        default=MIN_REPETITIONS,
+        default=None,
         metavar="N",
         help="rounds of the micro-benchmarks, every configuration once per round in a random "
-        "order (default: %(default)s)",
+        f"order (default: {MIN_REPETITIONS}; {QUICK_REPEATS} with --quick)",
     )
     p.add_argument(
         "--quality-repeats",
@@ -194,7 +196,7 @@ def _parser() -> argparse.ArgumentParser:
         type=_positive(int),
         default=None,
         metavar="N",
-        help="points per field pass of the micro-benchmarks (default: 65536; 4096 with --quick)",
+        help="points per field pass of the micro-benchmarks (default: 65536; 1024 with --quick)",
     )
     p.add_argument(
         "--renderer",
@@ -294,7 +296,7 @@ def _bench(args: argparse.Namespace) -> int:
         report.update(
             micro_benchmarks(
                 args.quick,
-                args.repeats,
+                args.repeats or (QUICK_REPEATS if args.quick else MIN_REPETITIONS),
                 # --quick: the test suite's tiny case, in this process (a fresh one per job
                 # would cost more than the measurements).
                 isolate=args.isolate and not args.quick,

@@ -94,13 +94,13 @@ def paired_ratios(
     return spread([rounds_a[r] / rounds_b[r] for r in shared])
 
 
-def _runnable_others(samples: int, interval: float) -> float | None:
+def _runnable_others(samples: int, interval: float, path: str = "/proc/loadavg") -> float | None:
     """Mean runnable threads of the whole machine less this sampling thread (``/proc/loadavg``
     field 4, ``running/total``); ``None`` where it cannot be read."""
     counts = []
     for _ in range(samples):
         try:
-            with open("/proc/loadavg", encoding="ascii") as f:
+            with open(path, encoding="ascii") as f:
                 running = int(f.read().split()[3].split("/")[0])
         except (OSError, ValueError, IndexError):
             return None
@@ -109,7 +109,7 @@ def _runnable_others(samples: int, interval: float) -> float | None:
     return sum(counts) / len(counts)
 
 
-def noise_probe(reference: Callable[[], float] | None, samples: int = 20) -> dict[str, Any]:
+def noise_probe(reference: Callable[[], float] | None, samples: int = 10) -> dict[str, Any]:
     """The machine's state now: ``load_average`` (1, 5, 15 min), ``runnable_others`` (other
     threads runnable, mean over ``samples`` reads 5 ms apart) and ``reference_seconds`` (the
     best of three timed calls of ``reference``, or ``None``)."""

@@ -52,10 +52,10 @@ def micro_jobs(
     Args:
         quick: tiny sizes and short measurements (for the test suite).
         mlp_presets: the training presets whose MLPs are timed (ignored under ``quick``).
-        n_points: points per field pass (default: 65,536; 4,096 under ``quick``).
+        n_points: points per field pass (default: 65,536; 1,024 under ``quick``).
     """
-    n = n_points or (4096 if quick else 65536)
-    seconds = 0.02 if quick else 1.0
+    n = n_points or (1024 if quick else 65536)
+    seconds = 0.005 if quick else 1.0
     mlps = _default_mlps(quick, mlp_presets)
     jobs: dict[str, dict[str, Any]] = {"ceilings": {"kind": "ceilings", "quick": quick}}
     shapes = set()
@@ -83,7 +83,7 @@ def micro_jobs(
     jobs["matmuls"] = {
         "kind": "matmuls",
         "shapes": sorted(shapes),
-        "seconds": 0.02 if quick else 0.2,
+        "seconds": 0.005 if quick else 0.2,
     }
     return jobs
 
@@ -230,7 +230,7 @@ def micro_benchmarks(
         isolate: every configuration of every round in a fresh process.
         seed: the seed of the rounds' orders.
         mlp_presets: the training presets whose MLPs are timed.
-        n_points: points per field pass (default: 65,536; 4,096 under ``quick``).
+        n_points: points per field pass (default: 65,536; 1,024 under ``quick``).
         on_record: called with every job's record as it completes (progress, partial output).
 
     Returns:
@@ -246,7 +246,9 @@ def micro_benchmarks(
         job = jobs[name]
         return _isolated(job, threads) if isolate else run_micro_job(job)
 
-    records = run_schedule(order, measure, reference_loop(), os.cpu_count() or 1, on_record)
+    records = run_schedule(
+        order, measure, reference_loop(0.005 if quick else 0.02), os.cpu_count() or 1, on_record
+    )
     summary = summarise(records, native_bf16())
     summary["schedule"] = [list(job) for job in order]
     summary["records"] = [{k: v for k, v in r.items() if k != "result"} for r in records]
