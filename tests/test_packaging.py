@@ -50,6 +50,7 @@ def test_wheel_carries_every_preset_the_c_source_and_every_module(wheel):
         for name in presets:
             assert f"nerf/presets/{kind}/{name}" in names
     assert "nerf/fields/kernels/csrc/mlp_kernels.c" in names
+    assert "nerf/bench/csrc/peaks.c" in names  # the benchmark's ceiling kernels
     modules = {str(p.relative_to(REPO)) for p in (REPO / "nerf").rglob("*.py")}
     assert modules <= names, sorted(modules - names)
 

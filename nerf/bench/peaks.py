@@ -264,8 +264,8 @@ def hardware_ceilings(quick: bool = False, repetitions: int = 5) -> dict[str, An
     """Every ceiling of this machine, each with its samples and :func:`spread`.
 
     Args:
-        quick: short measurements and 3 x 32 MiB triad buffers (for the test suite; the
-            bandwidth then partly measures the cache, and the report says so).
+        quick: short measurements and 3 x 32 MiB triad buffers (for the test suite; a large
+            last-level cache then holds part of them, and the bandwidth reads high).
         repetitions: timed calls per ceiling, after a warm-up call.
 
     Returns:

@@ -122,7 +122,7 @@ def _ceiling_lines(report: dict[str, Any]) -> list[str]:
         if "median" not in r:
             lines.append(f"| {label} | {r.get('unit', '-')} | - | {r['unavailable']} | - | - |")
             continue
-        unit = r.get("unit") or f"{3 * r['n_bytes'] / 2**20 / 3:.0f} MiB x 3"
+        unit = r.get("unit") or f"3 x {r['n_bytes'] / 3 / 2**20:.0f} MiB"
         lines.append(
             f"| {label} | {unit} | {r['threads']} | {r['median']:.1f} "
             f"| {r['min']:.1f}-{r['max']:.1f} | {r['n']} in {r['rounds']} rounds |"
