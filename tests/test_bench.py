@@ -333,3 +333,11 @@ def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
     assert main(["--renderer", "--renderer-presets", "nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
     assert not out.exists()  # refused before anything is measured or written
+
+
+def test_unknown_micro_preset_exits_2_before_measuring(tmp_path, capsys):
+    out = tmp_path / "out"
+    status = main(["--configs", "fast", "--micro-presets", "cpu,papr", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1
+    assert "--micro-presets: no training preset 'papr'" in err and not out.exists()
