@@ -44,6 +44,7 @@ __all__ = [
     "fma_peak",
     "fma_unit",
     "hardware_ceilings",
+    "last_level_cache_bytes",
     "library",
     "reference_loop",
     "stream_fma",
@@ -101,6 +102,25 @@ def library() -> ctypes.CDLL | None:
     return lib
 
 
+def last_level_cache_bytes() -> int | None:
+    """The size of the largest cache level of CPU 0 (Linux sysfs), or ``None`` where unknown.
+    A kernel moving less than this may run from cache between repetitions: the memory
+    bandwidth does not bound it."""
+    levels = {}
+    root = Path("/sys/devices/system/cpu/cpu0/cache")
+    for index in root.glob("index*"):
+        try:
+            level = int((index / "level").read_text())
+            text = (index / "size").read_text().strip()
+        except (OSError, ValueError):
+            continue
+        scale = {"K": 2**10, "M": 2**20, "G": 2**30}.get(text[-1:], 1)
+        digits = text.rstrip("KMG")
+        if digits.isdigit():
+            levels[level] = int(digits) * scale
+    return levels[max(levels)] if levels else None
+
+
 def fma_unit() -> tuple[str, int]:
     """The widest fp32 FMA vector unit this CPU reports and its lanes: ``("avx512", 16)``,
     ``("avx2", 8)`` or ``("generic", 4)`` (128-bit vectors: NEON, SSE)."""
@@ -133,9 +153,11 @@ def _sized(call: Callable[[int], float], seconds: float) -> int:
     work) and run the count on every thread: each does the same work."""
     iterations = 1024
     while True:
-        start = time.perf_counter()
-        call(iterations)
-        elapsed = time.perf_counter() - start
+        elapsed = float("inf")
+        for _ in range(3):  # the best of three: a busy moment would size it too small
+            start = time.perf_counter()
+            call(iterations)
+            elapsed = min(elapsed, time.perf_counter() - start)
         if elapsed > seconds / 8 or iterations > 2**40:
             return max(1, int(iterations * seconds / max(elapsed, 1e-9)))
         iterations *= 4
@@ -271,7 +293,8 @@ def hardware_ceilings(quick: bool = False, repetitions: int = 5) -> dict[str, An
     Returns:
         ``{"fma_core", "fma_all", "amx", "bandwidth"}``: the records of :func:`fma_peak` (one
         thread; every thread), :func:`amx_peak` (every thread) and :func:`triad_bandwidth`, each
-        with ``median``, ``min`` and ``max`` added where measured; and ``cores``.
+        with ``median``, ``min`` and ``max`` added where measured; ``cores`` and
+        ``last_level_cache_bytes``.
     """
     seconds = 0.02 if quick else 0.2
     records = {
@@ -286,4 +309,5 @@ def hardware_ceilings(quick: bool = False, repetitions: int = 5) -> dict[str, An
         if "samples" in record:
             record.update(spread(record["samples"]))
     records["cores"] = os.cpu_count()
+    records["last_level_cache_bytes"] = last_level_cache_bytes()
     return records

@@ -154,11 +154,20 @@ def _matmul_lines(report: dict[str, Any]) -> list[str]:
         "| % of ceiling | |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    cache = report["ceilings"].get("last_level_cache_bytes")
+    if cache:
+        lines[2] += (
+            f" 'in cache': a bandwidth-bound product moving less than the {cache / 2**20:.0f} MiB"
+            " last-level cache, which its repetitions read from cache -- the memory roof does"
+            " not bound it (it may exceed 100 %)."
+        )
     for r in report["matmuls"]:
         m, k, n = r["shape"]
         for dtype in ("fp32", "bf16"):
             p = r[dtype]
             ceiling = f"{p['ceiling']['median']:.0f}" if p["ceiling"] else "-"
+            if p.get("in_cache") and p["bound"] == "bandwidth":
+                ceiling += " (in cache)"
             lines.append(
                 f"| {m} x {k} x {n} | {dtype} | {p['intensity']:.1f} | {p['bound'] or '-'} "
                 f"| {ceiling} | {_range(p['gflops'])} | {_range(p['fraction'], 100)} "

@@ -121,7 +121,11 @@ def _isolated(job: dict[str, Any], threads: int) -> dict[str, Any]:
 def _ceilings(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """The ceilings over every round: each one's median over rounds of the round's median, and
     the range of all its samples."""
-    merged: dict[str, Any] = {"cores": rounds[0]["result"]["cores"]}
+    first_result = rounds[0]["result"]
+    merged: dict[str, Any] = {
+        "cores": first_result["cores"],
+        "last_level_cache_bytes": first_result.get("last_level_cache_bytes"),
+    }
     for key in ("fma_core", "fma_all", "amx", "bandwidth"):
         first = rounds[0]["result"][key]
         if "samples" not in first:
@@ -163,6 +167,12 @@ def summarise(records: list[dict[str, Any]], native: bool) -> dict[str, Any]:
     ceilings = {**_ceilings(by_name["ceilings"]), **_busy(by_name["ceilings"])}
     bandwidth = ceilings["bandwidth"]
     peaks = {d: compute_ceiling(d, ceilings, native) for d in ITEMSIZE}
+    cache = ceilings["last_level_cache_bytes"]
+
+    def in_cache(moved: float) -> bool:
+        """Whether a kernel moving ``moved`` bytes fits the last-level cache (its repetitions
+        then read cache, not memory: the bandwidth roof does not bound it)."""
+        return cache is not None and moved <= cache
 
     matmuls = []
     rounds = by_name.get("matmuls", [])
@@ -175,6 +185,7 @@ def summarise(records: list[dict[str, Any]], native: bool) -> dict[str, Any]:
             flops, moved = pass_traffic([tuple(first["shape"])], ITEMSIZE[dtype])
             row[dtype] = {
                 "seconds": seconds,
+                "in_cache": in_cache(moved),
                 **roofline_point(flops, moved, seconds, peaks[dtype], bandwidth),
             }
         matmuls.append(row)
