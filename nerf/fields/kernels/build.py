@@ -141,11 +141,13 @@ def compiler_accepts(code: str, flags: Sequence[str] = ()) -> bool:
     found = _compiler()
     if found is None:
         return False
+    command, version = found
+    clang = "clang" in version.lower()
     with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / "probe.c"
+        src, obj = Path(tmp) / "probe.c", Path(tmp) / "probe.o"
         src.write_text(code)
         done = subprocess.run(
-            [*found[0], *_compile_flags(), *flags, "-c", str(src), "-o", str(Path(tmp) / "p.o")],
+            [*command, *_compile_flags(clang), *flags, "-c", str(src), "-o", str(obj)],
             capture_output=True,
         )
     return done.returncode == 0
