@@ -14,7 +14,9 @@ measure:
   last-level cache, every thread; bytes counted as memory moves them, 16 per element: the reads
   of ``b`` and ``c``, and ``a``'s line read before it is written (write-allocate: the triad's
   stores are ordinary ones) and written back. STREAM itself counts 12, which would put the
-  ceiling below what a kernel that reads and writes the same buffer attains.
+  ceiling below what a kernel that reads and writes the same buffer attains. Each sample is
+  the better of the triad and an in-place sweep over one buffer (read and written back, 8 bytes
+  per element), which sustains more than the triad on some machines.
 
 A rate is taken from the time of one call, ``repetitions`` times after a warm-up call: the
 records keep every sample, and :func:`nerf.bench.repeat.spread` gives median and range.
@@ -218,10 +220,13 @@ def triad_bandwidth(
     n_bytes: int = 3 * 256 * 2**20, threads: int | None = None, repetitions: int = 5
 ) -> dict:
     """Sustained memory bandwidth, GB/s: STREAM's triad over three fp32 buffers of
-    ``n_bytes / 3`` each (16 bytes moved per element, write-allocate included).
+    ``n_bytes / 3`` each (16 bytes moved per element, write-allocate included), and an
+    in-place sweep ``x = x m + c`` over one of them (8 bytes per element); each sample the
+    better of the two, timed back to back.
 
     Returns:
-        ``{"n_bytes", "threads", "samples": [GB/s, ...]}``, or ``{"unavailable": reason}``.
+        ``{"n_bytes", "threads", "samples": [GB/s, ...], "triad_samples", "update_samples"}``,
+        or ``{"unavailable": reason}``.
     """
     lib = library()
     if lib is None:
@@ -233,8 +238,19 @@ def triad_bandwidth(
     def run() -> float:
         return lib.nerf_triad_f32(a.data_ptr(), b.data_ptr(), c.data_ptr(), 0.5, n, 1, m)
 
-    samples = [r / 1e9 for r in _rates(run, 16.0 * n, repetitions)]
-    return {"n_bytes": 12 * n, "threads": m, "samples": samples}
+    triad = [r / 1e9 for r in _rates(run, 16.0 * n, repetitions)]
+    # The same memory swept in place (x = x m + c: 8 bytes per element, no write-allocate):
+    # on some machines (this project's EPYC) it sustains more than the triad, and a ceiling
+    # that one streaming kernel beats is no ceiling.
+    update = stream_fma(n, 1, 1, m, repetitions)["samples"]
+    samples = [max(t, 4.0 * u) for t, u in zip(triad, update, strict=True)]  # GFLOP/s -> GB/s
+    return {
+        "n_bytes": 12 * n,
+        "threads": m,
+        "samples": samples,
+        "triad_samples": triad,
+        "update_samples": [4.0 * u for u in update],
+    }
 
 
 def stream_fma(
