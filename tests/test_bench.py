@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from nerf.bench import CONFIGS, BenchConfig, linear_flops, main, matmul_roofline, training_matmuls
+from nerf.bench import CONFIGS, BenchConfig, linear_flops, main, matmul_rates, training_matmuls
 from nerf.fields import NeRFField, NeRFFieldOptions
 
 needs_kernel_option = pytest.mark.skipif(
@@ -45,12 +45,16 @@ def test_training_matmuls_are_the_products_autograd_runs():
     assert len(products) == 14
 
 
-def test_roofline_reports_both_dtypes_best_and_median():
-    (record,) = matmul_roofline([(64, 32, 16)], min_run_time=1e-3)
+def test_matmul_rates_report_both_dtypes_with_their_spread():
+    (record,) = matmul_rates([(64, 32, 16)], min_run_time=1e-3)
     assert record["shape"] == [64, 32, 16]
     for dtype in ("fp32", "bf16"):
-        # The best time is never slower than the median.
-        assert record[f"{dtype}_gflops"] >= record[f"{dtype}_gflops_median"] > 0
+        seconds = record[f"{dtype}_seconds"]
+        assert 0 < seconds["min"] <= seconds["median"] <= seconds["max"]
+        assert seconds["runs"] >= 5  # at least five timed blocks after the warm-up
+        assert record[f"{dtype}_gflops"] == pytest.approx(
+            2 * 64 * 32 * 16 / seconds["median"] / 1e9
+        )
 
 
 def test_named_configs_name_their_baseline_and_budget():
@@ -81,7 +85,14 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
         torch.set_num_threads(threads)
     assert status == 0
     report = json.loads((tmp_path / "bench.json").read_text())
-    assert report["machine"]["cores"] >= 1 and report["roofline"] and report["fields"]
+    assert report["machine"]["cores"] >= 1 and report["matmuls"] and report["fields"]
+    assert report["ceilings"]["fma_all"]["n"] >= 5 or "unavailable" in report["ceilings"]["fma_all"]
+    # Two rounds of every micro configuration, each round in its own order; every field pass
+    # with its roofline point and the rounds' spread.
+    assert sorted(name for _, name in report["schedule"]) == sorted(
+        [r["config"] for r in report["fields"]] * 2 + ["ceilings", "matmuls"] * 2
+    )
+    assert all(r["rounds"] == 2 and r["seconds"]["n"] == 2 for r in report["fields"])
     assert {r["kernel"] for r in report["fields"] if r["name"].startswith("mlp")} >= {
         "module",
         "torch",
@@ -92,7 +103,8 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
     assert set(run["time_to"]) == {"25", "28", "30"}
     assert run["curve"][-1][1] == run["steps"]
     table = (tmp_path / "bench.md").read_text()
-    assert "time to quality" in table
+    assert "time to quality" in table and "Hardware ceilings" in table
+    assert "bf16 roofline" not in table
     assert (tmp_path / "psnr_vs_time.png").stat().st_size > 0
     # The blob fixture carries no geometric ground truth: no depth or Chamfer, shown as '-'.
     assert run["geometry"]["depth_rmse"] is None and run["geometry"]["chamfer"] is None
@@ -321,3 +333,11 @@ def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
     assert main(["--renderer", "--renderer-presets", "nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err
     assert not out.exists()  # refused before anything is measured or written
+
+
+def test_unknown_micro_preset_exits_2_before_measuring(tmp_path, capsys):
+    out = tmp_path / "out"
+    status = main(["--configs", "fast", "--micro-presets", "cpu,papr", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1
+    assert "--micro-presets: no training preset 'papr'" in err and not out.exists()
