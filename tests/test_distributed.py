@@ -157,6 +157,9 @@ def test_two_ranks_train_the_parameters_of_one_process(tiny_dataset, tmp_path, a
     if set(initial) == set(trained) and all(initial[k].shape == trained[k].shape for k in initial):
         assert _relative_distance(trained, initial) > 0.05  # training moved them
     assert _relative_distance(trained, sharded) < tolerance
+    if args is MLP:  # the fine network too
+        fine = _parameters(tmp_path / "one", "fine"), _parameters(tmp_path / "two", "fine")
+        assert _relative_distance(*fine) < tolerance
     info = json.loads((tmp_path / "two" / "run.json").read_text())
     assert info["world_size"] == 2 and info["backend"] == "gloo"
     # One writer: one line per logged step.
