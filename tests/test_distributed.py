@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from conftest import REPO
 from test_reference_speed import _files
 
@@ -105,8 +106,26 @@ def test_a_dataset_rendered_by_two_ranks_is_the_one_process_dataset(preset, tmp_
     manifest = json.loads((tmp_path / "two" / "dataset.json").read_text())
     assert manifest["world_size"] == 2 and manifest["backend"] == "gloo"
     assert manifest["views"] == {"train": 3, "val": 1, "test": 2}
+    assert manifest["ranks_shared"] == "views"
     assert json.loads((tmp_path / "one" / "dataset.json").read_text())["world_size"] == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+@pytest.mark.parametrize("preset", ["tiny", "solids"])
+def test_few_views_are_rendered_by_all_ranks_chunk_by_chunk(preset, tmp_path):
+    # Fewer views than two per rank: the ranks share each view's chunks of rays (and passes).
+    scene = yaml.safe_load((REPO / "configs" / "scenes" / f"{preset}.yaml").read_text())
+    scene["render"]["chunk_rays"] = 50  # 144 rays per pass at 12x12: several chunks a view
+    (tmp_path / "scene.yaml").write_text(yaml.safe_dump(scene))
+    args = ["--resolution", "12", "--spp", "2", "--train-views", "1", "--val-views", "1"]
+    args += ["--test-views", "1", "--quiet"]
+    one = single("make-scene", "scene.yaml", "one", *args, cwd=tmp_path)
+    assert one.returncode == 0, one.stderr
+    two = torchrun("make-scene", "scene.yaml", "two", *args, cwd=tmp_path)
+    assert two.returncode == 0, two.stderr
+    assert _files(tmp_path / "one") == _files(tmp_path / "two")
+    manifest = json.loads((tmp_path / "two" / "dataset.json").read_text())
+    assert manifest["ranks_shared"] == "chunks of each view"
 
 
 # ---- data-parallel training --------------------------------------------------------------------

@@ -48,7 +48,7 @@ from nerf.errors import DatasetError
 
 from .procedural import derive_seed
 from .rig import SPLITS, Rig
-from .workers import fork_available, shard_views
+from .workers import fork_available, map_chunks, shard_views, tile_views
 
 __all__ = [
     "LAYOUTS",
@@ -120,9 +120,9 @@ class ViewImages:
 def _render_rays(render_fn: RenderFn, rays: Rays, seed: int, chunk_rays: int) -> RayRender:
     """All rays of a flat batch through ``render_fn`` in chunks (chunk ``i`` gets seed
     ``derive_seed(seed, "chunk", i)``), concatenated in float32."""
-    parts: list[RayRender] = []
-    for index, start in enumerate(range(0, len(rays), chunk_rays)):
-        chunk = rays[start : start + chunk_rays]
+
+    def render_chunk(index: int) -> RayRender:
+        chunk = rays[index * chunk_rays : (index + 1) * chunk_rays]
         out = render_fn(chunk, derive_seed(seed, "chunk", index))
         n = len(chunk)
         if out.rgb.shape != (n, 3) or out.alpha.shape != (n,) or out.distance.shape != (n,):
@@ -130,7 +130,9 @@ def _render_rays(render_fn: RenderFn, rays: Rays, seed: int, chunk_rays: int) ->
                 f"render_fn returned rgb {tuple(out.rgb.shape)}, alpha {tuple(out.alpha.shape)}, "
                 f"distance {tuple(out.distance.shape)} for {n} rays"
             )
-        parts.append(out)
+        return out
+
+    parts: list[RayRender] = map_chunks(render_chunk, -(-len(rays) // chunk_rays))
 
     def cat(name: str) -> torch.Tensor | None:
         if getattr(parts[0], name) is None:
@@ -412,7 +414,9 @@ def write_dataset(
 
     processes = group.world_size * (min(workers, len(tasks)) if fork_available() else 1)
     if not group.is_main:
-        with contextlib.closing(shard_views(render_task, tasks, workers)) as results:
+        few = len(tasks) < 2 * group.world_size
+        views = tile_views(render_task, tasks) if few else shard_views(render_task, tasks, workers)
+        with contextlib.closing(views) as results:
             for _ in results:
                 pass  # rank 0 receives the views
         distributed.barrier("waiting for rank 0 to write the dataset")
@@ -423,7 +427,10 @@ def write_dataset(
         bar = tqdm(total=len(tasks), unit="view", disable=not progress, dynamic_ncols=True)
         bar.set_description(f"rendering ({processes} process(es))")
         n_rays = 0
-        results = shard_views(render_task, tasks, workers)
+        few = group.distributed and len(tasks) < 2 * group.world_size  # share views' chunks
+        results = (
+            tile_views(render_task, tasks) if few else shard_views(render_task, tasks, workers)
+        )
         with bar, contextlib.closing(results):
             for (split, index), (images, seconds) in results:
                 write_view(temp / split, f"r_{index}", images)
@@ -449,6 +456,7 @@ def write_dataset(
             "wall_time_s": round(time.perf_counter() - start, 3),
             "render_time_s": {s: round(t, 3) for s, t in split_times.items()},
             "render_processes": processes,
+            "ranks_shared": "chunks of each view" if few else "views",
             **group.describe(),
             "rays_per_s": round(n_rays / max(render_wall, 1e-9), 1),
             "versions": _versions(),

@@ -36,7 +36,14 @@ import torch
 from nerf import distributed
 from nerf.errors import RunAborted, UserError
 
-__all__ = ["available_workers", "fork_available", "map_views", "shard_views"]
+__all__ = [
+    "available_workers",
+    "fork_available",
+    "map_chunks",
+    "map_views",
+    "shard_views",
+    "tile_views",
+]
 
 Task = tuple[Any, ...]
 
@@ -200,3 +207,54 @@ def shard_views(
         close = getattr(local, "close", None)
         if close is not None:
             close()
+
+
+_SHARE_CHUNKS = False
+"""Inside :func:`tile_views`: the chunks of every view are shared among the ranks."""
+
+
+def map_chunks(fn: Callable[[int], Any], n_chunks: int) -> list[Any]:
+    """``[fn(i) for i in range(n_chunks)]``; inside :func:`tile_views` in a ``torchrun`` job rank
+    ``r`` computes chunks ``r, r + W, ...`` and every rank receives all of them, so every rank
+    goes on with the same whole view. Each chunk is seeded by its index alone, so the results
+    do not depend on the ranks. A failure on any rank is raised on all of them."""
+    group = distributed.current()
+    if not (_SHARE_CHUNKS and group.distributed):
+        return [fn(i) for i in range(n_chunks)]
+    mine: dict[int, Any] = {}
+    failure, error = None, None
+    try:
+        for i in range(group.rank, n_chunks, group.world_size):
+            mine[i] = _to_numpy(fn(i))
+    except (UserError, RunAborted) as caught:
+        failure = ("user" if isinstance(caught, UserError) else "aborted", str(caught))
+    except Exception as caught:  # a bug: its traceback is printed by this rank
+        failure, error = ("aborted", f"{type(caught).__name__}: {caught}"), caught
+    gathered = distributed.all_gather_object((mine, failure), "sharing the chunks of a view")
+    for rank, (_, problem) in enumerate(gathered):
+        if problem is not None:
+            if error is not None:
+                raise error
+            kind, message = problem
+            raise distributed.RankFailed(
+                f"rank {rank}: {message}", rank, kind, quiet=not group.is_main
+            )
+    merged: dict[int, Any] = {}
+    for part, _ in gathered:
+        merged.update(part)
+    return [_to_torch(merged[i]) for i in range(n_chunks)]
+
+
+def tile_views(fn: Callable[[Task], Any], tasks: Iterable[Task]) -> Iterator[tuple[Task, Any]]:
+    """Every rank renders every view together, one view at a time, its chunks of rays shared
+    among the ranks (:func:`map_chunks`): for jobs with few views (fewer than two per rank),
+    where whole views would leave ranks idle. Rank 0 yields ``(task, fn(task))``."""
+    global _SHARE_CHUNKS
+    previous, _SHARE_CHUNKS = _SHARE_CHUNKS, True
+    try:
+        for task in tasks:
+            result = fn(task)
+            if distributed.current().is_main:
+                yield task, result
+    finally:
+        _SHARE_CHUNKS = previous
