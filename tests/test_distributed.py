@@ -111,7 +111,7 @@ def test_a_dataset_rendered_by_two_ranks_is_the_one_process_dataset(preset, tmp_
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
 
 
-@pytest.mark.parametrize("preset", ["tiny", "solids"])
+@pytest.mark.parametrize("preset", ["solids"])  # path-traced: chunks of rays and of passes
 def test_few_views_are_rendered_by_all_ranks_chunk_by_chunk(preset, tmp_path):
     # Fewer views than two per rank: the ranks share each view's chunks of rays (and passes).
     scene = yaml.safe_load((REPO / "configs" / "scenes" / f"{preset}.yaml").read_text())
