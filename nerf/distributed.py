@@ -20,7 +20,7 @@ from __future__ import annotations
 import contextlib
 import datetime
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -36,9 +36,11 @@ __all__ = [
     "barrier",
     "broadcast_object",
     "current",
+    "failure_of",
     "gather_object",
     "job",
     "launched_world_size",
+    "raise_first_failure",
 ]
 
 DEFAULT_TIMEOUT_S = 900.0
@@ -187,10 +189,38 @@ class RankFailed(UserError):
         self.rank, self.kind, self.quiet = rank, kind, quiet
 
 
+def failure_of(error: BaseException) -> tuple[str, str]:
+    """``(kind, message)`` of an error to send to the other ranks: ``"user"`` for bad input
+    (exit status 2), ``"aborted"`` for anything else (exit status 3)."""
+    if isinstance(error, UserError):
+        return "user", str(error)
+    if isinstance(error, RunAborted):
+        return "aborted", str(error)
+    return "aborted", f"{type(error).__name__}: {error}"
+
+
+def raise_first_failure(
+    outcomes: Sequence[tuple[str, str] | None], own: BaseException | None = None
+) -> None:
+    """Raises, on every rank alike, the first failure among the ranks' ``outcomes`` (``None``:
+    that rank succeeded) as :class:`RankFailed`, its message prefixed ``rank R:`` unless every
+    rank failed alike. A rank whose own error (``own``) was a bug re-raises it instead, so its
+    traceback is printed."""
+    for rank, outcome in enumerate(outcomes):
+        if outcome is None:
+            continue
+        if own is not None and not isinstance(own, UserError | RunAborted):
+            raise own
+        kind, message = outcome
+        if any(other != outcome for other in outcomes):  # not every rank: say which
+            message = f"rank {rank}: {message}"
+        raise RankFailed(message, rank, kind, quiet=not _current.is_main)
+
+
 def agree(step: Callable[[], T], what: str) -> T:
     """Runs ``step`` on every rank; if it raised a user error (or :class:`RunAborted`) on any
     rank, raises :class:`RankFailed` on all of them with the first failing rank's message
-    (prefixed by ``rank R:`` unless every rank failed alike).
+    (:func:`raise_first_failure`).
 
     With one process this is ``step()`` (its errors propagate unchanged).
     """
@@ -200,17 +230,9 @@ def agree(step: Callable[[], T], what: str) -> T:
     result = None
     try:
         result = step()
-    except UserError as error:
-        failure = ("user", str(error))
-    except RunAborted as error:
-        failure = ("aborted", str(error))
-    outcomes = all_gather_object(failure, what)
-    for rank, outcome in enumerate(outcomes):
-        if outcome is not None:
-            kind, message = outcome
-            if any(other != outcome for other in outcomes):  # not every rank: say which
-                message = f"rank {rank}: {message}"
-            raise RankFailed(message, rank, kind, quiet=not _current.is_main)
+    except (UserError, RunAborted) as error:
+        failure = failure_of(error)
+    raise_first_failure(all_gather_object(failure, what))
     return result  # type: ignore[return-value]
 
 

@@ -173,8 +173,10 @@ def test_two_ranks_train_the_parameters_of_one_process(tiny_dataset, tmp_path, a
     initial = {k: v.double() for k, v in build_fields(config)[0].state_dict().items()}
     initial.pop("aabb", None)
     trained, sharded = _parameters(tmp_path / "one"), _parameters(tmp_path / "two")
-    if set(initial) == set(trained) and all(initial[k].shape == trained[k].shape for k in initial):
+    if args is MLP:
         assert _relative_distance(trained, initial) > 0.05  # training moved them
+    else:  # the grid was upsampled; its density table starts at zero
+        assert float(trained["density_grid"].abs().max()) > 0.1
     assert _relative_distance(trained, sharded) < tolerance
     if args is MLP:  # the fine network too
         fine = _parameters(tmp_path / "one", "fine"), _parameters(tmp_path / "two", "fine")

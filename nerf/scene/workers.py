@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from nerf import distributed
-from nerf.errors import RunAborted, UserError
+from nerf.errors import RunAborted
 
 __all__ = [
     "available_workers",
@@ -177,29 +177,19 @@ def shard_views(
     try:
         for _ in range(rounds):
             payload: tuple[Any, ...] | None = None
-            failure: BaseException | None = None
+            error: BaseException | None = None
             try:
                 item = next(local, None)
                 if item is not None:
                     payload = ("ok", item[0], _to_numpy(item[1]))
-            except (UserError, RunAborted) as error:
-                payload = ("user" if isinstance(error, UserError) else "aborted", str(error))
-            except Exception as error:  # a bug: its traceback is printed by this rank
-                payload, failure = ("aborted", f"{type(error).__name__}: {error}"), error
+            except Exception as caught:
+                payload, error = ("failed", distributed.failure_of(caught)), caught
             gathered = distributed.gather_object(payload, "gathering rendered views")
-            status = None
+            outcomes = None
             if gathered is not None:
-                status = next(
-                    ((rank, p) for rank, p in enumerate(gathered) if p and p[0] != "ok"), None
-                )
-            status = distributed.broadcast_object(status, "agreeing on the rendered views")
-            if status is not None:
-                rank, (kind, message) = status
-                if failure is not None:
-                    raise failure
-                raise distributed.RankFailed(
-                    f"rank {rank}: {message}", rank, kind, quiet=not group.is_main
-                )
+                outcomes = [p[1] if p and p[0] == "failed" else None for p in gathered]
+            outcomes = distributed.broadcast_object(outcomes, "agreeing on the rendered views")
+            distributed.raise_first_failure(outcomes, error)
             for p in gathered or ():
                 if p is not None:
                     yield p[1], _to_torch(p[2])
@@ -226,19 +216,10 @@ def map_chunks(fn: Callable[[int], Any], n_chunks: int) -> list[Any]:
     try:
         for i in range(group.rank, n_chunks, group.world_size):
             mine[i] = _to_numpy(fn(i))
-    except (UserError, RunAborted) as caught:
-        failure = ("user" if isinstance(caught, UserError) else "aborted", str(caught))
-    except Exception as caught:  # a bug: its traceback is printed by this rank
-        failure, error = ("aborted", f"{type(caught).__name__}: {caught}"), caught
+    except Exception as caught:
+        failure, error = distributed.failure_of(caught), caught
     gathered = distributed.all_gather_object((mine, failure), "sharing the chunks of a view")
-    for rank, (_, problem) in enumerate(gathered):
-        if problem is not None:
-            if error is not None:
-                raise error
-            kind, message = problem
-            raise distributed.RankFailed(
-                f"rank {rank}: {message}", rank, kind, quiet=not group.is_main
-            )
+    distributed.raise_first_failure([problem for _, problem in gathered], error)
     merged: dict[int, Any] = {}
     for part, _ in gathered:
         merged.update(part)
