@@ -16,6 +16,8 @@ import torch
 from tqdm.auto import tqdm
 
 from ..cameras import Rays
+from .guided import GuidedWalk
+from .guiding import Guiding, round_ranges
 from .integrators import (
     RenderResult,
     ea_integrate,
@@ -32,8 +34,8 @@ from .tracking import (
     SCATTERED,
     TRACKING_MODES,
     sample_flight,
-    transmittance,
 )
+from .vertices import direct_light, power_heuristic, surface_albedo, surface_eval, surface_sample
 
 __all__ = ["path_trace"]
 
@@ -85,93 +87,7 @@ class _Settings:
     rr_depth: int
     use_hero: bool
     eps: float
-
-
-def _power_heuristic(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    a2, b2 = a * a, b * b
-    return torch.where(a2 + b2 > 0, a2 / (a2 + b2).clamp_min(1e-300), 1.0)
-
-
-def _surface_albedo(scene: Scene, surface, points, n):
-    """Reflectance ``(n, 3)`` of hits on several surfaces (textures evaluated once per vertex)."""
-    albedo = torch.zeros_like(points)
-    for k, s in enumerate(scene.surfaces):
-        sel = surface == k
-        if bool(sel.any()):
-            albedo[sel] = s.material.albedo_at(points[sel], n[sel])
-    return albedo
-
-
-def _surface_eval(scene: Scene, surface, wo, wi, n, points, albedo):
-    """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces (one call per material)."""
-    f = torch.zeros_like(wo)
-    pdf = torch.zeros(wo.shape[0], dtype=_F64)
-    for k, s in enumerate(scene.surfaces):
-        sel = surface == k
-        if bool(sel.any()):
-            f[sel], pdf[sel] = s.material.eval(wo[sel], wi[sel], n[sel], points[sel], albedo[sel])
-    return f, pdf
-
-
-def _surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
-    wi = torch.zeros_like(wo)
-    weight = torch.zeros_like(wo)
-    pdf = torch.zeros(wo.shape[0], dtype=_F64)
-    for k, s in enumerate(scene.surfaces):
-        sel = surface == k
-        if bool(sel.any()):
-            wi[sel], weight[sel], pdf[sel] = s.material.sample(
-                wo[sel], n[sel], points[sel], u[sel], albedo[sel]
-            )
-    return wi, weight, pdf
-
-
-def _direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings: _Settings):
-    """Next-event estimate ``(n, 3)`` (to be multiplied by the throughput) at ``points (n, 3)``.
-
-    One light group is chosen uniformly; area lights and the environment are weighted against
-    BSDF / phase sampling with the power heuristic, delta lights are not. ``scatter_eval(rows,
-    wi) -> (f * cos or phase (m, 3), pdf (m,))`` evaluates the vertex for a subset of rows.
-    """
-    n, generator, eps = points.shape[0], settings.generator, settings.eps
-    result = torch.zeros(n, 3, dtype=_F64)
-    groups = scene.light_groups()
-    if not groups or n == 0:
-        return result
-    choice = torch.randint(len(groups), (n,), generator=generator)
-    p_select = 1.0 / len(groups)
-    u = torch.rand(n, 3, dtype=_F64, generator=generator)
-    for j, light in enumerate(groups):
-        rows = torch.nonzero(choice == j).squeeze(1)
-        if rows.numel() == 0:
-            continue
-        sample = light.sample(points[rows], u[rows])
-        f, pdf_f = scatter_eval(rows, sample.wi)
-        origin = points[rows]
-        if offset_normal is not None:
-            origin = origin + eps * offset_normal[rows]
-        contribution = f * sample.value / p_select
-        mis = torch.where(sample.pdf > 0, _power_heuristic(p_select * sample.pdf, pdf_f), 1.0)
-        contribution = contribution * mis[:, None]
-        live = torch.nonzero((contribution > 0).any(-1)).squeeze(1)
-        if live.numel() == 0:
-            continue
-        o, wi, dist = origin[live], sample.wi[live], sample.distance[live]
-        visible = torch.ones(live.numel(), 3, dtype=_F64)
-        if scene.intersector is not None:
-            t_max = torch.where(torch.isfinite(dist), dist * (1.0 - 1e-6) - 2.0 * eps, dist)
-            visible = visible * (~scene.intersector.occluded(o, wi, t_max))[:, None]
-        if scene.majorant is not None and scene.has_analytic_optical_depth:
-            # Closed-form optical depth (homogeneous media, Gaussian mixtures): the exact
-            # transmittance, no ratio-tracking noise.
-            tau = scene.optical_depth(o, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
-            visible = visible * torch.exp(-tau)
-        elif scene.majorant is not None:
-            visible = visible * transmittance(
-                scene, o, wi, dist, mode=settings.tracking, generator=generator
-            )
-        result[rows[live]] = contribution[live] * visible
-    return result
+    walk: GuidedWalk | None = None
 
 
 def path_trace(
@@ -188,6 +104,7 @@ def path_trace(
     progress: bool = True,
     primary_tol: float = 1e-4,
     num_threads: int | None = None,
+    guiding: Guiding | None = None,
 ) -> RenderResult:
     """Unbiased Monte Carlo solution of the radiative transfer equation with surfaces.
 
@@ -220,6 +137,9 @@ def path_trace(
         primary_tol: tolerance of the deterministic primary-ray transmittance (``alpha``).
         num_threads: torch intra-op threads during the render (``None``: the current setting).
             The loops run many small ops; on a busy machine 1 thread can be much faster.
+        guiding: volume path guiding (:class:`~nerf.reference.guiding.Guiding`): the paths are
+            traced in rounds that train a radiance cache, which then guides directions at
+            medium vertices and Russian roulette / splitting. ``None`` (default): unguided.
 
     Returns:
         :class:`RenderResult`; ``rgb_error`` is the standard error of each ray's mean.
@@ -227,13 +147,13 @@ def path_trace(
     with torch_threads(num_threads):
         return _path_trace(
             scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption,
-            batch_size, progress, primary_tol,
+            batch_size, progress, primary_tol, guiding,
         )  # fmt: skip
 
 
 def _path_trace(
     scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption, batch_size,
-    progress, primary_tol,
+    progress, primary_tol, guiding,
 ) -> RenderResult:  # fmt: skip
     if tracking not in TRACKING_MODES:
         raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
@@ -254,25 +174,52 @@ def _path_trace(
         rr_depth=russian_roulette_depth,
         use_hero=not scene.is_gray and tracking != "spectral",
         eps=1e-5 * max(scene.scale, 1.0),
+        walk=None if guiding is None else GuidedWalk(scene, guiding),
     )
+    walk = settings.walk
     total = torch.zeros(n_rays, 3, dtype=_F64)
     total_sq = torch.zeros(n_rays, 3, dtype=_F64)
+    count = torch.zeros(n_rays, dtype=_F64)
+    seen = torch.zeros(n_rays, 2, dtype=_F64)  # training rounds: summed radiance, paths
     n_paths = n_rays * spp
+    rounds = [(0, n_paths)] if guiding is None else round_ranges(n_paths, guiding)
     bar = tqdm(total=n_paths, unit="path", unit_scale=True, disable=not progress, desc="path_trace")
-    vertices = 0
-    for begin in range(0, n_paths, batch_size):
-        end = min(begin + batch_size, n_paths)
-        ray_id = torch.arange(begin, end) % n_rays
-        radiance = torch.zeros(end - begin, 3, dtype=_F64)
-        vertices += _trace_batch(scene, o_all[ray_id], d_all[ray_id], radiance, settings)
-        total.index_add_(0, ray_id, radiance)
-        total_sq.index_add_(0, ray_id, radiance * radiance)
-        bar.update(end - begin)
+    vertices, train_seconds = 0, 0.0
+    for r, (first, last) in enumerate(rounds):
+        final = r == len(rounds) - 1
+        keep = final or guiding.combine == "pool"
+        estimate = None if r == 0 else seen[:, 0] / seen[:, 1].clamp_min(1.0)
+        if walk is not None:
+            bar.set_description("path_trace" if final else f"path_trace (guiding round {r + 1})")
+        for begin in range(first, last, batch_size):
+            end = min(begin + batch_size, last)
+            ray_id = torch.arange(begin, end) % n_rays
+            if walk is not None:
+                walk.begin_batch(end - begin, None if estimate is None else estimate[ray_id])
+            radiance, n_vertices = _trace_batch(scene, o_all[ray_id], d_all[ray_id], settings)
+            vertices += n_vertices
+            if not final:
+                ones = torch.ones(end - begin, dtype=_F64)
+                seen.index_add_(0, ray_id, torch.stack([radiance.mean(-1), ones], -1))
+            if keep:
+                total.index_add_(0, ray_id, radiance)
+                total_sq.index_add_(0, ray_id, radiance * radiance)
+                count.index_add_(0, ray_id, torch.ones(end - begin, dtype=_F64))
+            bar.update(end - begin)
+        if not final:
+            walk.end_round(last_training_round=r == len(rounds) - 2)
+            train_seconds = time.perf_counter() - start_time
     bar.close()
     trace_seconds = time.perf_counter() - start_time
-    mean = total / spp
-    var = (total_sq / spp - mean * mean).clamp_min(0.0) * spp / max(spp - 1, 1)
-    stderr = (var / spp).sqrt()
+    if bool((count == 0).any()):
+        raise ValueError(
+            "guiding.combine='discard' left rays without a path of the final round: "
+            "raise spp or lower guiding.training_fraction"
+        )
+    mean = total / count[:, None]
+    var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
+    var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
+    stderr = (var / count[:, None]).sqrt()
     alpha, depth, normals = _primary(scene, o_all, d_all, primary_tol)
     stats = {
         "seconds": time.perf_counter() - start_time,
@@ -282,6 +229,16 @@ def _path_trace(
         "vertices": vertices,
         "intersector": None if scene.intersector is None else scene.intersector.backend,
     }
+    if walk is not None:
+        stats["guiding"] = {
+            "rounds": len(rounds) - 1,
+            "training_paths": rounds[-1][0],
+            "training_seconds": train_seconds,
+            "learned_cells": int(walk.cache.learned.sum()),
+            "splits": walk.splits,
+            "roulette_kills": walk.killed,
+        }
+        stats["guiding_cache"] = walk.cache
     return RenderResult(
         mean.reshape(*shape, 3),
         alpha.reshape(shape),
@@ -292,10 +249,11 @@ def _path_trace(
     )
 
 
-def _trace_batch(scene, origins, directions, radiance, settings: _Settings) -> int:
-    """Trace one batch of paths, adding their radiance into ``radiance (B, 3)`` in place."""
+def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch.Tensor, int]:
+    """Trace one batch of paths: their radiance ``(B, 3)`` and the number of vertices."""
     generator, max_depth = settings.generator, settings.max_depth
     b = origins.shape[0]
+    radiance = torch.zeros(b, 3, dtype=_F64)
     throughput = torch.ones(b, 3, dtype=_F64)
     hero = None
     if settings.use_hero:
@@ -327,7 +285,7 @@ def _trace_batch(scene, origins, directions, radiance, settings: _Settings) -> i
             rows = torch.nonzero(escaped).squeeze(1)
             d = paths.direction[rows]
             p_light = p_select * scene.environment.pdf(d)
-            w = torch.where(mis_ok[rows], _power_heuristic(paths.prev_pdf[rows], p_light), 1.0)
+            w = torch.where(mis_ok[rows], power_heuristic(paths.prev_pdf[rows], p_light), 1.0)
             le = scene.environment.radiance(d)
             radiance.index_add_(0, paths.index[rows], paths.throughput[rows] * le * w[:, None])
         if scene.area_lights is not None and bool(on_surface.any()):
@@ -335,7 +293,7 @@ def _trace_batch(scene, origins, directions, radiance, settings: _Settings) -> i
             le = scene.area_lights.face_emission[hit.face[rows]]
             cos_l = (hit.normal[rows] * paths.direction[rows]).sum(-1).abs()
             p_light = p_select * scene.area_lights.pdf_from(hit.t[rows], cos_l)
-            w = torch.where(mis_ok[rows], _power_heuristic(paths.prev_pdf[rows], p_light), 1.0)
+            w = torch.where(mis_ok[rows], power_heuristic(paths.prev_pdf[rows], p_light), 1.0)
             radiance.index_add_(0, paths.index[rows], paths.throughput[rows] * le * w[:, None])
         if depth == max_depth:
             break
@@ -349,35 +307,67 @@ def _trace_batch(scene, origins, directions, radiance, settings: _Settings) -> i
             parts.append(_scatter_on_surface(scene, paths, surface_rows, hit, radiance, settings))
         if not parts:
             break
-        paths = _Paths.cat(parts)
-        if depth + 1 >= settings.rr_depth:
-            q = paths.throughput.amax(-1).clamp(0.0, 1.0)
-            survive = torch.rand(q.shape[0], dtype=_F64, generator=generator) < q
-            paths.throughput = paths.throughput / q.clamp_min(1e-300)[:, None]
-            paths = paths.select(survive)
+        paths, radiance = _roulette(_Paths.cat(parts), radiance, depth, settings)
         alive = (paths.throughput > 0).any(-1)
         if not bool(alive.all()):
             paths = paths.select(alive)
-    return vertices
+    if settings.walk is not None:
+        radiance = settings.walk.finish(radiance)
+    return radiance, vertices
+
+
+def _roulette(paths: _Paths, radiance, depth: int, settings: _Settings):
+    """Russian roulette (throughput-driven from ``rr_depth`` on) and, with guiding, the weight
+    window's roulette and splitting; returns the continuing paths and the radiance rows."""
+    walk, n = settings.walk, paths.index.numel()
+    handled = torch.zeros(n, dtype=torch.bool)
+    copies = torch.ones(n, dtype=torch.long)
+    if walk is not None:
+        handled, copies, factor = walk.window(
+            paths.index, paths.origin, paths.direction, paths.throughput, settings.generator
+        )
+        paths.throughput = paths.throughput * factor[:, None]
+    if depth + 1 >= settings.rr_depth:
+        q = paths.throughput.amax(-1).clamp(0.0, 1.0)
+        survive = torch.rand(n, dtype=_F64, generator=settings.generator) < q
+        scaled = paths.throughput / q.clamp_min(1e-300)[:, None]
+        paths.throughput = torch.where(handled[:, None], paths.throughput, scaled)
+        copies = torch.where(~handled & ~survive, 0, copies)
+    if walk is None or not bool((copies > 1).any()):
+        return paths.select(copies > 0), radiance
+    continued = paths.select(torch.repeat_interleave(torch.arange(n), copies))
+    split = torch.repeat_interleave(copies > 1, copies)
+    rows, radiance = walk.new_rows(continued.index[split], radiance)
+    continued.index[split] = rows
+    return continued, radiance
 
 
 def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings) -> _Paths:
-    """NEE and phase sampling at medium collisions ``rows``; returns their continued paths."""
+    """NEE and phase (or guided) sampling at medium collisions ``rows``; their continued paths."""
     sub = paths.select(rows)
     points = sub.origin + flight.t[rows, None] * sub.direction
     wo = -sub.direction
     weights = flight.phase_weights[rows]
+    walk = settings.walk
+    cells = None if walk is None else walk.cache.cell_of(points)
 
     def phase_eval(r, wi):
         p = scene.phase_eval(weights[r], wo[r], wi)
         return p[:, None].expand(-1, 3), p
 
     hero = sub.hero
-    direct = _direct_light(scene, points, None, phase_eval, hero, settings)
+    direct = direct_light(scene, points, None, phase_eval, hero, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
-    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
-    wi, pdf = scene.phase_sample(weights, wo, u)
-    return _Paths(sub.index, points, wi, sub.throughput, pdf, hero)
+    if walk is None:
+        u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
+        wi, pdf = scene.phase_sample(weights, wo, u)
+        return _Paths(sub.index, points, wi, sub.throughput, pdf, hero)
+    wi, pdf, weight = walk.sample_direction(weights, wo, cells, settings.generator)
+    throughput = sub.throughput * weight[:, None]
+    if walk.training:
+        snapshot = radiance[sub.index].sum(-1)
+        walk.note_vertex(sub.index, points, wi, throughput.sum(-1), snapshot)
+    return _Paths(sub.index, points, wi, throughput, pdf, hero)
 
 
 def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) -> _Paths:
@@ -388,17 +378,17 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
     normal = hit.normal[rows]
     normal = normal * torch.where((normal * wo).sum(-1) >= 0, 1.0, -1.0)[:, None]
     surface = hit.surface[rows]
-    albedo = _surface_albedo(scene, surface, points, normal)
+    albedo = surface_albedo(scene, surface, points, normal)
 
     def bsdf_eval(r, wi):
-        f, pdf = _surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r], albedo[r])
+        f, pdf = surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r], albedo[r])
         cos = (wi * normal[r]).sum(-1).clamp_min(0.0)
         return f * cos[:, None], pdf
 
-    direct = _direct_light(scene, points, normal, bsdf_eval, sub.hero, settings)
+    direct = direct_light(scene, points, normal, bsdf_eval, sub.hero, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
     u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
-    wi, weight, pdf = _surface_sample(scene, surface, wo, normal, points, u, albedo)
+    wi, weight, pdf = surface_sample(scene, surface, wo, normal, points, u, albedo)
     return _Paths(
         sub.index, points + settings.eps * normal, wi, sub.throughput * weight, pdf, sub.hero
     )

@@ -353,6 +353,7 @@ def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays,
                 max_depth=settings.max_depth,
                 seed=seed,
                 tracking=settings.tracking,
+                guiding=settings.guiding,
                 progress=False,
                 primary_tol=settings.tolerance,
             )

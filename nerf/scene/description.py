@@ -45,6 +45,7 @@ import yaml
 
 from nerf import schema
 from nerf.errors import SceneError
+from nerf.reference.guiding import Guiding
 from nerf.resources import read_preset_yaml
 
 from .lights import (
@@ -140,6 +141,11 @@ class RenderConfig:
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"
     """Free-flight sampling of the path tracer (``nerf.reference.path_trace``)."""
+    guiding: Guiding | None = None
+    """Volume path guiding of the path tracer (``nerf.reference.guiding``): ``null`` (off), or
+    its options, e.g. ``{}`` for the defaults or ``{roulette: false}``. Guided and unguided
+    renders have the same expectation; guiding trades a training phase for lower variance in
+    dense, bright, scattering media."""
     seed: int | None = None
     """Seed of the path tracer; ``null`` derives one from the scene seed."""
     tolerance: float = 1e-4

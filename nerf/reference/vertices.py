@@ -1,0 +1,104 @@
+"""The vertex estimators of the path tracer: next-event estimation with MIS, surface BSDFs.
+
+:func:`direct_light` samples one light group per vertex and weights area lights and the
+environment against BSDF / phase sampling with the power heuristic; the ``surface_*`` helpers
+dispatch a batch of hits on several surfaces to their materials (one call per material).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .scene import Scene
+from .tracking import transmittance
+
+__all__ = ["direct_light", "power_heuristic", "surface_albedo", "surface_eval", "surface_sample"]
+
+_F64 = torch.float64
+
+
+def power_heuristic(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    a2, b2 = a * a, b * b
+    return torch.where(a2 + b2 > 0, a2 / (a2 + b2).clamp_min(1e-300), 1.0)
+
+
+def surface_albedo(scene: Scene, surface, points, n):
+    """Reflectance ``(n, 3)`` of hits on several surfaces (textures evaluated once per vertex)."""
+    albedo = torch.zeros_like(points)
+    for k, s in enumerate(scene.surfaces):
+        sel = surface == k
+        if bool(sel.any()):
+            albedo[sel] = s.material.albedo_at(points[sel], n[sel])
+    return albedo
+
+
+def surface_eval(scene: Scene, surface, wo, wi, n, points, albedo):
+    """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces (one call per material)."""
+    f = torch.zeros_like(wo)
+    pdf = torch.zeros(wo.shape[0], dtype=_F64)
+    for k, s in enumerate(scene.surfaces):
+        sel = surface == k
+        if bool(sel.any()):
+            f[sel], pdf[sel] = s.material.eval(wo[sel], wi[sel], n[sel], points[sel], albedo[sel])
+    return f, pdf
+
+
+def surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
+    wi = torch.zeros_like(wo)
+    weight = torch.zeros_like(wo)
+    pdf = torch.zeros(wo.shape[0], dtype=_F64)
+    for k, s in enumerate(scene.surfaces):
+        sel = surface == k
+        if bool(sel.any()):
+            wi[sel], weight[sel], pdf[sel] = s.material.sample(
+                wo[sel], n[sel], points[sel], u[sel], albedo[sel]
+            )
+    return wi, weight, pdf
+
+
+def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings, record=None):
+    """Next-event estimate ``(n, 3)`` (to be multiplied by the throughput) at ``points (n, 3)``.
+
+    One light group is chosen uniformly; area lights and the environment are weighted against
+    BSDF / phase sampling with the power heuristic, delta lights are not. ``scatter_eval(rows,
+    wi) -> (f * cos or phase (m, 3), pdf (m,))`` evaluates the vertex for a subset of rows.
+    """
+    n, generator, eps = points.shape[0], settings.generator, settings.eps
+    result = torch.zeros(n, 3, dtype=_F64)
+    groups = scene.light_groups()
+    if not groups or n == 0:
+        return result
+    choice = torch.randint(len(groups), (n,), generator=generator)
+    p_select = 1.0 / len(groups)
+    u = torch.rand(n, 3, dtype=_F64, generator=generator)
+    for j, light in enumerate(groups):
+        rows = torch.nonzero(choice == j).squeeze(1)
+        if rows.numel() == 0:
+            continue
+        sample = light.sample(points[rows], u[rows])
+        f, pdf_f = scatter_eval(rows, sample.wi)
+        origin = points[rows]
+        if offset_normal is not None:
+            origin = origin + eps * offset_normal[rows]
+        contribution = f * sample.value / p_select
+        mis = torch.where(sample.pdf > 0, power_heuristic(p_select * sample.pdf, pdf_f), 1.0)
+        contribution = contribution * mis[:, None]
+        live = torch.nonzero((contribution > 0).any(-1)).squeeze(1)
+        if live.numel() == 0:
+            continue
+        o, wi, dist = origin[live], sample.wi[live], sample.distance[live]
+        visible = torch.ones(live.numel(), 3, dtype=_F64)
+        if scene.intersector is not None:
+            t_max = torch.where(torch.isfinite(dist), dist * (1.0 - 1e-6) - 2.0 * eps, dist)
+            visible = visible * (~scene.intersector.occluded(o, wi, t_max))[:, None]
+        if scene.majorant is not None and scene.has_analytic_optical_depth:
+            # Closed-form optical depth (homogeneous media, Gaussian mixtures): the exact
+            # transmittance, no ratio-tracking noise.
+            tau = scene.optical_depth(o, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
+            visible = visible * torch.exp(-tau)
+        elif scene.majorant is not None:
+            visible = visible * transmittance(
+                scene, o, wi, dist, mode=settings.tracking, generator=generator
+            )
+        result[rows[live]] = contribution[live] * visible
+    return result
