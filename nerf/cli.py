@@ -10,6 +10,7 @@ The contract (kept stable; documented in the README)::
     nerf-bench [DATASET ...] --configs NAMES --out DIR      (see nerf-bench --help)
     nerf-export RUN_DIR [--mesh OUT.ply|.obj|.glb] [--points OUT.ply] [--density OUT.npz]
                 [--resolution N] [--level auto|opacity|SIGMA] [--crop] [--min-component N]
+    nerf-gallery OUT [--figures NAMES] [--quick] [--seed N] [--overwrite]   (nerf.gallery)
 
 CONFIG and SCENE are preset names (``nerf-train fast``) or files; see :mod:`nerf.resources`.
 Under ``torchrun``, nerf-make-scene, nerf-train and nerf-eval run as one job of several
@@ -40,6 +41,7 @@ __all__ = [
     "bench_main",
     "eval_main",
     "export_main",
+    "gallery_main",
     "make_scene_main",
     "quickstart_main",
     "train_main",
@@ -211,18 +213,12 @@ def _eval_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _print_report(report: dict) -> None:
-    from nerf.evaluate import report_summary
-
-    print(report_summary(report))
-
-
 def eval_main(argv: Sequence[str] | None = None) -> int:
     """``nerf-eval RUN_DIR [--split test]``: writes ``metrics.json`` into the run folder."""
     args = _eval_parser().parse_args(argv)
 
     def body() -> int:
-        from nerf.evaluate import evaluate_run
+        from nerf.evaluate import evaluate_run, report_summary
 
         progress = not args.quiet and distributed.current().is_main
         report = evaluate_run(
@@ -233,7 +229,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
             progress=progress,
         )
         if report:  # rank 0's (the other ranks rendered their share)
-            _print_report(report)
+            print(report_summary(report))
         return 0
 
     return _run("nerf-eval", body, sharded=True)
@@ -350,7 +346,7 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
         import shutil
 
         from nerf.config import load_config
-        from nerf.evaluate import evaluate_run
+        from nerf.evaluate import evaluate_run, report_summary
         from nerf.train import train
 
         if not args.minutes > 0:
@@ -383,7 +379,7 @@ def quickstart_main(argv: Sequence[str] | None = None) -> int:
         if result.status == "diverged":
             raise RunAborted(f"{out}: training diverged at step {result.step}; nothing to evaluate")
         report = evaluate_run(out)
-        _print_report(report)
+        print(report_summary(report))
         print(
             f"nerf-quickstart: images in {out / 'eval' / report['split']}, curves in "
             f"{out / 'curves.png'}"
@@ -492,3 +488,10 @@ def bench_main(argv: Sequence[str] | None = None) -> int:
     from nerf.bench import main
 
     return main(argv)
+
+
+def gallery_main(argv: Sequence[str] | None = None) -> int:
+    """``nerf-gallery OUT``: the lecture's figures; see :mod:`nerf.gallery`."""
+    from nerf.gallery import run
+
+    return _run("nerf-gallery", lambda: run(argv))

@@ -1,4 +1,5 @@
-"""Image quality metrics: PSNR and SSIM, computed the way NeRF papers report them.
+"""Image quality metrics: PSNR and SSIM, computed the way NeRF papers report them, and the
+relative MSE that rendering papers compare Monte Carlo estimators by.
 
 Images are ``(H, W, C)`` or batched ``(B, H, W, C)`` tensors with values in ``[0, data_range]``
 (``[0, 1]`` by default). Both metrics are differentiable.
@@ -21,13 +22,18 @@ import torch
 import torch.nn.functional as F
 
 __all__ = [
+    "RELATIVE_MSE_EPSILON",
     "kornia_ssim",
     "masked_psnr",
     "masked_ssim",
     "mse_to_psnr",
     "psnr",
+    "relative_mse",
     "ssim",
 ]
+
+RELATIVE_MSE_EPSILON = 1e-2
+"""The regulariser of :func:`relative_mse`'s denominator (squared linear radiance)."""
 
 
 def mse_to_psnr(mse: torch.Tensor | float, data_range: float = 1.0) -> torch.Tensor | float:
@@ -86,6 +92,47 @@ def psnr(pred: torch.Tensor, target: torch.Tensor, *, data_range: float = 1.0) -
     _check_image_pair(pred, target, "psnr")
     mse = (pred - target).square().mean(dim=(-3, -2, -1))
     return mse_to_psnr(mse, data_range)
+
+
+def relative_mse(
+    estimate: torch.Tensor,
+    reference: torch.Tensor,
+    *,
+    epsilon: float = RELATIVE_MSE_EPSILON,
+    return_map: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Relative mean squared error of a render against a reference (linear radiance):
+
+        relMSE = mean over pixels and channels of (x - r)^2 / (r^2 + epsilon)
+
+    the measure of equal-time comparisons in rendering papers (e.g. Rousselle et al. 2011,
+    Müller et al. 2017); ``epsilon`` keeps near-black pixels from dominating. The reference's own
+    Monte Carlo variance adds ``mean(var_r / (r^2 + epsilon))`` to its expectation.
+
+    Args:
+        estimate: ``(..., C)`` linear radiance of the render, any leading shape.
+        reference: ``(..., C)`` the reference, same shape.
+        epsilon: positive regulariser of the denominator (radiance squared).
+        return_map: also return the per-element map ``(..., C)``.
+
+    Returns:
+        ``()`` relMSE, plus the ``(..., C)`` map with ``return_map``.
+
+    Raises:
+        ValueError: shapes differ, non-float input or ``epsilon <= 0``.
+    """
+    if estimate.shape != reference.shape:
+        raise ValueError(
+            f"relative_mse: estimate {tuple(estimate.shape)} and reference "
+            f"{tuple(reference.shape)} differ"
+        )
+    if not (estimate.is_floating_point() and reference.is_floating_point()):
+        raise ValueError(f"relative_mse: need floats, got {estimate.dtype}/{reference.dtype}")
+    if not epsilon > 0:
+        raise ValueError(f"relative_mse: epsilon must be > 0, got {epsilon}")
+    error_map = (estimate - reference).square() / (reference.square() + epsilon)
+    value = error_map.mean()
+    return (value, error_map) if return_map else value
 
 
 def _gaussian_taps(window_size: int, sigma: float, dtype: torch.dtype, device) -> torch.Tensor:

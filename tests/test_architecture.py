@@ -25,7 +25,7 @@ STAGES = [
     ("nerf.train",),
     ("nerf.geometry",),
     ("nerf.evaluate", "nerf.export"),
-    ("nerf.bench",),
+    ("nerf.bench", "nerf.gallery"),
     ("nerf.cli",),
 ]
 """Pipeline stages from the bottom up: a module may import its own stage (without loops) and

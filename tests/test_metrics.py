@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.metrics import kornia_ssim, mse_to_psnr, psnr, ssim
+from nerf.metrics import kornia_ssim, mse_to_psnr, psnr, relative_mse, ssim
 
 
 def _skimage_ssim(a: np.ndarray, b: np.ndarray) -> float:
@@ -172,3 +172,24 @@ def test_kornia_ssim_batched_and_differentiable():
     assert values.shape == (2,) and float(values[1].detach()) == pytest.approx(1.0, abs=1e-5)
     (1 - values).sum().backward()
     assert torch.isfinite(pred.grad).all()
+
+
+# ---- relative MSE -----------------------------------------------------------------------------
+
+
+def test_relative_mse_closed_form_and_noise_expectation():
+    reference = torch.full((8, 8, 3), 0.5, dtype=torch.float64)
+    # A constant offset d: (d^2) / (r^2 + eps) exactly.
+    value, error_map = relative_mse(reference + 0.1, reference, return_map=True)
+    assert error_map.shape == reference.shape
+    assert math.isclose(float(value), 0.01 / (0.25 + 0.01), rel_tol=1e-12)
+    # Zero-mean noise of std s: expectation s^2 / (r^2 + eps), within the sample's error.
+    generator = torch.Generator().manual_seed(0)
+    big = torch.full((200, 200, 3), 0.5, dtype=torch.float64)
+    noisy = big + 0.05 * torch.randn(big.shape, generator=generator, dtype=torch.float64)
+    expected = 0.0025 / 0.26
+    assert abs(float(relative_mse(noisy, big)) - expected) < 5 * expected * (2 / big.numel()) ** 0.5
+    with pytest.raises(ValueError, match="differ"):
+        relative_mse(reference, reference[:4])
+    with pytest.raises(ValueError, match="epsilon"):
+        relative_mse(reference, reference, epsilon=0.0)

@@ -1,0 +1,159 @@
+"""Delta vs. spectral vs. decomposition tracking at equal time on a chromatic heterogeneous
+volume (Kutz et al. 2017), each scored by its relMSE against a high-spp reference.
+
+Equal time: a timing pass of ``calibration_spp`` samples per pixel measures each tracker's
+seconds per sample on this machine and scene, and each then gets the spp that fills
+``tracker_seconds``. The table reports the seconds each render actually took and relMSE x
+seconds (the inverse efficiency: lower is better, and fair even when the timing pass was off).
+"""
+
+from __future__ import annotations
+
+import math
+
+from nerf.metrics import RELATIVE_MSE_EPSILON, relative_mse
+
+from .display import heat_map, shared_maximum, tonemap
+from .figure import Figure, GalleryContext, Panel
+from .lighting import VIEW, render_numbers
+from .scenes import GalleryScene, camera_rays, chromatic_variant
+
+__all__ = ["ALBEDO", "SIGMA_T_RGB_SCALE", "TRACKERS", "tracking_at_equal_time"]
+
+BASE_SCENE = "cloud"
+"""The preset whose fBm cloud is made chromatic (configs/scenes/cloud.yaml)."""
+SIGMA_T_RGB_SCALE = (2.0, 1.0, 0.4)
+"""Per-channel extinction multipliers: red light is stopped five times sooner than blue."""
+ALBEDO = (0.95, 0.85, 0.7)
+"""Per-channel single-scattering albedo of the chromatic cloud."""
+MAX_DEPTH = 8
+"""Scattering vertices per path: deep enough that multiple scattering (where the trackers
+differ most) carries much of the light."""
+TRACKERS = ("delta", "spectral", "decomposition")
+REFERENCE_TRACKING = "spectral"
+"""The reference's tracker (any unbiased one would do; its seed is its own)."""
+
+
+def _expected_relmse(result, reference) -> float:
+    """relMSE the two renders' standard errors predict if both are unbiased:
+    ``mean((stderr_x^2 + stderr_r^2) / (r^2 + eps))``."""
+    variance = result.rgb_error.square() + reference.rgb_error.square()
+    return float((variance / (reference.rgb.square() + RELATIVE_MSE_EPSILON)).mean())
+
+
+def _spp_for(context: GalleryContext, scene: GalleryScene, rays, tracker: str) -> tuple[int, float]:
+    """The spp that fill the equal time for ``tracker``, and the measured seconds per spp."""
+    size = context.size
+    timing = context.render(
+        scene,
+        rays,
+        ("tracking", "timing", tracker),
+        spp=size.calibration_spp,
+        max_depth=MAX_DEPTH,
+        tracking=tracker,
+    )
+    per_spp = float(timing.stats["trace_seconds"]) / size.calibration_spp
+    # At least 2 spp: a standard error needs two samples.
+    return max(2, math.floor(size.tracker_seconds / max(per_spp, 1e-9))), per_spp
+
+
+def tracking_at_equal_time(context: GalleryContext) -> Figure:
+    """The three trackers at equal time, their relMSE heat maps and the reference."""
+    name = "tracking"
+    size = context.size
+    scene = chromatic_variant(context.preset(BASE_SCENE), SIGMA_T_RGB_SCALE, ALBEDO)
+    rays = camera_rays(scene, size.tracking_resolution, VIEW)
+    # One untimed path per pixel first: the first render of a process pays for warm-up.
+    context.render(scene, rays, (name, "warm-up"), spp=1, max_depth=MAX_DEPTH)
+    budgets = {tracker: _spp_for(context, scene, rays, tracker) for tracker in TRACKERS}
+    reference = context.render(
+        scene,
+        rays,
+        (name, "reference"),
+        spp=size.reference_spp,
+        max_depth=MAX_DEPTH,
+        tracking=REFERENCE_TRACKING,
+    )
+    renders, maps, rows = {}, {}, []
+    for tracker in TRACKERS:
+        spp, per_spp = budgets[tracker]
+        result = context.render(
+            scene, rays, (name, tracker), spp=spp, max_depth=MAX_DEPTH, tracking=tracker
+        )
+        value, error_map = relative_mse(result.rgb, reference.rgb, return_map=True)
+        renders[tracker], maps[tracker] = result, error_map.mean(-1)  # (H, W)
+        row = render_numbers(tracker, result, spp=spp, max_depth=MAX_DEPTH)
+        row["timing_seconds_per_spp"] = round(per_spp, 5)
+        row["relmse"] = float(value)
+        row["relmse_expected_from_stderr"] = _expected_relmse(result, reference)
+        row["relmse_x_seconds"] = float(value) * row["seconds"]
+        rows.append(row)
+    own = reference.rgb_error.square() / (reference.rgb.square() + RELATIVE_MSE_EPSILON)
+    reference_row = render_numbers(
+        f"reference ({REFERENCE_TRACKING})", reference, spp=size.reference_spp, max_depth=MAX_DEPTH
+    )
+    reference_row["relmse_own_variance"] = float(own.mean())
+    top = shared_maximum(list(maps.values()))
+    panels = [
+        Panel(
+            tracker,
+            f"{tracker} tracking: {row['spp']} spp in {row['seconds']:.1f} s, "
+            f"relMSE {row['relmse']:.4f}",
+            tonemap(renders[tracker].rgb),
+            row,
+        )
+        for tracker, row in zip(TRACKERS, rows, strict=True)
+    ]
+    panels.append(
+        Panel(
+            "reference",
+            f"Reference: {size.reference_spp} spp {REFERENCE_TRACKING} tracking, its own relMSE "
+            f"{reference_row['relmse_own_variance']:.4f}",
+            tonemap(reference.rgb),
+            reference_row,
+        )
+    )
+    panels += [
+        Panel(
+            f"{tracker}-error",
+            f"{tracker}: relative squared error per pixel (black 0, yellow {top:.2g})",
+            heat_map(maps[tracker], top),
+            {"vmax": top},
+        )
+        for tracker in TRACKERS
+    ]
+    caption = (
+        f"The `{BASE_SCENE}` preset's fBm cloud made chromatic (extinction x "
+        f"{list(SIGMA_T_RGB_SCALE)} per RGB channel, albedo {list(ALBEDO)}), test view {VIEW}, "
+        f"{size.tracking_resolution}x{size.tracking_resolution} pixels, up to {MAX_DEPTH} "
+        f"scattering vertices. Each tracker gets {size.tracker_seconds:g} s of path tracing "
+        f"(spp from a {size.calibration_spp}-spp timing pass). Delta and decomposition tracking "
+        "follow one hero channel per path (weight 3), spectral tracking carries all three "
+        f"channels. relMSE = mean over pixels and channels of (L - L_ref)^2 / (L_ref^2 + "
+        f"{RELATIVE_MSE_EPSILON:g}) against an independent {size.reference_spp}-spp reference, "
+        "whose own variance adds its own relMSE to every figure; 'expected' is what the two "
+        "renders' standard errors predict for unbiased estimators. The heat maps share one "
+        "colour scale (the 99th percentile of the three)."
+    )
+    settings = {
+        "scene": f"{BASE_SCENE} (chromatic variant)",
+        "sigma_t_rgb_scale": list(SIGMA_T_RGB_SCALE),
+        "albedo": list(ALBEDO),
+        "view": VIEW,
+        "resolution": size.tracking_resolution,
+        "max_depth": MAX_DEPTH,
+        "tracker_seconds": size.tracker_seconds,
+        "calibration_spp": size.calibration_spp,
+        "reference_spp": size.reference_spp,
+        "reference_tracking": REFERENCE_TRACKING,
+        "relmse_epsilon": RELATIVE_MSE_EPSILON,
+    }
+    return Figure(
+        name,
+        "Delta vs. spectral vs. decomposition tracking at equal time",
+        caption,
+        panels,
+        [*rows, reference_row],
+        settings,
+        {**renders, "reference": reference},
+    )
