@@ -38,8 +38,8 @@ class GallerySize:
     """Nodes per axis of baked volumes (``None``: the preset's; small galleries bake small)."""
     tracker_seconds: float
     """The equal time: path-tracing seconds each tracker gets."""
-    calibration_spp: int
-    """Samples per pixel of the timing pass that turns ``tracker_seconds`` into spp."""
+    first_round_spp: int
+    """Samples per pixel of each tracker's first round (the later rounds fill the time)."""
     reference_spp: int
     """Samples per pixel of the tracking comparison's reference."""
 
@@ -51,7 +51,7 @@ SIZES = {
         tracking_resolution=64,
         volume_nodes=None,
         tracker_seconds=20.0,
-        calibration_spp=2,
+        first_round_spp=2,
         reference_spp=160,
     ),
     "quick": GallerySize(
@@ -60,7 +60,7 @@ SIZES = {
         tracking_resolution=8,
         volume_nodes=16,
         tracker_seconds=0.5,
-        calibration_spp=1,
+        first_round_spp=1,
         reference_spp=64,
     ),
 }

@@ -1,22 +1,21 @@
 """Delta vs. spectral vs. decomposition tracking at equal time on a chromatic heterogeneous
 volume (Kutz et al. 2017), each scored by its relMSE against a high-spp reference.
 
-Equal time: a timing pass of ``calibration_spp`` samples per pixel measures each tracker's
-seconds per sample on this machine and scene, and each then gets the spp that fills
-``tracker_seconds``. The table reports the seconds each render actually took and relMSE x
-seconds (the inverse efficiency: lower is better, and fair even when the timing pass was off).
+Equal time: each tracker renders rounds until ``tracker_seconds`` of tracing are spent
+(:func:`nerf.gallery.equal_time.render_for_seconds`). The table reports the seconds each
+render took and relMSE x seconds (the inverse efficiency: lower is better, and fair even where
+a budget was over- or undershot).
 """
 
 from __future__ import annotations
 
-import math
-
 from nerf.metrics import RELATIVE_MSE_EPSILON, relative_mse
 
 from .display import heat_map, shared_maximum, tonemap
+from .equal_time import render_for_seconds
 from .figure import Figure, GalleryContext, Panel
 from .lighting import VIEW, render_numbers
-from .scenes import GalleryScene, camera_rays, chromatic_variant
+from .scenes import camera_rays, chromatic_variant
 
 __all__ = ["ALBEDO", "SIGMA_T_RGB_SCALE", "TRACKERS", "tracking_at_equal_time"]
 
@@ -41,22 +40,6 @@ def _expected_relmse(result, reference) -> float:
     return float((variance / (reference.rgb.square() + RELATIVE_MSE_EPSILON)).mean())
 
 
-def _spp_for(context: GalleryContext, scene: GalleryScene, rays, tracker: str) -> tuple[int, float]:
-    """The spp that fill the equal time for ``tracker``, and the measured seconds per spp."""
-    size = context.size
-    timing = context.render(
-        scene,
-        rays,
-        ("tracking", "timing", tracker),
-        spp=size.calibration_spp,
-        max_depth=MAX_DEPTH,
-        tracking=tracker,
-    )
-    per_spp = float(timing.stats["trace_seconds"]) / size.calibration_spp
-    # At least 2 spp: a standard error needs two samples.
-    return max(2, math.floor(size.tracker_seconds / max(per_spp, 1e-9))), per_spp
-
-
 def tracking_at_equal_time(context: GalleryContext) -> Figure:
     """The three trackers at equal time, their relMSE heat maps and the reference."""
     name = "tracking"
@@ -65,7 +48,6 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
     rays = camera_rays(scene, size.tracking_resolution, VIEW)
     # One untimed path per pixel first: the first render of a process pays for warm-up.
     context.render(scene, rays, (name, "warm-up"), spp=1, max_depth=MAX_DEPTH)
-    budgets = {tracker: _spp_for(context, scene, rays, tracker) for tracker in TRACKERS}
     reference = context.render(
         scene,
         rays,
@@ -74,16 +56,22 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         max_depth=MAX_DEPTH,
         tracking=REFERENCE_TRACKING,
     )
-    renders, maps, rows = {}, {}, []
+    renders, maps, rows, round_log = {}, {}, [], {}
     for tracker in TRACKERS:
-        spp, per_spp = budgets[tracker]
-        result = context.render(
-            scene, rays, (name, tracker), spp=spp, max_depth=MAX_DEPTH, tracking=tracker
+
+        def render(spp: int, index: int, tracker: str = tracker):
+            key = (name, tracker, f"round {index}")
+            return context.render(scene, rays, key, spp=spp, max_depth=MAX_DEPTH, tracking=tracker)
+
+        result, rounds = render_for_seconds(
+            render, size.tracker_seconds, first_spp=size.first_round_spp
         )
+        spp = sum(r["spp"] for r in rounds)
         value, error_map = relative_mse(result.rgb, reference.rgb, return_map=True)
         renders[tracker], maps[tracker] = result, error_map.mean(-1)  # (H, W)
         row = render_numbers(tracker, result, spp=spp, max_depth=MAX_DEPTH)
-        row["timing_seconds_per_spp"] = round(per_spp, 5)
+        row["rounds_spp"] = "+".join(str(r["spp"]) for r in rounds)
+        round_log[tracker] = rounds
         row["relmse"] = float(value)
         row["relmse_expected_from_stderr"] = _expected_relmse(result, reference)
         row["relmse_x_seconds"] = float(value) * row["seconds"]
@@ -126,8 +114,9 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         f"The `{BASE_SCENE}` preset's fBm cloud made chromatic (extinction x "
         f"{list(SIGMA_T_RGB_SCALE)} per RGB channel, albedo {list(ALBEDO)}), test view {VIEW}, "
         f"{size.tracking_resolution}x{size.tracking_resolution} pixels, up to {MAX_DEPTH} "
-        f"scattering vertices. Each tracker gets {size.tracker_seconds:g} s of path tracing "
-        f"(spp from a {size.calibration_spp}-spp timing pass). Delta and decomposition tracking "
+        f"scattering vertices. Each tracker gets {size.tracker_seconds:g} s of path tracing, "
+        f"rendered in rounds ({size.first_round_spp} spp, then what the remaining time holds) "
+        "and pooled. Delta and decomposition tracking "
         "follow one hero channel per path (weight 3), spectral tracking carries all three "
         f"channels. relMSE = mean over pixels and channels of (L - L_ref)^2 / (L_ref^2 + "
         f"{RELATIVE_MSE_EPSILON:g}) against an independent {size.reference_spp}-spp reference, "
@@ -143,10 +132,11 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         "resolution": size.tracking_resolution,
         "max_depth": MAX_DEPTH,
         "tracker_seconds": size.tracker_seconds,
-        "calibration_spp": size.calibration_spp,
+        "first_round_spp": size.first_round_spp,
         "reference_spp": size.reference_spp,
         "reference_tracking": REFERENCE_TRACKING,
         "relmse_epsilon": RELATIVE_MSE_EPSILON,
+        "rounds": round_log,
     }
     return Figure(
         name,
