@@ -46,9 +46,9 @@ class GallerySize:
 
 SIZES = {
     "default": GallerySize(
-        surface_resolution=128,
-        media_resolution=96,
-        tracking_resolution=64,
+        surface_resolution=160,
+        media_resolution=128,
+        tracking_resolution=80,
         volume_nodes=None,
         tracker_seconds=20.0,
         first_round_spp=2,
