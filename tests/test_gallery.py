@@ -92,6 +92,8 @@ def test_rounds_fill_the_time_budget_of_a_renderer_with_latency():
     # rounds is exact: (3 s - 1 s) / 0.5 = 4 spp (3 s); nothing left.
     assert [r["spp"] for r in rounds] == [2, 8, 4]
     assert pooled.stats["trace_seconds"] == pytest.approx(10.0)
+    _, rounds = render_for_seconds(render, 10.0, first_spp=12)
+    assert [r["spp"] for r in rounds] == [12]  # 7 s; a second round might not fit in 3 s
     _, rounds = render_for_seconds(render, 0.1, first_spp=1)
     assert [r["spp"] for r in rounds] == [1, 1]  # over budget, but a standard error needs 2
 

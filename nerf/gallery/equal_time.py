@@ -3,11 +3,11 @@ into one estimate as if it had been rendered in one go.
 
 The cost of a render is not proportional to its spp: a batch of paths takes as many loop
 iterations as its longest path, so a small render pays a fixed latency ``a`` on top of ``b``
-seconds per sample per pixel. Round 1 renders ``first_spp``; every later round takes the spp
-that the line ``seconds = a + b spp`` (fitted to the rounds so far; through the origin after
-one round, which overestimates ``b`` and so undershoots) says the remaining budget holds. No
-round's samples are thrown away and every round's latency counts against the budget, as it
-would for any renderer asked to stop at a time.
+seconds per sample per pixel. Round 1 renders ``first_spp`` (best a large share of the budget:
+one batch pays the latency once); every later round takes the spp that the line ``seconds =
+a + b spp`` fitted to the rounds so far says the remaining budget holds. No round's samples are
+thrown away and every round's latency counts against the budget, as it would for any renderer
+asked to stop at a time.
 """
 
 from __future__ import annotations
@@ -69,9 +69,16 @@ def pool_rounds(results: list[ref.RenderResult], spp: list[int]) -> ref.RenderRe
 
 
 def _next_spp(rounds: list[tuple[int, float]], remaining: float) -> int:
-    """The spp the remaining seconds hold by the fitted ``seconds = a + b spp``."""
+    """The spp the remaining seconds hold by the fitted ``seconds = a + b spp``.
+
+    After one round only ``b`` (with ``a = 0``) is known: a round of ``R t_1 / n_1`` spp then
+    takes ``a + b R n_1 / t_1``, which is at most ``R`` exactly when ``R >= t_1``; with less
+    time left than the first round took, no round is sure to fit.
+    """
     spp = torch.tensor([float(n) for n, _ in rounds], dtype=torch.float64)
     seconds = torch.tensor([t for _, t in rounds], dtype=torch.float64)
+    if len(rounds) == 1 and remaining < float(seconds[0]):
+        return 0
     latency, per_spp = 0.0, float(seconds.sum() / spp.sum())
     if len(rounds) > 1 and float(spp.var()) > 0:
         slope = float(

@@ -38,8 +38,6 @@ class GallerySize:
     """Nodes per axis of baked volumes (``None``: the preset's; small galleries bake small)."""
     tracker_seconds: float
     """The equal time: path-tracing seconds each tracker gets."""
-    first_round_spp: int
-    """Samples per pixel of each tracker's first round (the later rounds fill the time)."""
     reference_spp: int
     """Samples per pixel of the tracking comparison's reference."""
 
@@ -51,7 +49,6 @@ SIZES = {
         tracking_resolution=80,
         volume_nodes=None,
         tracker_seconds=20.0,
-        first_round_spp=2,
         reference_spp=160,
     ),
     "quick": GallerySize(
@@ -60,7 +57,6 @@ SIZES = {
         tracking_resolution=8,
         volume_nodes=16,
         tracker_seconds=0.5,
-        first_round_spp=1,
         reference_spp=64,
     ),
 }
@@ -143,8 +139,10 @@ class GalleryContext:
         spp: int,
         max_depth: int,
         tracking: str = "delta",
+        **options: Any,
     ) -> ref.RenderResult:
-        """:func:`nerf.reference.path_trace` of ``rays`` with the seed of ``key``.
+        """:func:`nerf.reference.path_trace` of ``rays`` with the seed of ``key``; ``options``
+        go to it as they are (e.g. ``russian_roulette_depth``).
 
         Returns:
             The result; ``rgb`` and ``rgb_error`` are ``(*rays.shape, 3)``,
@@ -159,6 +157,7 @@ class GalleryContext:
             tracking=tracking,
             num_threads=self.threads,
             progress=self.progress,
+            **options,
         )
 
 

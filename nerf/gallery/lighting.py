@@ -82,7 +82,9 @@ def direct_vs_path(context: GalleryContext) -> Figure:
         "`path_trace(max_depth=1)`: one scattering vertex with next-event estimation of the "
         "point light, the emissive panel and the sky, and its MIS-weighted continuation. Path "
         f"tracing follows up to {depth} vertices (the preset's `max_depth`) with Russian "
-        "roulette; the light it adds falls into the shadows and onto the floor under the objects."
+        "roulette. The right panel is what those bounces add: light between the floor and the "
+        "objects, and their reflections in one another (a difference of two independent "
+        "renders, clipped at 0, so it carries both renders' noise)."
     )
     settings = {
         "scene": SURFACE_SCENE,
@@ -138,8 +140,7 @@ def media_and_surfaces(context: GalleryContext) -> Figure:
         f"({tracking} tracking through the baked density grid, Henyey-Greenstein scattering, "
         "next-event estimation of the sun and the sky at every vertex in the medium and on the "
         "sphere). The right panel is the error the render's own variance implies, "
-        "sqrt(mean over channels of stderr^2 / (L^2 + 0.01)): the noise that is left at 50 "
-        "samples, largest where the cloud is thin and lit through multiple bounces."
+        "sqrt(mean over channels of stderr^2 / (L^2 + 0.01)): the noise left at 50 samples."
     )
     settings = {
         "scene": MEDIA_SCENE,

@@ -29,6 +29,9 @@ MAX_DEPTH = 8
 """Scattering vertices per path: deep enough that multiple scattering (where the trackers
 differ most) carries much of the light."""
 TRACKERS = ("delta", "spectral", "decomposition")
+FIRST_ROUND_SHARE = 0.6
+"""The share of the equal time a tracker's first round is sized for, at the reference's rate
+(the rest absorbs a slower tracker and the first round's latency, or holds further rounds)."""
 REFERENCE_TRACKING = "spectral"
 """The reference's tracker (any unbiased one would do; its seed is its own)."""
 
@@ -56,6 +59,9 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         max_depth=MAX_DEPTH,
         tracking=REFERENCE_TRACKING,
     )
+    # The first round of each tracker: FIRST_ROUND_SHARE of the time at the reference's rate.
+    per_spp = float(reference.stats["trace_seconds"]) / size.reference_spp
+    first_spp = max(1, int(FIRST_ROUND_SHARE * size.tracker_seconds / per_spp))
     renders, maps, rows, round_log = {}, {}, [], {}
     for tracker in TRACKERS:
 
@@ -63,9 +69,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
             key = (name, tracker, f"round {index}")
             return context.render(scene, rays, key, spp=spp, max_depth=MAX_DEPTH, tracking=tracker)
 
-        result, rounds = render_for_seconds(
-            render, size.tracker_seconds, first_spp=size.first_round_spp
-        )
+        result, rounds = render_for_seconds(render, size.tracker_seconds, first_spp=first_spp)
         spp = sum(r["spp"] for r in rounds)
         value, error_map = relative_mse(result.rgb, reference.rgb, return_map=True)
         renders[tracker], maps[tracker] = result, error_map.mean(-1)  # (H, W)
@@ -115,12 +119,12 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         f"{list(SIGMA_T_RGB_SCALE)} per RGB channel, albedo {list(ALBEDO)}), test view {VIEW}, "
         f"{size.tracking_resolution}x{size.tracking_resolution} pixels, up to {MAX_DEPTH} "
         f"scattering vertices. Each tracker gets {size.tracker_seconds:g} s of path tracing, "
-        f"rendered in rounds ({size.first_round_spp} spp, then what the remaining time holds) "
-        "and pooled. Delta and decomposition tracking "
+        f"in rounds ({first_spp} spp, then what the remaining time holds) pooled into one image. "
+        "Delta and decomposition tracking "
         "follow one hero channel per path (weight 3), spectral tracking carries all three "
         f"channels. relMSE = mean over pixels and channels of (L - L_ref)^2 / (L_ref^2 + "
         f"{RELATIVE_MSE_EPSILON:g}) against an independent {size.reference_spp}-spp reference, "
-        "whose own variance adds its own relMSE to every figure; 'expected' is what the two "
+        "whose own variance adds its own relMSE to every measured one; 'expected' is what the two "
         "renders' standard errors predict for unbiased estimators. The heat maps share one "
         "colour scale (the 99th percentile of the three)."
     )
@@ -132,7 +136,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         "resolution": size.tracking_resolution,
         "max_depth": MAX_DEPTH,
         "tracker_seconds": size.tracker_seconds,
-        "first_round_spp": size.first_round_spp,
+        "first_round_spp": first_spp,
         "reference_spp": size.reference_spp,
         "reference_tracking": REFERENCE_TRACKING,
         "relmse_epsilon": RELATIVE_MSE_EPSILON,
