@@ -29,7 +29,7 @@ MAX_DEPTH = 8
 """Scattering vertices per path: deep enough that multiple scattering (where the trackers
 differ most) carries much of the light."""
 TRACKERS = ("delta", "spectral", "decomposition")
-FIRST_ROUND_SHARE = 0.6
+FIRST_ROUND_SHARE = 0.85
 """The share of the equal time a tracker's first round is sized for, at the reference's rate
 (the rest absorbs a slower tracker and the first round's latency, or holds further rounds)."""
 REFERENCE_TRACKING = "spectral"
@@ -118,9 +118,10 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         f"The `{BASE_SCENE}` preset's fBm cloud made chromatic (extinction x "
         f"{list(SIGMA_T_RGB_SCALE)} per RGB channel, albedo {list(ALBEDO)}), test view {VIEW}, "
         f"{size.tracking_resolution}x{size.tracking_resolution} pixels, up to {MAX_DEPTH} "
-        f"scattering vertices. Each tracker gets {size.tracker_seconds:g} s of path tracing, "
-        f"in rounds ({first_spp} spp, then what the remaining time holds) pooled into one image. "
-        "Delta and decomposition tracking "
+        f"scattering vertices. Each tracker has a budget of {size.tracker_seconds:g} s of path "
+        f"tracing: a first round of {first_spp} spp (85 % of the budget at the reference's "
+        "measured rate), then further rounds where the rest is sure to hold one, pooled into "
+        "one image; the seconds each took are in the table. Delta and decomposition tracking "
         "follow one hero channel per path (weight 3), spectral tracking carries all three "
         f"channels. relMSE = mean over pixels and channels of (L - L_ref)^2 / (L_ref^2 + "
         f"{RELATIVE_MSE_EPSILON:g}) against an independent {size.reference_spp}-spp reference, "
