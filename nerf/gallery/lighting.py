@@ -88,6 +88,7 @@ def direct_vs_path(context: GalleryContext) -> Figure:
     )
     settings = {
         "scene": SURFACE_SCENE,
+        "scene_description": scene.resolved(),
         "view": VIEW,
         "resolution": resolution,
         "spp": SURFACE_SPP,
@@ -144,6 +145,7 @@ def media_and_surfaces(context: GalleryContext) -> Figure:
     )
     settings = {
         "scene": MEDIA_SCENE,
+        "scene_description": scene.resolved(),
         "view": VIEW,
         "resolution": resolution,
         "spp": MEDIA_SPP,

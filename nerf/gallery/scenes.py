@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -18,6 +19,7 @@ from nerf.cameras import Rays, pixel_rays
 from nerf.resources import find_preset
 from nerf.scene import SceneDescription, load_scene_description, make_rig, resolve
 from nerf.scene.build import build_scene, volume_coefficients
+from nerf.scene.description import scene_to_dict
 from nerf.scene.volumes import CloudVolume, SdfVolume
 
 __all__ = ["GalleryScene", "camera_rays", "chromatic_variant", "load_preset"]
@@ -38,6 +40,11 @@ class GalleryScene:
     name: str
     description: SceneDescription
     scene: ref.Scene
+
+    def resolved(self) -> dict[str, Any]:
+        """The resolved description as plain data (for ``gallery.json``: every default and seed
+        explicit, so the record holds the scene even if the preset changes)."""
+        return scene_to_dict(self.description)
 
 
 def _with_volume_nodes(description: SceneDescription, nodes: int | None) -> SceneDescription:

@@ -131,6 +131,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
     )
     settings = {
         "scene": f"{BASE_SCENE} (chromatic variant)",
+        "base_scene_description": scene.resolved(),
         "sigma_t_rgb_scale": list(SIGMA_T_RGB_SCALE),
         "albedo": list(ALBEDO),
         "view": VIEW,
