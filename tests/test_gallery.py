@@ -141,6 +141,28 @@ def test_trackers_are_scored_against_a_less_noisy_reference(gallery):
     assert figure.settings["sigma_t_rgb_scale"][0] != figure.settings["sigma_t_rgb_scale"][2]
 
 
+def test_guided_and_unguided_renders_agree_and_are_scored_against_the_reference(gallery):
+    _, figures = gallery
+    figure = figures["guiding"]
+    reference, guided, unguided = (figure.renders[k] for k in ("reference", "guided", "unguided"))
+    assert _row(figure, "guided")["learned_cells"] > 0  # the main round was guided
+    # Both estimators are unbiased: the image means agree within their Monte Carlo errors.
+    n = guided.rgb.numel()
+    difference = float(guided.rgb.mean() - unguided.rgb.mean())
+    error = math.hypot(
+        float(guided.rgb_error.square().sum().sqrt()) / n,
+        float(unguided.rgb_error.square().sum().sqrt()) / n,
+    )
+    assert abs(difference) < 5.0 * error
+    reference_row = _row(figure, "reference (unguided)")
+    for label in ("unguided", "guided"):
+        row = _row(figure, label)
+        value = float(relative_mse(figure.renders[label].rgb, reference.rgb))
+        assert math.isclose(row["relmse"], value, rel_tol=1e-12)
+        assert reference_row["relmse_own_variance"] < row["relmse"]
+    assert _row(figure, "guided")["gain_at_equal_time"] > 0
+
+
 def test_the_page_shows_every_png_and_the_record_holds_the_run(gallery):
     out, figures = gallery
     pngs = sorted(p.name for p in out.glob("*.png"))

@@ -228,3 +228,32 @@ def test_guiding_options_name_the_key():
         Guiding(candidates=0)
     with pytest.raises(ValueError, match=r"guiding\.combine"):
         Guiding(combine="average")
+
+
+def test_guided_render_is_deterministic_for_a_seed():
+    scene, rays = _hetero_scene(), _rays(3, fov=0.7)
+    runs = [
+        path_trace(scene, rays, spp=64, max_depth=6, seed=s, progress=False, guiding=Guiding())
+        for s in (4, 4, 5)
+    ]
+    assert torch.equal(runs[0].rgb, runs[1].rgb)
+    assert not torch.equal(runs[0].rgb, runs[2].rgb)
+
+
+def test_scene_render_guiding_reaches_the_path_tracer(monkeypatch):
+    from nerf.scene import build
+    from nerf.scene.description import load_scene_description
+
+    seen = {}
+
+    def fake_path_trace(scene, rays, **kwargs):
+        seen.update(kwargs)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(build.ref, "path_trace", fake_path_trace)
+    description = load_scene_description("room", ["render.guiding={roulette: false}"])
+    render = build.make_render_fn(build.build_scene(description))
+    with pytest.raises(RuntimeError, match="stop here"):
+        render(_rays(2), 0)
+    assert seen["guiding"] == Guiding(roulette=False)
+    assert load_scene_description("room").render.guiding is None  # off by default

@@ -40,6 +40,12 @@ class GallerySize:
     """The equal time: path-tracing seconds each tracker gets."""
     reference_spp: int
     """Samples per pixel of the tracking comparison's reference."""
+    guiding_resolution: int
+    """Pixels a side of the guided-against-unguided figure."""
+    guiding_seconds: float
+    """The equal time of the guiding figure: tracing seconds of each render, training included."""
+    guiding_reference_spp: int
+    """Samples per pixel of the guiding figure's (unguided) reference."""
 
 
 SIZES = {
@@ -50,6 +56,9 @@ SIZES = {
         volume_nodes=None,
         tracker_seconds=20.0,
         reference_spp=160,
+        guiding_resolution=48,
+        guiding_seconds=30.0,
+        guiding_reference_spp=1024,
     ),
     "quick": GallerySize(
         surface_resolution=16,
@@ -58,6 +67,9 @@ SIZES = {
         volume_nodes=16,
         tracker_seconds=0.5,
         reference_spp=64,
+        guiding_resolution=8,
+        guiding_seconds=3.0,
+        guiding_reference_spp=64,
     ),
 }
 """``default``: the README's gallery (minutes on two cores); ``quick``: a tiny version of every
