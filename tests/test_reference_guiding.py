@@ -103,11 +103,11 @@ def _trained_walk(g=0.6):
     root cell (0) and the level-1 cell there (1) learned it; the other cells did not."""
     medium = HomogeneousMedium(0.0, 1.0, bbox=((-1, -1, -1), (1, 1, 1)), g=g)
     scene = Scene(media=[medium])
-    walk = GuidedWalk(scene, Guiding(cells=2, min_vertices=1))
+    walk = GuidedWalk(scene, Guiding(cells=2, min_vertices=1, prior_vertices=4.0))
     cache = walk.cache
     peaked = torch.zeros(cache.n_bins, dtype=F64)
-    peaked[torch.arange(0, cache.n_bins, 7)] = torch.linspace(
-        1.0, 5.0, len(range(0, 128, 7)), dtype=F64
+    peaked[torch.arange(0, cache.n_bins, 3)] = torch.linspace(
+        1.0, 5.0, len(range(0, cache.n_bins, 3)), dtype=F64
     )
     repeats = 20
     points = torch.full((repeats * cache.n_bins, 3), -0.9, dtype=F64)

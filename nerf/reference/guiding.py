@@ -63,13 +63,13 @@ class Guiding:
     """Guided Russian roulette and splitting (weight window around the pixel estimate)."""
     cells: int = 16
     """Cells per axis of the finest level of the spatial pyramid over the scene box."""
-    cos_bins: int = 8
+    cos_bins: int = 4
     """Equal-area bands of ``cos(theta)`` of each cell's directional histogram."""
-    phi_bins: int = 16
+    phi_bins: int = 8
     """Azimuth sectors of each cell's directional histogram."""
     candidates: int = 8
     """Phase-function candidates per guided direction (resampled importance sampling)."""
-    prior_vertices: float = 4.0
+    prior_vertices: float = 32.0
     """Pseudo-records of the cell's mean radiance in every bin (sparse bins lean on it)."""
     min_vertices: int = 256
     """Vertices a cell must have recorded before it guides (fewer: phase sampling only)."""
