@@ -7,10 +7,12 @@ For each scene preset, one camera made for the study (the cloud seen against the
 from inside), and each method — unguided (delta tracking), guided directions only, guided
 Russian roulette and splitting only, both — it measures:
 
-- **equal time**: every method calibrated by a short run, then rendered with the samples per
-  pixel that fill ``--seconds`` (the cache's training rounds are part of that time), and its
-  relative MSE against the reference;
-- **equal samples**: every method at the unguided equal-time spp, relMSE and seconds.
+- **equal samples**: every method at the spp that fills ``--seconds`` for the unguided
+  renderer (a short calibration run sets it): relMSE, seconds, and the efficiency gain, the
+  ratio of relMSE x seconds against the unguided one's (the equal-time gain without the noise
+  of a calibration);
+- **equal time**: every method rendered with the spp its equal-samples run says fills
+  ``--seconds`` (the cache's training rounds are part of that time), and its relMSE.
 
 relMSE is ``mean((x - ref)^2 / (ref^2 + 0.01))`` over pixels and channels (Müller et al. 2017's
 denominator). The reference is the unguided renderer at ``--reference-spp`` with another seed;
@@ -83,16 +85,15 @@ def study_scene(name, args, log):
     ref_rgb = ref.rgb
     ref_own = float((ref.rgb_error**2 / (ref_rgb**2 + 1e-2)).mean())
     rows, images = [], {}
-    calibration_spp = args.calibration_spp
-    equal_spp = None
+    _, t_cal = render(built.scene, rays, args.calibration_spp, max_depth, 7, None)
+    equal_spp = max(args.calibration_spp, round(args.calibration_spp * args.seconds / t_cal))
     for method, guiding in METHODS.items():
-        _, t_cal = render(built.scene, rays, calibration_spp, max_depth, 7, guiding)
-        spp = max(calibration_spp, round(calibration_spp * args.seconds / max(t_cal, 1e-6)))
-        result, seconds = render(built.scene, rays, spp, max_depth, 11, guiding)
-        if equal_spp is None:
-            equal_spp = spp  # the unguided renderer's equal-time spp
+        # Equal samples first (the unguided equal-time spp); its time calibrates equal time.
         same, same_seconds = render(built.scene, rays, equal_spp, max_depth, 13, guiding)
+        spp = max(2, round(equal_spp * args.seconds / max(same_seconds, 1e-6)))
+        result, seconds = render(built.scene, rays, spp, max_depth, 11, guiding)
         stats = result.stats.get("guiding", {})
+        same_rel = rel_mse(same.rgb, ref_rgb)
         rows.append(
             {
                 "method": method,
@@ -105,7 +106,8 @@ def study_scene(name, args, log):
                 "equal_spp": {
                     "spp": equal_spp,
                     "seconds": same_seconds,
-                    "rel_mse": rel_mse(same.rgb, ref_rgb),
+                    "rel_mse": same_rel,
+                    "rel_mse_x_seconds": same_rel * same_seconds,
                 },
                 "guiding": {k: v for k, v in stats.items()},
             }
@@ -114,11 +116,15 @@ def study_scene(name, args, log):
         log(
             f"  {method}: equal time {spp} spp, {seconds:.1f} s, relMSE "
             f"{rows[-1]['equal_time']['rel_mse']:.4g}; equal spp {equal_spp}: "
-            f"{same_seconds:.1f} s, relMSE {rows[-1]['equal_spp']['rel_mse']:.4g}"
+            f"{same_seconds:.1f} s, relMSE {same_rel:.4g}"
         )
     base = rows[0]["equal_time"]["rel_mse"]
+    base_product = rows[0]["equal_spp"]["rel_mse_x_seconds"]
     for row in rows:
         row["equal_time"]["gain"] = base / max(row["equal_time"]["rel_mse"], 1e-300)
+        row["equal_spp"]["efficiency_gain"] = base_product / max(
+            row["equal_spp"]["rel_mse_x_seconds"], 1e-300
+        )
     write_figure(args.out / f"{name}.png", images, ref_rgb, args.size)
     return {
         "scene": name,
@@ -157,17 +163,18 @@ def markdown(results) -> str:
             f"Reference: unguided, {ref['spp']} spp, {ref['seconds']:.0f} s; its own expected "
             f"relMSE {ref['own_rel_mse']:.2g}.",
             "",
-            "| method | equal time: spp | s | relMSE | gain | training s | equal spp: s | relMSE |",
-            "|---|---|---|---|---|---|---|---|",
+            f"| method | equal spp ({r['methods'][0]['equal_spp']['spp']}): s | relMSE | "
+            "efficiency gain | equal time: spp | s | relMSE | gain | training s |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for m in r["methods"]:
             t, s = m["equal_time"], m["equal_spp"]
             lines.append(
-                f"| {m['method']} | {t['spp']} | {t['seconds']:.1f} | {t['rel_mse']:.4g} | "
-                f"{t['gain']:.2f}x | {t['training_seconds']:.1f} | {s['seconds']:.1f} | "
-                f"{s['rel_mse']:.4g} |"
+                f"| {m['method']} | {s['seconds']:.1f} | {s['rel_mse']:.4g} | "
+                f"{s['efficiency_gain']:.2f}x | {t['spp']} | {t['seconds']:.1f} | "
+                f"{t['rel_mse']:.4g} | {t['gain']:.2f}x | {t['training_seconds']:.1f} |"
             )
-        lines += ["| guided distance sampling | not built | | | | | | |", ""]
+        lines += ["| guided distance sampling | not built | | | | | | | |", ""]
     return "\n".join(lines) + "\n"
 
 
