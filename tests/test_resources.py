@@ -40,7 +40,8 @@ def test_an_unknown_name_lists_the_presets():
     ):
         load_config("fastt")
     with pytest.raises(
-        SceneError, match=r"blobb: no such scene file or scene preset \(presets: blob"
+        SceneError,
+        match=r"blobb: no such scene file or scene preset \(presets: [a-z_, ]*\bblob, cloud",
     ):
         load_scene_description("blobb")
     with pytest.raises(ConfigError, match=r"no such config file$"):
