@@ -27,6 +27,7 @@ from nerf.fields.grid import GridField, GridFieldOptions
 from nerf.fields.hash import HashField, HashFieldOptions
 from nerf.fields.mlp import PAPER_NERF_PARAMETERS, NeRFField, NeRFFieldOptions
 from nerf.fields.protocol import FieldBase, RadianceField
+from nerf.fields.tensorf import TensorfField, TensorfFieldOptions
 from nerf.io import (
     ImageReadError,
     ImageWriteError,
@@ -89,6 +90,8 @@ __all__ = [
     "RenderOutput",
     "RunFolderError",
     "SceneError",
+    "TensorfField",
+    "TensorfFieldOptions",
     "UserError",
     "__version__",
     "accumulate_along_rays",

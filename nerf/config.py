@@ -43,6 +43,7 @@ from nerf.fields.hash import HashFieldOptions
 from nerf.fields.kernels.dispatch import upgrade_legacy_kernel_keys
 from nerf.fields.mlp import NeRFFieldOptions
 from nerf.fields.registry import field_kinds
+from nerf.fields.tensorf import TensorfFieldOptions
 from nerf.io.atomic import atomic_write_text
 from nerf.render.dense import RenderOptions
 from nerf.render.marching import OccupancyConfig
@@ -162,6 +163,11 @@ class FieldConfig:
     """Options of the hash-grid field for ``kind: hash`` (``nerf.fields.hash.HashFieldOptions``,
     instant-ngp's encoding; memory: 16 bytes per parameter with the optimiser, ~190 MB at the
     defaults); its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+    tensorf: TensorfFieldOptions = field(default_factory=TensorfFieldOptions)
+    """Options of the factorised tensor field for ``kind: tensorf``
+    (``nerf.fields.tensorf.TensorfFieldOptions``, TensoRF's vector-matrix decomposition; memory:
+    16 bytes per parameter with the optimiser, ~205 MB at the defaults); its ``aabb`` is
+    replaced by the dataset's scene box when the dataset has one."""
 
 
 @dataclass
@@ -488,11 +494,12 @@ def resolve_config(config: Config, dataset: Dataset) -> Config:
     except ValueError as error:
         raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
     field_config = config.field
-    if "scene_aabb" in changes:  # the grid and hash fields cover the scene box
+    if "scene_aabb" in changes:  # the grid, hash and tensorf fields cover the scene box
         box = list(changes["scene_aabb"])
         field_config = dataclasses.replace(
             field_config,
             grid=dataclasses.replace(field_config.grid, aabb=box),
             hash=dataclasses.replace(field_config.hash, aabb=list(box)),
+            tensorf=dataclasses.replace(field_config.tensorf, aabb=list(box)),
         )
     return dataclasses.replace(config, render=render, field=field_config)

@@ -32,7 +32,7 @@ from torch import nn
 
 from nerf.fields.encoding import PositionalEncoding
 from nerf.fields.protocol import FieldBase
-from nerf.fields.sparse import accumulate_rows_, is_row_sparse, mark_row_sparse
+from nerf.fields.sparse import accumulate_rows_, is_row_sparse, mark_row_sparse, weighted_rows
 
 __all__ = [
     "GridField",
@@ -179,31 +179,6 @@ def trilinear_corners(
     return indices, weights, inside
 
 
-class _Trilinear(torch.autograd.Function):
-    """``sum_c w_c table[i_c]`` with a scatter-add backward (the table's gradient only)."""
-
-    @staticmethod
-    def forward(ctx, table, indices, weights):
-        ctx.save_for_backward(indices, weights)
-        ctx.table_shape = table.shape
-        ctx.table = table if is_row_sparse(table) else None
-        return F.embedding_bag(indices, table, per_sample_weights=weights, mode="sum")
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        indices, weights = ctx.saved_tensors
-        grad_table = None
-        if ctx.needs_input_grad[0]:
-            channels = ctx.table_shape[1]
-            src = (weights[..., None] * grad_out[:, None, :]).reshape(-1, channels)
-            if ctx.table is not None:  # straight into the persistent .grad (nerf.train.optim)
-                accumulate_rows_(ctx.table, indices.reshape(-1), src)
-                return None, None, None
-            grad_table = grad_out.new_zeros(ctx.table_shape)
-            grad_table.index_add_(0, indices.reshape(-1), src)
-        return grad_table, None, None
-
-
 def trilinear_interpolate(
     table: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor
 ) -> torch.Tensor:
@@ -220,7 +195,7 @@ def trilinear_interpolate(
         raise ValueError(
             f"indices {tuple(indices.shape)} and weights {tuple(weights.shape)} must be (N, 8)"
         )
-    return _Trilinear.apply(table, indices, weights.to(table.dtype))
+    return weighted_rows(table, indices, weights)
 
 
 class _TotalVariation(torch.autograd.Function):

@@ -17,6 +17,7 @@ from nerf.fields.grid import GridField
 from nerf.fields.hash import HashField
 from nerf.fields.mlp import NeRFField
 from nerf.fields.protocol import RadianceField
+from nerf.fields.tensorf import TensorfField
 
 __all__ = ["build_field", "field_kinds", "register_field"]
 
@@ -66,3 +67,8 @@ def _build_grid(config: Any) -> RadianceField:
 @register_field("hash")
 def _build_hash(config: Any) -> RadianceField:
     return HashField(config.hash)
+
+
+@register_field("tensorf")
+def _build_tensorf(config: Any) -> RadianceField:
+    return TensorfField(config.tensorf)

@@ -12,7 +12,8 @@ The estimates (float32 throughout, so an upper bound for bf16 runs):
 
 * the fields: every parameter four times -- the value, its gradient and Adam's two moments --
   for the coarse and (``field.separate_fine``) the fine network, at the grid's final resolution,
-  plus the one-byte-a-row masks of row-sparse tables (the voxel grids, the hash table);
+  plus the one-byte-a-row masks of row-sparse tables (the voxel grids, the hash table, the
+  planes and lines of the factorised field);
 * a training step: ``sampling.rays_per_batch`` rays times the samples per ray (``render.n_coarse
   + render.n_fine``, or ``occupancy.grid.n_steps``, the marching cap, with an occupancy grid)
   times the bytes one sample keeps for the backward pass (its activations and their gradients,
@@ -58,6 +59,7 @@ _SIZE_KEYS = {
     "mlp": ("depth", "width", "head_width", "position_frequencies", "direction_frequencies"),
     "grid": ("resolution", "n_features", "mlp_width", "mlp_depth", "direction_frequencies"),
     "hash": ("n_levels", "n_features", "log2_hashmap_size", "finest_resolution"),
+    "tensorf": ("resolution", "density_components", "appearance_components"),
 }
 """The options of each built-in field kind that its parameter count grows with."""
 
@@ -84,6 +86,8 @@ def _row_sparse_bytes(field) -> int:
         return 2 * field.grid.resolution**3  # the density and the feature table
     if field.kind == "hash" and field.hash.sparse_updates:
         return field.hash.table_rows()
+    if field.kind == "tensorf" and field.tensorf.sparse_updates:
+        return 2 * field.tensorf.table_rows()  # the density and the appearance factors
     return 0
 
 
@@ -120,6 +124,17 @@ def bytes_per_sample(config: Config, *, backward: bool) -> int:
         if not backward:
             widths = sorted(widths)[-2:]
         activations = 4 * (encoded + sum(widths))
+    elif field.kind == "tensorf":
+        opts = field.tensorf
+        # Per tensor: 3 x 4 plane and 3 x 2 line taps (int64 row + weight), the gathered plane
+        # and line rows and their products; then the basis output and the colour MLP's layers.
+        taps = 18 * 12
+        channels = opts.density_components + opts.appearance_components
+        widths = [3 * channels * 3, opts.appearance_dim + 3 + 6 * opts.direction_frequencies]
+        widths += [opts.mlp_width] * opts.mlp_depth
+        if not backward:
+            widths = sorted(widths)[-2:]
+        activations = taps + 4 * sum(widths)
     else:
         mlp = field.mlp
         encoded = 3 + 6 * mlp.position_frequencies + 3 + 6 * mlp.direction_frequencies

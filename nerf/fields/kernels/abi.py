@@ -53,6 +53,10 @@ FUNCTIONS = frozenset(
         "nerf_hash_encode_f64",
         "nerf_hash_encode_backward_f32",
         "nerf_hash_encode_backward_f64",
+        "nerf_vm_products_f32",
+        "nerf_vm_products_f64",
+        "nerf_vm_products_backward_f32",
+        "nerf_vm_products_backward_f64",
         "nerf_row_sparse_adam_f32",
     }
 )

@@ -12,6 +12,8 @@ products in a few elementwise passes that PyTorch runs as several passes over me
   (:mod:`nerf.fields.kernels.tiled`), where the CPU has AMX-BF16 (and ``NERF_AMX`` is not ``0``);
 * :func:`hash_encode` and :func:`hash_encode_backward`: the multiresolution hash encoding of
   :mod:`nerf.fields.hashgrid`, without index tensors;
+* :func:`vm_products` and :func:`vm_products_backward`: TensoRF's plane-line products of
+  :mod:`nerf.fields.factors`, without index tensors;
 * :func:`row_sparse_adam_`: lazy Adam over the touched rows of a table in one pass
   (:class:`nerf.train.optim.RowSparseAdam`).
 
@@ -49,6 +51,8 @@ __all__ = [
     "relu_grad_colsum",
     "row_dot",
     "row_sparse_adam_",
+    "vm_products",
+    "vm_products_backward",
 ]
 
 _lock = threading.Lock()
@@ -282,6 +286,111 @@ def hash_encode_backward(
         levels.data_ptr(),
         levels.shape[0],
         grad_table.shape[1],
+        torch.get_num_threads(),
+    )
+    return status == 0
+
+
+def _vm_inputs_plain(coords, planes, lines, resolution) -> bool:
+    return (
+        coords.dim() == 2
+        and coords.shape[1] == 3
+        and _plain(coords)
+        and resolution >= 2
+        and all(
+            t.dtype == coords.dtype
+            and t.dim() == 2
+            and t.device.type == "cpu"
+            and t.is_contiguous()
+            for t in (planes, lines)
+        )
+        and planes.shape == (3 * resolution**2, lines.shape[1])
+        and lines.shape[0] == 3 * resolution
+    )
+
+
+def vm_products(
+    coords: torch.Tensor, planes: torch.Tensor, lines: torch.Tensor, resolution: int, summed: bool
+) -> torch.Tensor | None:
+    """TensoRF's plane-line products at points: ``(n, 3, C)``, or with ``summed`` their sum
+    ``(n,)``; ``None`` where the native kernel does not apply.
+
+    Args:
+        coords: ``(n, 3)`` contiguous points in vertex units, in ``[0, R - 1]`` (the tables'
+            dtype, float32 or float64).
+        planes: ``(3 R^2, C)`` and lines ``(3 R, C)`` contiguous tables
+            (:class:`nerf.fields.factors.VectorMatrixFactors` gives the layout).
+        resolution: ``R``.
+    """
+    library = _get()
+    suffix = _HASH_DTYPES.get(planes.dtype)
+    if library is None or suffix is None or not _vm_inputs_plain(coords, planes, lines, resolution):
+        return None
+    n, channels = coords.shape[0], planes.shape[1]
+    out = torch.empty((n,) if summed else (n, 3, channels), dtype=planes.dtype)
+    status = getattr(library, f"nerf_vm_products_{suffix}")(
+        coords.data_ptr(),
+        planes.data_ptr(),
+        lines.data_ptr(),
+        out.data_ptr(),
+        n,
+        resolution,
+        channels,
+        int(summed),
+        torch.get_num_threads(),
+    )
+    return out if status == 0 else None
+
+
+def vm_products_backward(
+    coords: torch.Tensor,
+    planes: torch.Tensor,
+    lines: torch.Tensor,
+    grad_out: torch.Tensor,
+    grads: tuple[torch.Tensor, torch.Tensor],
+    touched: tuple[torch.Tensor, torch.Tensor] | None,
+    resolution: int,
+    summed: bool,
+) -> bool:
+    """``grads[0] += d/d planes``, ``grads[1] += d/d lines`` of ``<grad_out, products>`` in
+    place, and ``touched[0]`` / ``touched[1]`` (``(rows,)`` bool, or ``None``) set at every row
+    read. Returns whether the native kernel ran (``False``: nothing written)."""
+    library = _get()
+    suffix = _HASH_DTYPES.get(planes.dtype)
+    n, channels = coords.shape[0], planes.shape[1]
+    if (
+        library is None
+        or suffix is None
+        or not _vm_inputs_plain(coords, planes, lines, resolution)
+        or grad_out.dtype != planes.dtype
+        or not _plain(grad_out)
+        or grad_out.shape != ((n,) if summed else (n, 3, channels))
+        or any(
+            g.shape != t.shape or g.dtype != t.dtype or not _plain(g)
+            for g, t in zip(grads, (planes, lines), strict=True)
+        )
+        or (
+            touched is not None
+            and any(
+                m.dtype != torch.bool or m.shape != t.shape[:1] or not _plain(m)
+                for m, t in zip(touched, (planes, lines), strict=True)
+            )
+        )
+    ):
+        return False
+    status = getattr(library, f"nerf_vm_products_backward_{suffix}")(
+        coords.data_ptr(),
+        planes.data_ptr(),
+        lines.data_ptr(),
+        grad_out.data_ptr(),
+        grads[0].data_ptr(),
+        grads[1].data_ptr(),
+        None if touched is None else touched[0].data_ptr(),
+        None if touched is None else touched[1].data_ptr(),
+        n,
+        resolution,
+        channels,
+        int(summed),
         torch.get_num_threads(),
     )
     return status == 0

@@ -12,6 +12,10 @@
  * - nerf_hash_encode_*: instant-ngp's multiresolution hash encoding (nerf/fields/hashgrid.py)
  *   and its backward pass, in float32 and float64: the eight corners of every level recomputed
  *   from the points (no index tensors), the table gathered and the gradient scattered row by row.
+ * - nerf_vm_products_*: TensoRF's vector-matrix factors (nerf/fields/factors.py) and their
+ *   backward pass, in float32 and float64: the 3 x 4 plane and 3 x 2 line taps of every point
+ *   formed in place (no index tensors), the plane-line products gathered and the gradient
+ *   scattered channel by channel.
  * - nerf_row_sparse_adam_f32: lazy Adam on the touched rows of a table (nerf/train/optim.py) in
  *   one pass over the rows, their gradient and mark zeroed, instead of gathers and scatters.
  *
@@ -112,6 +116,16 @@ typedef struct {
                                            int64_t, const int64_t *, int, int, int))              \
     X(int, nerf_hash_encode_backward_f64, (const double *, const double *, double *, uint8_t *,   \
                                            int64_t, const int64_t *, int, int, int))              \
+    X(int, nerf_vm_products_f32, (const float *, const float *, const float *, float *, int64_t,  \
+                                  int64_t, int, int, int))                                        \
+    X(int, nerf_vm_products_f64, (const double *, const double *, const double *, double *,       \
+                                  int64_t, int64_t, int, int, int))                               \
+    X(int, nerf_vm_products_backward_f32,                                                         \
+      (const float *, const float *, const float *, const float *, float *, float *, uint8_t *,   \
+       uint8_t *, int64_t, int64_t, int, int, int))                                               \
+    X(int, nerf_vm_products_backward_f64,                                                         \
+      (const double *, const double *, const double *, const double *, double *, double *,        \
+       uint8_t *, uint8_t *, int64_t, int64_t, int, int, int))                                    \
     X(int, nerf_row_sparse_adam_f32, (float *, float *, float *, float *, uint8_t *, int64_t,     \
                                       int64_t, const float *, int))
 
@@ -1223,6 +1237,139 @@ static int hash_levels_valid(const int64_t *levels, int n_levels, int n_features
 
 HASH_KERNELS(float, f32)
 HASH_KERNELS(double, f64)
+
+/* ------------------------------------------------------------------------------------------
+ * TensoRF's vector-matrix factors, the kernels of nerf/fields/factors.py.
+ *
+ * Points come in vertex units, coords in [0, R - 1]^3 (clamped by the caller). Pair p has a
+ * plane over axes (VM_FIRST[p], VM_SECOND[p]) -- rows p R^2 + i R + j of the (3 R^2, C) planes
+ * table -- and a line along VM_ALONG[p] -- rows p R + k of the (3 R, C) lines table. A point's
+ * cell starts at b = min(floor(x), R - 2) on each axis, f = x - b; the plane is read bilinearly
+ * (weights (1-fa)(1-fb), (1-fa) fb, fa (1-fb), fa fb for rows r00, r00 + 1, r00 + R, r00 + R + 1)
+ * and the line linearly ((1 - fc), fc). out[n, p, c] = plane_c line_c, or with summed the sum
+ * over p and c, out[n].
+ *
+ * The forward pass runs over points; the backward pass over (pair, channel range) tasks, each
+ * adding into its own columns of its own pair's rows in the order of the points: the sums are
+ * the same on every run and thread count, and there are no atomics. The chunk-0 task of a pair
+ * marks the rows it read.
+ * ------------------------------------------------------------------------------------------ */
+static const int VM_FIRST[3] = {0, 0, 1}, VM_SECOND[3] = {1, 2, 2}, VM_ALONG[3] = {2, 1, 0};
+
+#define VM_KERNELS(T, SUFFIX)                                                                   \
+    static inline void vm_cell_##SUFFIX(T x, int64_t res, int64_t *b, T *f)                     \
+    {                                                                                           \
+        int64_t i = (int64_t)x;                                                                 \
+        i = i < 0 ? 0 : (i > res - 2 ? res - 2 : i);                                            \
+        *b = i;                                                                                 \
+        *f = x - (T)i;                                                                          \
+    }                                                                                           \
+                                                                                                \
+    int nerf_vm_products_##SUFFIX(const T *coords, const T *planes, const T *lines, T *out,     \
+                                  int64_t n, int64_t res, int channels, int summed,            \
+                                  int threads)                                                  \
+    {                                                                                           \
+        if (n < 0 || res < 2 || channels < 1 || threads < 1)                                    \
+            return -1;                                                                          \
+        const int64_t C = channels;                                                             \
+        PARALLEL(threads)                                                                       \
+        {                                                                                       \
+            int64_t lo, hi;                                                                     \
+            int t;                                                                              \
+            thread_rows(n, &lo, &hi, &t);                                                       \
+            for (int64_t i = lo; i < hi; ++i) {                                                 \
+                int64_t b[3];                                                                   \
+                T f[3], total = (T)0;                                                           \
+                for (int a = 0; a < 3; ++a)                                                     \
+                    vm_cell_##SUFFIX(coords[3 * i + a], res, &b[a], &f[a]);                     \
+                for (int p = 0; p < 3; ++p) {                                                   \
+                    int ia = VM_FIRST[p], ib = VM_SECOND[p], ic = VM_ALONG[p];                  \
+                    T fa = f[ia], fb = f[ib], fc = f[ic];                                       \
+                    T w00 = ((T)1 - fa) * ((T)1 - fb), w01 = ((T)1 - fa) * fb;                  \
+                    T w10 = fa * ((T)1 - fb), w11 = fa * fb;                                    \
+                    const T *p00 = planes + (p * res * res + b[ia] * res + b[ib]) * C;          \
+                    const T *p01 = p00 + C, *p10 = p00 + res * C, *p11 = p10 + C;               \
+                    const T *l0 = lines + (p * res + b[ic]) * C, *l1 = l0 + C;                  \
+                    if (summed) {                                                               \
+                        T acc = (T)0;                                                           \
+                        _Pragma("omp simd reduction(+ : acc)") for (int64_t c = 0; c < C; ++c)  \
+                            acc += (w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c]) *\
+                                   (((T)1 - fc) * l0[c] + fc * l1[c]);                          \
+                        total += acc;                                                           \
+                    } else {                                                                    \
+                        T *o = out + (i * 3 + p) * C;                                           \
+                        _Pragma("omp simd") for (int64_t c = 0; c < C; ++c) o[c] =              \
+                            (w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c]) *       \
+                            (((T)1 - fc) * l0[c] + fc * l1[c]);                                 \
+                    }                                                                           \
+                }                                                                               \
+                if (summed)                                                                     \
+                    out[i] = total;                                                             \
+            }                                                                                   \
+        }                                                                                       \
+        return 0;                                                                               \
+    }                                                                                           \
+                                                                                                \
+    int nerf_vm_products_backward_##SUFFIX(                                                     \
+        const T *coords, const T *planes, const T *lines, const T *grad_out, T *grad_planes,    \
+        T *grad_lines, uint8_t *touched_planes, uint8_t *touched_lines, int64_t n, int64_t res, \
+        int channels, int summed, int threads)                                                  \
+    {                                                                                           \
+        if (n < 0 || res < 2 || channels < 1 || threads < 1)                                    \
+            return -1;                                                                          \
+        const int64_t C = channels;                                                             \
+        const int chunks = threads < channels ? threads : channels;                             \
+        PARALLEL(threads)                                                                       \
+        {                                                                                       \
+            int t, nt;                                                                          \
+            thread_index(&t, &nt);                                                              \
+            for (int task = t; task < 3 * chunks; task += nt) {                                 \
+                int p = task / chunks, k = task % chunks;                                       \
+                int64_t c0 = C * k / chunks, c1 = C * (k + 1) / chunks;                         \
+                int ia = VM_FIRST[p], ib = VM_SECOND[p], ic = VM_ALONG[p];                      \
+                for (int64_t i = 0; i < n; ++i) {                                               \
+                    int64_t ba, bb, bc;                                                         \
+                    T fa, fb, fc;                                                               \
+                    vm_cell_##SUFFIX(coords[3 * i + ia], res, &ba, &fa);                        \
+                    vm_cell_##SUFFIX(coords[3 * i + ib], res, &bb, &fb);                        \
+                    vm_cell_##SUFFIX(coords[3 * i + ic], res, &bc, &fc);                        \
+                    T w00 = ((T)1 - fa) * ((T)1 - fb), w01 = ((T)1 - fa) * fb;                  \
+                    T w10 = fa * ((T)1 - fb), w11 = fa * fb, v0 = (T)1 - fc, v1 = fc;           \
+                    int64_t r00 = p * res * res + ba * res + bb, l = p * res + bc;              \
+                    const T *p00 = planes + r00 * C, *p01 = p00 + C;                            \
+                    const T *p10 = p00 + res * C, *p11 = p10 + C;                               \
+                    const T *l0 = lines + l * C, *l1 = l0 + C;                                  \
+                    T *g00 = grad_planes + r00 * C, *g01 = g00 + C;                             \
+                    T *g10 = g00 + res * C, *g11 = g10 + C;                                     \
+                    T *h0 = grad_lines + l * C, *h1 = h0 + C;                                   \
+                    const T *g = summed ? NULL : grad_out + (i * 3 + p) * C;                    \
+                    T gs = summed ? grad_out[i] : (T)0;                                         \
+                    for (int64_t c = c0; c < c1; ++c) {                                         \
+                        T gc = summed ? gs : g[c];                                              \
+                        T pv = w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c];       \
+                        T lv = v0 * l0[c] + v1 * l1[c];                                         \
+                        T gp = gc * lv, gl = gc * pv;                                           \
+                        g00[c] += w00 * gp;                                                     \
+                        g01[c] += w01 * gp;                                                     \
+                        g10[c] += w10 * gp;                                                     \
+                        g11[c] += w11 * gp;                                                     \
+                        h0[c] += v0 * gl;                                                       \
+                        h1[c] += v1 * gl;                                                       \
+                    }                                                                           \
+                    if (k == 0 && touched_planes) {                                             \
+                        touched_planes[r00] = touched_planes[r00 + 1] = 1;                      \
+                        touched_planes[r00 + res] = touched_planes[r00 + res + 1] = 1;          \
+                    }                                                                           \
+                    if (k == 0 && touched_lines)                                                \
+                        touched_lines[l] = touched_lines[l + 1] = 1;                            \
+                }                                                                               \
+            }                                                                                   \
+        }                                                                                       \
+        return 0;                                                                               \
+    }
+
+VM_KERNELS(float, f32)
+VM_KERNELS(double, f64)
 
 /* ------------------------------------------------------------------------------------------
  * Row-sparse ("lazy") Adam, nerf/train/optim.py: for every row r with touched[r],
