@@ -148,7 +148,9 @@ class SamplingConfig:
 @dataclass
 class FieldConfig:
     """The radiance field(s). ``kind`` picks a builder from ``nerf.fields.registry``; each kind
-    reads its own options section (``mlp`` for ``kind: mlp``)."""
+    reads its own options section (``mlp`` for ``kind: mlp``). The ``aabb`` of the grid, hash and
+    tensorf sections is replaced by the dataset's scene box when the dataset has one. Memory
+    with the optimiser: 16 bytes a parameter (``nerf.train.budget``)."""
 
     kind: str = "mlp"
     """Registered field kind (``nerf.fields.registry.field_kinds()``); ``mlp`` is the NeRF MLP."""
@@ -157,17 +159,13 @@ class FieldConfig:
     mlp: NeRFFieldOptions = field(default_factory=NeRFFieldOptions)
     """Options of the NeRF MLP (``nerf.fields.mlp.NeRFFieldOptions``)."""
     grid: GridFieldOptions = field(default_factory=GridFieldOptions)
-    """Options of the voxel-grid field for ``kind: grid`` (``nerf.fields.grid.GridFieldOptions``);
-    its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+    """Options of the voxel-grid field for ``kind: grid`` (``nerf.fields.grid.GridFieldOptions``)."""
     hash: HashFieldOptions = field(default_factory=HashFieldOptions)
     """Options of the hash-grid field for ``kind: hash`` (``nerf.fields.hash.HashFieldOptions``,
-    instant-ngp's encoding; memory: 16 bytes per parameter with the optimiser, ~190 MB at the
-    defaults); its ``aabb`` is replaced by the dataset's scene box when the dataset has one."""
+    instant-ngp's encoding; ~190 MB with the optimiser at the defaults)."""
     tensorf: TensorfFieldOptions = field(default_factory=TensorfFieldOptions)
-    """Options of the factorised tensor field for ``kind: tensorf``
-    (``nerf.fields.tensorf.TensorfFieldOptions``, TensoRF's vector-matrix decomposition; memory:
-    16 bytes per parameter with the optimiser, ~205 MB at the defaults); its ``aabb`` is
-    replaced by the dataset's scene box when the dataset has one."""
+    """Options of the factorised tensor field for ``kind: tensorf`` (TensoRF's vector-matrix
+    decomposition, ``nerf.fields.tensorf.TensorfFieldOptions``; ~205 MB at the defaults)."""
 
 
 @dataclass
@@ -495,11 +493,7 @@ def resolve_config(config: Config, dataset: Dataset) -> Config:
         raise ConfigError(f"{dataset.root}: bounds from the dataset are invalid: {error}") from None
     field_config = config.field
     if "scene_aabb" in changes:  # the grid, hash and tensorf fields cover the scene box
-        box = list(changes["scene_aabb"])
-        field_config = dataclasses.replace(
-            field_config,
-            grid=dataclasses.replace(field_config.grid, aabb=box),
-            hash=dataclasses.replace(field_config.hash, aabb=list(box)),
-            tensorf=dataclasses.replace(field_config.tensorf, aabb=list(box)),
-        )
+        box, kinds = changes["scene_aabb"], ("grid", "hash", "tensorf")
+        boxed = {k: dataclasses.replace(getattr(field_config, k), aabb=list(box)) for k in kinds}
+        field_config = dataclasses.replace(field_config, **boxed)
     return dataclasses.replace(config, render=render, field=field_config)

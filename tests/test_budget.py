@@ -108,8 +108,13 @@ def _allocated_field_bytes(state) -> int:
         {"kind": "hash", "hash": {"n_levels": 4, "n_features": 4, "sparse_updates": False}},
         {"kind": "grid", "grid": {"resolution": 40, "initial_resolution": 40}},
         {"kind": "mlp", "mlp": {"depth": 3, "width": 64, "skips": []}},
+        {"kind": "tensorf", "tensorf": {"resolution": 65, "upsample_progress": []}},
+        {
+            "kind": "tensorf",
+            "tensorf": {"resolution": 33, "initial_resolution": 33, "sparse_updates": False},
+        },
     ],
-    ids=["hash", "hash-dense-adam", "grid", "mlp"],
+    ids=["hash", "hash-dense-adam", "grid", "mlp", "tensorf", "tensorf-dense-adam"],
 )
 def test_the_field_estimate_is_what_a_training_step_allocates(field, blob_dataset):
     """``field_bytes`` (stated in the config docs, checked before training) against the bytes

@@ -32,8 +32,10 @@ field:
     direction_frequencies: 2
     mlp_width: 64
     mlp_depth: 2
-    factor_lr: 2.0e-2
-    mlp_lr: 1.0e-3
+    # Five times TensoRF's factor rate and ten times its MLP rate: a budget of minutes, not 30k
+    # steps (100 steps on the 64 px blob: 42.5 dB against 18.1 dB at TensoRF's rates).
+    factor_lr: 0.1
+    mlp_lr: 1.0e-2
     l1_density: 0.0
 render:
   n_coarse: 64
@@ -52,12 +54,13 @@ occupancy:
     alpha_threshold: 0.01
     early_stop_eps: 1.0e-3
 optimiser:
-  lr: 2.0e-2
+  lr: 0.1
   betas: [0.9, 0.99]
   eps: 1.0e-15
 schedule:
   kind: exponential
-  lr_final: 2.0e-3
+  # TensoRF's decay to a tenth over the run.
+  lr_final: 1.0e-2
 train:
   max_steps: null
   max_seconds: 60

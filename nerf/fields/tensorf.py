@@ -236,7 +236,7 @@ class TensorfField(FieldBase):
         """The appearance factors' products, ``(..., 3 R_app)`` (pair-major), at positions
         ``(..., 3)``: the input of the basis matrix."""
         products = self.appearance_factors(self._coordinates(positions)[0])  # (N, 3, R_app)
-        return products.reshape(*positions.shape[:-1], -1)
+        return products.reshape(*positions.shape[:-1], 3 * self.options.appearance_components)
 
     def forward(
         self, positions: torch.Tensor, directions: torch.Tensor
@@ -259,7 +259,8 @@ class TensorfField(FieldBase):
         return self._rgb(coords, directions).reshape(*positions.shape[:-1], 3)
 
     def _rgb(self, coords: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
-        features = self.appearance_factors(coords).reshape(coords.shape[0], -1)  # (N, 3 R_app)
+        products = self.appearance_factors(coords)  # (N, 3, R_app)
+        features = products.reshape(coords.shape[0], 3 * self.options.appearance_components)
         features = self.basis(features)  # (N, appearance_dim)
         if self.options.view_dependent:
             encoded = self.direction_encoding(directions.reshape(-1, 3).to(features.dtype))

@@ -292,18 +292,13 @@ def hash_encode_backward(
 
 
 def _vm_inputs_plain(coords, planes, lines, resolution) -> bool:
+    tables = (planes, lines)
     return (
         coords.dim() == 2
         and coords.shape[1] == 3
         and _plain(coords)
         and resolution >= 2
-        and all(
-            t.dtype == coords.dtype
-            and t.dim() == 2
-            and t.device.type == "cpu"
-            and t.is_contiguous()
-            for t in (planes, lines)
-        )
+        and all(t.dtype == coords.dtype and t.dim() == 2 and _plain(t.detach()) for t in tables)
         and planes.shape == (3 * resolution**2, lines.shape[1])
         and lines.shape[0] == 3 * resolution
     )
@@ -328,16 +323,9 @@ def vm_products(
         return None
     n, channels = coords.shape[0], planes.shape[1]
     out = torch.empty((n,) if summed else (n, 3, channels), dtype=planes.dtype)
+    pointers = (t.data_ptr() for t in (coords, planes, lines, out))
     status = getattr(library, f"nerf_vm_products_{suffix}")(
-        coords.data_ptr(),
-        planes.data_ptr(),
-        lines.data_ptr(),
-        out.data_ptr(),
-        n,
-        resolution,
-        channels,
-        int(summed),
-        torch.get_num_threads(),
+        *pointers, n, resolution, channels, int(summed), torch.get_num_threads()
     )
     return out if status == 0 else None
 
@@ -358,40 +346,27 @@ def vm_products_backward(
     library = _get()
     suffix = _HASH_DTYPES.get(planes.dtype)
     n, channels = coords.shape[0], planes.shape[1]
+    tables = (planes, lines)
     if (
         library is None
         or suffix is None
         or not _vm_inputs_plain(coords, planes, lines, resolution)
-        or grad_out.dtype != planes.dtype
-        or not _plain(grad_out)
+        or not (grad_out.dtype == planes.dtype and _plain(grad_out))
         or grad_out.shape != ((n,) if summed else (n, 3, channels))
-        or any(
-            g.shape != t.shape or g.dtype != t.dtype or not _plain(g)
-            for g, t in zip(grads, (planes, lines), strict=True)
+        or not all(
+            g.shape == t.shape and g.dtype == t.dtype and _plain(g)
+            for g, t in zip(grads, tables, strict=True)
         )
-        or (
-            touched is not None
-            and any(
-                m.dtype != torch.bool or m.shape != t.shape[:1] or not _plain(m)
-                for m, t in zip(touched, (planes, lines), strict=True)
-            )
+        or not all(
+            m.dtype == torch.bool and m.shape == t.shape[:1] and _plain(m)
+            for m, t in zip(touched or (), tables, strict=False)
         )
     ):
         return False
+    marks = (None, None) if touched is None else (m.data_ptr() for m in touched)
+    pointers = (t.data_ptr() for t in (coords, planes, lines, grad_out, *grads))
     status = getattr(library, f"nerf_vm_products_backward_{suffix}")(
-        coords.data_ptr(),
-        planes.data_ptr(),
-        lines.data_ptr(),
-        grad_out.data_ptr(),
-        grads[0].data_ptr(),
-        grads[1].data_ptr(),
-        None if touched is None else touched[0].data_ptr(),
-        None if touched is None else touched[1].data_ptr(),
-        n,
-        resolution,
-        channels,
-        int(summed),
-        torch.get_num_threads(),
+        *pointers, *marks, n, resolution, channels, int(summed), torch.get_num_threads()
     )
     return status == 0
 
