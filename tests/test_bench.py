@@ -65,7 +65,9 @@ def test_named_configs_name_their_baseline_and_budget():
     assert CONFIGS["mlp-plain"].budget == "baseline"
     assert "field.mlp.kernel=module" in CONFIGS["mlp-plain"].overrides
     assert {n for n, b in CONFIGS.items() if b.budget == "grid"} == {
-        n for n in CONFIGS if n.startswith("fast")
+        *(n for n in CONFIGS if n.startswith("fast")),
+        "hash",
+        "tensorf",
     }
     with pytest.raises(ValueError, match="budget"):
         BenchConfig("cpu", budget="vanilla")

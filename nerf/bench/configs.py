@@ -9,12 +9,23 @@ from dataclasses import dataclass
 from nerf.errors import UserError
 from nerf.resources import find_preset
 
-__all__ = ["BUDGET_GROUPS", "CONFIGS", "BenchConfig", "UnknownConfigError", "bench_config"]
+__all__ = [
+    "BUDGET_GROUPS",
+    "CONFIGS",
+    "EXPLICIT_FIELD_KINDS",
+    "BenchConfig",
+    "UnknownConfigError",
+    "bench_config",
+]
 
 BUDGET_GROUPS = ("grid", "mlp", "baseline")
-"""The budget groups: ``grid`` (voxel-grid fields), ``mlp`` (MLP fields) and ``baseline`` (the
+"""The budget groups: ``grid`` (explicit fields: the voxel grid, the hash grid, the factorised
+tensors), ``mlp`` (MLP fields) and ``baseline`` (the
 configurations speed-ups are measured against; a longer budget turns a '> x' bound into a
 measured ratio)."""
+
+EXPLICIT_FIELD_KINDS = ("grid", "hash", "tensorf")
+"""Field kinds whose configurations train in the ``grid`` budget group (tables, not MLPs)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,16 @@ CONFIGS: dict[str, BenchConfig] = {
         ("occupancy.deferred_color=false",),
         budget="grid",
         description="fast without deferred colour evaluation",
+    ),
+    "hash": BenchConfig(
+        "hash",
+        budget="grid",
+        description="instant-ngp's hash grid with tiny MLPs, marched through the occupancy grid",
+    ),
+    "tensorf": BenchConfig(
+        "tensorf",
+        budget="grid",
+        description="TensoRF's vector-matrix factors, marched through the occupancy grid",
     ),
     "mlp": BenchConfig(
         "cpu",

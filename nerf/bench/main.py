@@ -13,7 +13,13 @@ from typing import Any
 
 import torch
 
-from nerf.bench.configs import BUDGET_GROUPS, CONFIGS, BenchConfig, bench_config
+from nerf.bench.configs import (
+    BUDGET_GROUPS,
+    CONFIGS,
+    EXPLICIT_FIELD_KINDS,
+    BenchConfig,
+    bench_config,
+)
 from nerf.bench.machine import machine_info
 from nerf.bench.peaks import reference_loop
 from nerf.bench.quality import measure
@@ -228,7 +234,7 @@ def _plan(args: argparse.Namespace) -> list[tuple[str, BenchConfig, list[str]]]:
         overrides = [*bench.overrides, *extra]
         config = load_config(bench.preset, overrides)
         if name not in CONFIGS:
-            group = "grid" if config.field.kind == "grid" else "mlp"
+            group = "grid" if config.field.kind in EXPLICIT_FIELD_KINDS else "mlp"
             bench = dataclasses.replace(bench, budget=group)
         plan.append((name, bench, overrides))
     for path in args.datasets:
