@@ -334,7 +334,8 @@ def blob64(tmp_path_factory):
 def test_tensorf_config_learns_a_64px_blob_far_above_a_constant_colour(blob64, tmp_path):
     """The tensorf preset, shrunk for CI (17 -> 33 vertices, 8 + 16 components, a 32-wide MLP, a
     32^3 occupancy grid): 100 steps of 256 rays through the occupancy grid and deferred colour
-    beat the best constant colour of the test views by more than 6 dB."""
+    beat the best constant colour of the test views by more than 15 dB (measured: 42.5 dB against
+    13.4 dB, in ~8 s on one thread; the hash preset's test, shrunk alike: 23.5 dB)."""
     from nerf.evaluate import evaluate_run
     from nerf.train import train
 
@@ -360,4 +361,4 @@ def test_tensorf_config_learns_a_64px_blob_far_above_a_constant_colour(blob64, t
     assert result.step == STEPS
     report = evaluate_run(tmp_path / "run", progress=False, video_frames=0)
     baseline = report["baseline_constant_colour_psnr"]
-    assert report["mean"]["psnr"] > baseline + 6.0, (report["mean"], baseline)
+    assert report["mean"]["psnr"] > baseline + 15.0, (report["mean"], baseline)
