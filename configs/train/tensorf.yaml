@@ -4,8 +4,8 @@
 # (a dense grid's with its cube) and a sample reads 18 rows of each tensor (a hash grid's 8 per
 # level) with no density MLP.
 #
-# Memory of the field with its optimiser: 257 vertices a side, 16 + 48 components, ~12.7 M
-# parameters, ~205 MB (16 bytes a parameter, checked before training starts).
+# Memory of the field with its optimiser: 257 vertices a side, 16 + 24 components, ~8.0 M
+# parameters, ~122 MB (16 bytes a parameter, checked before training starts).
 #
 #   nerf-train tensorf data.path=data/solids
 seed: 0
@@ -24,13 +24,16 @@ field:
     initial_resolution: 65
     # 64 -> 128 -> 256 cells: nested, so each upsampling keeps the field exactly.
     upsample_progress: [0.1, 0.3]
+    # TensoRF's 16 density components; half its 48 appearance components and a 32-wide MLP
+    # (TensoRF: 128): on 2 cores ~30 % faster steps, and on the 64 px blob the same PSNR after
+    # 100 steps (42.8 against 42.5 dB).
     density_components: 16
-    appearance_components: 48
+    appearance_components: 24
     appearance_dim: 27
     density_activation: exp
     initial_alpha: 1.0e-2
     direction_frequencies: 2
-    mlp_width: 64
+    mlp_width: 32
     mlp_depth: 2
     # Five times TensoRF's factor rate and ten times its MLP rate: a budget of minutes, not 30k
     # steps (100 steps on the 64 px blob: 42.5 dB against 18.1 dB at TensoRF's rates).
