@@ -151,6 +151,10 @@ def job() -> Iterator[Group]:
     _current = Group(rank, world_size, "gloo")
     try:
         yield _current
+        # Leave together: a rank that tears gloo down while another still writes its outputs
+        # can abort in gloo's threads ("terminate called without an active exception").
+        with contextlib.suppress(Exception):
+            dist.barrier()
     finally:
         _current = _SINGLE
         with contextlib.suppress(Exception):
