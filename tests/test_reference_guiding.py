@@ -84,6 +84,30 @@ def test_guided_render_agrees_with_unguided_per_pixel(options):
     assert abs(float(whole)) < 4.0
 
 
+def test_guided_render_of_media_and_surfaces_agrees_with_unguided_per_pixel():
+    # Haze over a sunlit diffuse floor under a sky: the weight window also acts on the paths
+    # that continue from the floor, and the cache learns the floor's light.
+    medium = HomogeneousMedium(0.0, 0.6, bbox=((-1, -1, -1), (1, 1, 1)), g=0.5)
+    floor = trimesh.creation.box(extents=(8.0, 8.0, 0.1))
+    floor.apply_translation((0.0, 0.0, -1.05))
+    scene = Scene(
+        media=[medium],
+        surfaces=[Surface(floor, Material("diffuse", albedo=(0.8, 0.8, 0.8)))],
+        lights=[DirectionalLight((0.3, 0.2, -1.0), (3.0, 3.0, 3.0))],
+        environment=EnvironmentLight(color=(0.2, 0.25, 0.3)),
+    )
+    intrinsics = Intrinsics.from_camera_angle_x(0.6, 5, 5)
+    rays = pixel_rays(intrinsics, look_at((0.0, -4.0, 0.0), (0, 0, -0.3)), dtype=F64).reshape(-1)
+    plain = path_trace(scene, rays, spp=512, max_depth=6, seed=1, progress=False)
+    guided = path_trace(
+        scene, rays, spp=512, max_depth=6, seed=2, progress=False, guiding=Guiding()
+    )
+    assert guided.stats["guiding"]["learned_cells"] > 0
+    assert guided.stats["guiding"]["splits"] > 0
+    z = (plain.rgb - guided.rgb) / (plain.rgb_error**2 + guided.rgb_error**2).sqrt()
+    assert float(z.abs().max()) < _sidak_z(z.numel())
+
+
 @pytest.mark.parametrize("g", [-0.5, 0.0, 0.8])
 def test_white_furnace_holds_with_guiding(g):
     medium = HomogeneousMedium(0.0, 2.0, bbox=((-1, -1, -1), (1, 1, 1)), shape="ellipsoid", g=g)
