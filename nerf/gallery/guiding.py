@@ -8,13 +8,13 @@ many samples, with its own relMSE reported.
 
 from __future__ import annotations
 
-from nerf.metrics import RELATIVE_MSE_EPSILON, relative_mse
+from nerf.metrics import RELATIVE_MSE_EPSILON
 from nerf.reference.guiding import Guiding
 
-from .display import heat_map, shared_maximum, tonemap
+from .compare import comparison_panels, reference_numbers, scored_numbers
 from .equal_time import render_for_seconds
-from .figure import Figure, GalleryContext, Panel
-from .lighting import VIEW, render_numbers
+from .figure import Figure, GalleryContext
+from .lighting import VIEW
 from .scenes import camera_rays
 
 __all__ = ["GUIDING", "SCENE", "guided_vs_unguided"]
@@ -58,51 +58,26 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
             rate = float(probe.stats["trace_seconds"]) / max(2, first_spp // 8)
             first = max(2, int(FIRST_ROUND_SHARE * size.guiding_seconds / max(rate, 1e-9)))
         result, rounds = render_for_seconds(render, size.guiding_seconds, first_spp=first)
-        value, error_map = relative_mse(result.rgb, reference.rgb, return_map=True)
-        renders[label], maps[label] = result, error_map.mean(-1)
-        row = render_numbers(label, result, spp=sum(r["spp"] for r in rounds), max_depth=depth)
-        row["rounds_spp"] = "+".join(str(r["spp"]) for r in rounds)
+        row, maps[label] = scored_numbers(label, result, reference, rounds, max_depth=depth)
         if guiding is not None:
             row["learned_cells"] = learned[0]  # of the first (largest) round's cache
-        row["relmse"] = float(value)
-        row["relmse_x_seconds"] = float(value) * row["seconds"]
+        renders[label] = result
         rows.append(row)
     rows[1]["gain_at_equal_time"] = rows[0]["relmse_x_seconds"] / max(
         rows[1]["relmse_x_seconds"], 1e-300
     )
-    own = reference.rgb_error.square() / (reference.rgb.square() + RELATIVE_MSE_EPSILON)
-    reference_row = render_numbers(
+    reference_row = reference_numbers(
         "reference (unguided)", reference, spp=size.guiding_reference_spp, max_depth=depth
     )
-    reference_row["relmse_own_variance"] = float(own.mean())
-    top = shared_maximum(list(maps.values()))
-    panels = [
-        Panel(
-            label,
-            f"{label}: {row['spp']} spp in {row['seconds']:.1f} s, relMSE {row['relmse']:.4f}",
-            tonemap(renders[label].rgb),
-            row,
-        )
-        for label, row in zip(("unguided", "guided"), rows, strict=True)
-    ]
-    panels.append(
-        Panel(
-            "reference",
-            f"Reference: {size.guiding_reference_spp} spp unguided, its own relMSE "
-            f"{reference_row['relmse_own_variance']:.4f}",
-            tonemap(reference.rgb),
-            reference_row,
-        )
+    panels = comparison_panels(
+        {"unguided": "unguided", "guided": "guided"},
+        renders,
+        rows,
+        maps,
+        reference,
+        reference_row,
+        f"Reference: {size.guiding_reference_spp} spp unguided",
     )
-    panels += [
-        Panel(
-            f"{label}-error",
-            f"{label}: relative squared error per pixel (black 0, yellow {top:.2g})",
-            heat_map(maps[label], top),
-            {"vmax": top},
-        )
-        for label in ("unguided", "guided")
-    ]
     caption = (
         f"The `{SCENE}` preset, test view {VIEW}, {size.guiding_resolution}x"
         f"{size.guiding_resolution} pixels, up to {depth} vertices. Both renders get "

@@ -9,12 +9,12 @@ a budget was over- or undershot).
 
 from __future__ import annotations
 
-from nerf.metrics import RELATIVE_MSE_EPSILON, relative_mse
+from nerf.metrics import RELATIVE_MSE_EPSILON
 
-from .display import heat_map, shared_maximum, tonemap
+from .compare import comparison_panels, reference_numbers, scored_numbers
 from .equal_time import render_for_seconds
-from .figure import Figure, GalleryContext, Panel
-from .lighting import VIEW, render_numbers
+from .figure import Figure, GalleryContext
+from .lighting import VIEW
 from .scenes import camera_rays, chromatic_variant
 
 __all__ = ["ALBEDO", "SIGMA_T_RGB_SCALE", "TRACKERS", "tracking_at_equal_time"]
@@ -70,50 +70,22 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
             return context.render(scene, rays, key, spp=spp, max_depth=MAX_DEPTH, tracking=tracker)
 
         result, rounds = render_for_seconds(render, size.tracker_seconds, first_spp=first_spp)
-        spp = sum(r["spp"] for r in rounds)
-        value, error_map = relative_mse(result.rgb, reference.rgb, return_map=True)
-        renders[tracker], maps[tracker] = result, error_map.mean(-1)  # (H, W)
-        row = render_numbers(tracker, result, spp=spp, max_depth=MAX_DEPTH)
-        row["rounds_spp"] = "+".join(str(r["spp"]) for r in rounds)
-        round_log[tracker] = rounds
-        row["relmse"] = float(value)
+        row, maps[tracker] = scored_numbers(tracker, result, reference, rounds, max_depth=MAX_DEPTH)
         row["relmse_expected_from_stderr"] = _expected_relmse(result, reference)
-        row["relmse_x_seconds"] = float(value) * row["seconds"]
+        renders[tracker], round_log[tracker] = result, rounds
         rows.append(row)
-    own = reference.rgb_error.square() / (reference.rgb.square() + RELATIVE_MSE_EPSILON)
-    reference_row = render_numbers(
+    reference_row = reference_numbers(
         f"reference ({REFERENCE_TRACKING})", reference, spp=size.reference_spp, max_depth=MAX_DEPTH
     )
-    reference_row["relmse_own_variance"] = float(own.mean())
-    top = shared_maximum(list(maps.values()))
-    panels = [
-        Panel(
-            tracker,
-            f"{tracker} tracking: {row['spp']} spp in {row['seconds']:.1f} s, "
-            f"relMSE {row['relmse']:.4f}",
-            tonemap(renders[tracker].rgb),
-            row,
-        )
-        for tracker, row in zip(TRACKERS, rows, strict=True)
-    ]
-    panels.append(
-        Panel(
-            "reference",
-            f"Reference: {size.reference_spp} spp {REFERENCE_TRACKING} tracking, its own relMSE "
-            f"{reference_row['relmse_own_variance']:.4f}",
-            tonemap(reference.rgb),
-            reference_row,
-        )
+    panels = comparison_panels(
+        {tracker: f"{tracker} tracking" for tracker in TRACKERS},
+        renders,
+        rows,
+        maps,
+        reference,
+        reference_row,
+        f"Reference: {size.reference_spp} spp {REFERENCE_TRACKING} tracking",
     )
-    panels += [
-        Panel(
-            f"{tracker}-error",
-            f"{tracker}: relative squared error per pixel (black 0, yellow {top:.2g})",
-            heat_map(maps[tracker], top),
-            {"vmax": top},
-        )
-        for tracker in TRACKERS
-    ]
     caption = (
         f"The `{BASE_SCENE}` preset's fBm cloud made chromatic (extinction x "
         f"{list(SIGMA_T_RGB_SCALE)} per RGB channel, albedo {list(ALBEDO)}), test view {VIEW}, "
