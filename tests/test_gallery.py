@@ -17,7 +17,7 @@ from nerf.cli import gallery_main
 from nerf.gallery import FIGURES, SIZES, GalleryContext, make_gallery
 from nerf.gallery.equal_time import pool_rounds, render_for_seconds
 from nerf.gallery.lighting import direct_vs_path
-from nerf.gallery.tracking import TRACKERS
+from nerf.gallery.tracking import REFERENCE_TRACKING, TRACKERS
 from nerf.io import read_image
 from nerf.metrics import RELATIVE_MSE_EPSILON, relative_mse
 
@@ -125,7 +125,7 @@ def test_trackers_are_scored_against_a_less_noisy_reference(gallery):
     _, figures = gallery
     figure = figures["tracking"]
     reference = figure.renders["reference"]
-    reference_row = _row(figure, "reference (spectral)")
+    reference_row = _row(figure, f"reference ({REFERENCE_TRACKING})")
     own = reference_row["relmse_own_variance"]
     assert math.isfinite(own) and own > 0
     for tracker in TRACKERS:

@@ -9,10 +9,12 @@ a budget was over- or undershot).
 
 from __future__ import annotations
 
+import math
+
 from nerf.metrics import RELATIVE_MSE_EPSILON
 
 from .compare import comparison_panels, reference_numbers, scored_numbers
-from .equal_time import render_for_seconds
+from .equal_time import pool_rounds, render_for_seconds
 from .figure import Figure, GalleryContext
 from .lighting import VIEW
 from .scenes import camera_rays, chromatic_variant
@@ -32,8 +34,12 @@ TRACKERS = ("delta", "spectral", "decomposition")
 FIRST_ROUND_SHARE = 0.85
 """The share of the equal time a tracker's first round is sized for, at the reference's rate
 (the rest absorbs a slower tracker and the first round's latency, or holds further rounds)."""
-REFERENCE_TRACKING = "spectral"
-"""The reference's tracker (any unbiased one would do; its seed is its own)."""
+REFERENCE_TRACKING = "delta"
+"""The reference's tracker (any unbiased one would do; its seed is its own): the fastest one,
+delta tracking, which runs natively (:mod:`nerf.reference.native`)."""
+REFERENCE_FACTOR = 4
+"""The reference holds at least this many times the spp that the equal-time budget buys at its
+own rate: half the noise of the fastest tracker's render, or less."""
 
 
 def _expected_relmse(result, reference) -> float:
@@ -62,6 +68,21 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
     # The first round of each tracker: FIRST_ROUND_SHARE of the time at the reference's rate.
     per_spp = float(reference.stats["trace_seconds"]) / size.reference_spp
     first_spp = max(1, int(FIRST_ROUND_SHARE * size.tracker_seconds / per_spp))
+    # A second reference round where the budget buys its tracker more than 1/REFERENCE_FACTOR
+    # of the reference's spp (pooled: one estimate, as if rendered in one go).
+    reference_spp = size.reference_spp
+    wanted = REFERENCE_FACTOR * math.ceil(size.tracker_seconds / per_spp)
+    if wanted > reference_spp:
+        more = context.render(
+            scene,
+            rays,
+            (name, "reference", "round 2"),
+            spp=wanted - reference_spp,
+            max_depth=MAX_DEPTH,
+            tracking=REFERENCE_TRACKING,
+        )
+        reference = pool_rounds([reference, more], [reference_spp, wanted - reference_spp])
+        reference_spp = wanted
     renders, maps, rows, round_log = {}, {}, [], {}
     for tracker in TRACKERS:
 
@@ -75,7 +96,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         renders[tracker], round_log[tracker] = result, rounds
         rows.append(row)
     reference_row = reference_numbers(
-        f"reference ({REFERENCE_TRACKING})", reference, spp=size.reference_spp, max_depth=MAX_DEPTH
+        f"reference ({REFERENCE_TRACKING})", reference, spp=reference_spp, max_depth=MAX_DEPTH
     )
     panels = comparison_panels(
         {tracker: f"{tracker} tracking" for tracker in TRACKERS},
@@ -84,7 +105,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         maps,
         reference,
         reference_row,
-        f"Reference: {size.reference_spp} spp {REFERENCE_TRACKING} tracking",
+        f"Reference: {reference_spp} spp {REFERENCE_TRACKING} tracking",
     )
     caption = (
         f"The `{BASE_SCENE}` preset's fBm cloud made chromatic (extinction x "
@@ -96,7 +117,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         "one image; the seconds each took are in the table. Delta and decomposition tracking "
         "follow one hero channel per path (weight 3), spectral tracking carries all three "
         f"channels. relMSE = mean over pixels and channels of (L - L_ref)^2 / (L_ref^2 + "
-        f"{RELATIVE_MSE_EPSILON:g}) against an independent {size.reference_spp}-spp reference, "
+        f"{RELATIVE_MSE_EPSILON:g}) against an independent {reference_spp}-spp reference, "
         "whose own variance adds its own relMSE to every measured one; 'expected' is what the two "
         "renders' standard errors predict for unbiased estimators. The heat maps share one "
         "colour scale (the 99th percentile of the three)."
@@ -111,7 +132,7 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
         "max_depth": MAX_DEPTH,
         "tracker_seconds": size.tracker_seconds,
         "first_round_spp": first_spp,
-        "reference_spp": size.reference_spp,
+        "reference_spp": reference_spp,
         "reference_tracking": REFERENCE_TRACKING,
         "relmse_epsilon": RELATIVE_MSE_EPSILON,
         "rounds": round_log,

@@ -94,6 +94,8 @@ class GridMedium(Medium):
         if self._sigma_t_volume.shape[1] == 3 and not chromatic_density:
             if bool((self.rgb_scale == self.rgb_scale[0]).all()):
                 self._sigma_t_volume = self._sigma_t_volume[:, :1].contiguous()
+        self._extinction_nodes: torch.Tensor | None = None
+        self._node_channels: torch.Tensor | None = None
 
     def __repr__(self) -> str:
         return f"GridMedium(nodes={self.node_shape}, density_scale={self.density_scale})"
@@ -152,6 +154,35 @@ class GridMedium(Medium):
             d = torch.where(d.abs() < 1e-300, 1e-300, d)
             planes.append((nodes[None] - origins[:, axis : axis + 1]) / d)
         return torch.cat(planes, 1)
+
+    def extinction_nodes(self) -> torch.Tensor:
+        """``(Nx, Ny, Nz, C)`` contiguous extinction at the nodes, ``C = 1`` where one channel
+        serves all three (as in the optical depths), else 3."""
+        if self._extinction_nodes is None:
+            nodes = self._sigma_t_volume[0].permute(3, 2, 1, 0)
+            self._extinction_nodes = nodes.contiguous()
+        return self._extinction_nodes
+
+    def node_channels(self) -> torch.Tensor:
+        """``(Nx, Ny, Nz, C)`` contiguous node values of every interpolated channel: density
+        (1 or 3), then albedo (3) and emission (3) where they are grids."""
+        if self._node_channels is None:
+            self._node_channels = self._volume[0].permute(3, 2, 1, 0).contiguous()
+        return self._node_channels
+
+    def native_form(self):
+        data = self.node_channels()
+        k = self._n_density
+        albedo = -1 if self._albedo is not None else k
+        emission = -1 if self._emission is not None else k + (3 if self._albedo is None else 0)
+        zeros = torch.zeros(3, dtype=_F64)
+        constant_albedo = self._albedo if self._albedo is not None else zeros
+        constant_emission = self._emission if self._emission is not None else zeros
+        values = torch.cat(
+            [self.density_scale * self.rgb_scale, constant_albedo, constant_emission]
+        )
+        shape = [*self.node_shape, k, albedo, emission, data.shape[3]]
+        return 2, values.tolist(), shape, data
 
     def sigma_t(self, points: torch.Tensor) -> torch.Tensor:
         """Extinction ``(N, 3)`` alone (one interpolated channel for gray media), 0 outside."""

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 
 from ..cameras import Rays
+from . import native
+from .grid import GridMedium
 from .majorant import ray_box
 from .scene import Scene
 
@@ -184,6 +186,12 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
     Carlo noise of the image. One pass, no step doubling: it replaces :func:`ea_integrate` for
     the path tracer's primary rays (which took most of a volumetric scene's render time).
     """
+    if all(getattr(m, "piecewise_constant", False) for m in scene.media):
+        return _constant_primary(scene, o, d, t0, t1)
+    if len(scene.media) == 1 and isinstance(scene.media[0], GridMedium):
+        walked = native.grid_primary(scene.media[0], o, d, t0, t1)
+        if walked is not None:
+            return walked
     n = o.shape[0]
     trans = torch.ones(n, 3, dtype=_F64)
     depth_num = torch.zeros(n, dtype=_F64)
@@ -216,6 +224,34 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
         t_end = torch.exp(-piece_tau.sum(1))
         trans[rows] = t_end
         depth_num[rows] = (a[:, None] - b[:, None] * t_end + integral).mean(-1)
+    return trans, depth_num
+
+
+def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
+    """:func:`exact_primary` where every medium is constant between its breakpoints
+    (homogeneous media): on each piece ``T`` is an exponential, so ``int T dt`` is closed form."""
+    n = o.shape[0]
+    trans = torch.ones(n, 3, dtype=_F64)
+    depth_num = torch.zeros(n, dtype=_F64)
+    active = torch.nonzero(t1 > t0).squeeze(1)
+    chunk = max(1, budget // (4 + 2 * len(scene.media)))
+    for rows in torch.split(active, chunk):
+        oo, dd, a, b = o[rows], d[rows], t0[rows], t1[rows]
+        cuts = torch.cat([a[:, None], b[:, None], *(m.breakpoints(oo, dd) for m in scene.media)], 1)
+        cuts = torch.sort(torch.minimum(torch.maximum(cuts, a[:, None]), b[:, None]), 1)[0]
+        lo, hi = cuts[:, :-1], cuts[:, 1:]
+        length = hi - lo  # (m, S)
+        middle = oo[:, None] + (0.5 * (lo + hi))[..., None] * dd[:, None]
+        sigma_t = scene.extinction(middle.reshape(-1, 3)).reshape(*length.shape, 3)
+        tau = sigma_t * length[..., None]
+        before = torch.exp(-(torch.cumsum(tau, 1) - tau))  # T at each piece's start
+        # int_piece T = T_start (1 - exp(-sigma L)) / sigma (-> T_start L as sigma -> 0).
+        inside = torch.where(
+            tau > 1e-12, -torch.expm1(-tau) / sigma_t.clamp_min(1e-300), length[..., None]
+        )
+        t_end = torch.exp(-tau.sum(1))
+        trans[rows] = t_end
+        depth_num[rows] = (a[:, None] - b[:, None] * t_end + (before * inside).sum(1)).mean(-1)
     return trans, depth_num
 
 

@@ -84,6 +84,12 @@ class MeshIntersector:
             from trimesh.ray import ray_pyembree
 
             self._impl = ray_pyembree.RayMeshIntersector(self.mesh)
+        # trimesh's wrapper of the embree scene, queried for first faces alone where it has one:
+        # its ``intersects_id`` adds per-call work (copies, re-normalising, locations) that
+        # cost as much as the traversal.
+        self._embree = getattr(getattr(self, "_impl", None), "_scene", None)
+        if not callable(getattr(self._embree, "run", None)):
+            self._embree = None
         elif backend == "triangle":
             from trimesh.ray import ray_triangle
 
@@ -97,6 +103,8 @@ class MeshIntersector:
         if n > 0:
             if self.backend == "torch":
                 t, face = self._brute_force(origins, directions)
+            elif self._embree is not None:
+                t, face = self._first_faces(origins, directions)
             else:
                 o = origins.detach().cpu().numpy().astype(np.float64)
                 d = directions.detach().cpu().numpy().astype(np.float64)
@@ -117,6 +125,25 @@ class MeshIntersector:
         normal = torch.where(hit[:, None], self.face_normals[safe], 0.0)
         surface = torch.where(hit, self.face_surface[safe], -1)
         return Hit(t, hit, face, normal, surface)
+
+    def _first_faces(self, origins: torch.Tensor, directions: torch.Tensor):
+        """Embree's first face per ray, the distance in float64 from the face's plane (as
+        trimesh's own ``planes_lines``); ``(t, face)``, ``inf`` and -1 for a miss."""
+        o = origins.detach().to(_F64)
+        d = directions.detach().to(_F64)
+        face = torch.from_numpy(np.asarray(self._embree.run(o.numpy(), d.numpy()), np.int64))
+        t = torch.full(face.shape, float("inf"), dtype=_F64)
+        rows = torch.nonzero(face >= 0).squeeze(1)
+        f = face[rows]
+        normal = self.face_normals[f]
+        cos = (d[rows] * normal).sum(-1)
+        dist = ((self.triangles[f, 0] - o[rows]) * normal).sum(-1) / torch.where(
+            cos.abs() > 1e-12, cos, 1.0
+        )
+        grazing = cos.abs() <= 1e-12  # no point on the plane (trimesh drops these too)
+        t[rows] = torch.where(grazing, float("inf"), dist)
+        face[rows[grazing]] = -1
+        return t, face
 
     def _brute_force(self, origins, directions, chunk_elems: int = 1 << 22):
         """Möller–Trumbore against every face, in chunks of rays; returns ``(t, face)``."""

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from . import native
+
 __all__ = ["MajorantGrid", "cover_ranges", "ray_box", "reduce_ranges"]
 
 
@@ -185,6 +187,9 @@ class MajorantGrid:
             tau: ``(N,)`` target optical depths.
             which: ``majorant``, ``minorant`` or ``residual``.
         """
+        walked = native.march(self, origins, directions, t_start, t_end, tau, getattr(self, which))
+        if walked is not None:
+            return MarchResult(*walked)
         rate = getattr(self, which).reshape(-1)
         n = origins.shape[0]
         dtype = origins.dtype

@@ -14,7 +14,8 @@ Every medium is zero outside its box ``[bbox_min, bbox_max]`` and exposes, for p
   (homogeneous boxes and ellipsoids, Gaussian mixtures; piecewise cubic for
   :class:`~nerf.reference.grid.GridMedium`), else ``NotImplementedError``.
 * ``breakpoints(o, d)``: for ``piecewise_cubic`` media (homogeneous, grids), distances
-  ``(N, P)`` along the rays between which ``sigma_t`` is a cubic polynomial of the distance.
+  ``(N, P)`` along the rays between which ``sigma_t`` is a cubic polynomial of the distance
+  (a constant for ``piecewise_constant`` ones: homogeneous media).
 
 All computation is float64.
 """
@@ -65,6 +66,7 @@ class Medium:
     coloured): delta tracking can then carry all three channels on one path."""
     has_analytic_optical_depth: bool = False
     piecewise_cubic: bool = False
+    piecewise_constant: bool = False
     """``sigma_t`` along any ray is a polynomial of degree <= 3 between the medium's
     ``breakpoints`` (the path tracer's primary rays are then integrated exactly)."""
 
@@ -116,6 +118,12 @@ class Medium:
     def _inside(self, points: torch.Tensor) -> torch.Tensor:
         return ((points >= self.bbox_min) & (points <= self.bbox_max)).all(-1)
 
+    def native_form(self):
+        """``(kind, values (9,), shape (7,), nodes)`` for the native volume walks
+        (:mod:`nerf.reference.native`; the C ``Medium`` documents the fields), or ``None`` where
+        the medium has no C form and the walks stay in PyTorch."""
+        return None
+
 
 class HomogeneousMedium(Medium):
     """Constant coefficients inside a box, or inside the ellipsoid inscribed in it.
@@ -131,6 +139,7 @@ class HomogeneousMedium(Medium):
 
     has_analytic_optical_depth = True
     piecewise_cubic = True
+    piecewise_constant = True
 
     def __init__(
         self,
@@ -167,6 +176,10 @@ class HomogeneousMedium(Medium):
         if self.shape == "box":
             return super()._inside(points)
         return (((points - self._center) / self._radii) ** 2).sum(-1) <= 1.0
+
+    def native_form(self):
+        values = torch.cat([self._sigma_a, self._sigma_s, self._emission]).tolist()
+        return (0 if self.shape == "box" else 1), values, None, None
 
     def coefficients(self, points):
         inside = self._inside(points)[:, None].to(_F64)

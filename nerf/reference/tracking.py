@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import native
 from .scene import Scene
 
 __all__ = ["ABSORPTION_MODES", "TRACKING_MODES", "Flight", "sample_flight", "transmittance"]
@@ -127,6 +128,10 @@ def sample_flight(
     grid = scene.majorant
     if grid is None or n == 0:
         return flight
+    if mode == "delta":
+        flown = native.delta_flights(scene, origins, directions, t_max, hero, weighted, generator)
+        if flown is not None:
+            return Flight(*flown)
     if throughput is None:
         throughput = torch.ones(n, 3, dtype=_F64)
     majorant = grid.majorant.reshape(-1)
@@ -260,6 +265,10 @@ def transmittance(
     grid = scene.majorant
     if grid is None or n == 0:
         return result
+    if mode != "decomposition":
+        tracked = native.ratio_tracking(scene, origins, directions, t_max, generator)
+        if tracked is not None:
+            return tracked
     which = "majorant"
     t = torch.zeros(n, dtype=_F64)
     if mode == "decomposition":

@@ -1,0 +1,563 @@
+/* Native kernels of the reference renderer's volume walks (float64, one ray per iteration).
+ *
+ * The Python side is nerf/reference/native.py; each function here computes exactly what a
+ * PyTorch routine of the renderer computes (tests/test_reference_native.py holds them to it):
+ *
+ *   nerf_march         MajorantGrid.march: the 3D DDA through a piecewise-constant rate grid,
+ *                      stopping where the optical depth reaches tau (free-flight sampling);
+ *   nerf_grid_primary  integrators.exact_primary for one trilinear grid medium: the exact
+ *                      transmittance through the grid and int t T sigma_t dt, cell by cell.
+ *
+ * PyTorch's version of each advances every unfinished ray by one cell per loop iteration, a
+ * few dozen small tensor operations per cell; here a ray walks its cells in a loop of scalar
+ * arithmetic. Rays are split over the OpenMP threads PyTorch uses (one thread in the dataset
+ * workers). Compiled without -ffast-math: infinities and NaNs mean what IEEE says.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define NERF_VOLUME_ABI 1
+
+int64_t nerf_volume_abi(void) { return NERF_VOLUME_ABI; }
+
+static inline double safe_direction(double d) { return fabs(d) < 1e-300 ? 1e-300 : d; }
+
+/* Slab test, as majorant.ray_box (t_in > t_out: a miss; t_in not clamped at 0). */
+static inline void ray_box(const double *o, const double *d, const double *lo, const double *hi,
+                           double *t_in, double *t_out)
+{
+    double a = -INFINITY, b = INFINITY;
+    for (int k = 0; k < 3; ++k) {
+        double inv = 1.0 / safe_direction(d[k]);
+        double t0 = (lo[k] - o[k]) * inv, t1 = (hi[k] - o[k]) * inv;
+        a = fmax(a, fmin(t0, t1));
+        b = fmin(b, fmax(t0, t1));
+    }
+    *t_in = a;
+    *t_out = b;
+}
+
+/* The majorant grid of a scene: piecewise-constant rates over a box. */
+typedef struct {
+    const double *rate;
+    int64_t r0, r1, r2;
+    const double *bbox_min, *bbox_max, *cell_size;
+    double eps;
+    int64_t max_steps;
+} Rates;
+
+/* March one ray from t_start to t_end until the optical depth of the rates reaches target, as
+ * MajorantGrid.march. Returns 1 on a hit (t_hit, cell set), 0 when the interval ends first, -1
+ * when the walk did not finish within max_steps cells. *depth gets the optical depth walked. */
+static inline int march_one(const Rates *g, const double *o, const double *d, double t_start,
+                            double t_end, double target, double *t_hit, int64_t *cell_hit,
+                            double *depth)
+{
+    double t_in, t_out;
+    ray_box(o, d, g->bbox_min, g->bbox_max, &t_in, &t_out);
+    double t = fmax(t_start, t_in), end = fmin(t_end, t_out);
+    *depth = 0.0;
+    if (!(t < end))
+        return 0;
+    const int64_t res[3] = {g->r0, g->r1, g->r2};
+    double accumulated = 0.0;
+    for (int64_t step = 0; step < g->max_steps; ++step) {
+        int64_t ijk[3];
+        double t_exit = INFINITY;
+        for (int k = 0; k < 3; ++k) {
+            double rel = (o[k] + (t + g->eps) * d[k] - g->bbox_min[k]) / g->cell_size[k];
+            int64_t c = (int64_t)floor(rel);
+            c = c < 0 ? 0 : (c > res[k] - 1 ? res[k] - 1 : c);
+            ijk[k] = c;
+            if (fabs(d[k]) < 1e-300)
+                continue; /* never crosses the faces of an axis it does not move along */
+            double boundary = (double)(c + (d[k] > 0)) * g->cell_size[k] + g->bbox_min[k];
+            t_exit = fmin(t_exit, (boundary - o[k]) / safe_direction(d[k]));
+        }
+        t_exit = fmin(fmax(t_exit, t + g->eps), end);
+        const int64_t flat = (ijk[0] * g->r1 + ijk[1]) * g->r2 + ijk[2];
+        const double m = g->rate[flat];
+        const double segment = m * (t_exit - t);
+        if (accumulated + segment >= target) {
+            double t_reach = t + (target - accumulated) / m;
+            if (t_reach <= end) {
+                *t_hit = t_reach;
+                *cell_hit = flat;
+                *depth = target;
+                return 1;
+            }
+        }
+        accumulated += segment;
+        if (t_exit >= end) {
+            *depth = accumulated;
+            return 0;
+        }
+        t = t_exit;
+    }
+    return -1;
+}
+
+/* Returns the number of rays that did not finish within max_steps cells (0 on success). */
+int64_t nerf_march(int64_t n, const double *origins, const double *directions,
+                   const double *t_start, const double *t_end, const double *tau,
+                   const double *rate, const int64_t *resolution, const double *bbox_min,
+                   const double *bbox_max, const double *cell_size, double eps,
+                   int64_t max_steps, double *t_hit, uint8_t *hit, int64_t *cell_hit,
+                   double *depth)
+{
+    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
+                     bbox_max, cell_size,     eps,           max_steps};
+    int64_t failed = 0;
+#pragma omp parallel for schedule(dynamic, 256) reduction(+ : failed) if (n > 2048)
+    for (int64_t i = 0; i < n; ++i) {
+        t_hit[i] = INFINITY;
+        cell_hit[i] = 0;
+        int found = march_one(&g, origins + 3 * i, directions + 3 * i, t_start[i], t_end[i],
+                              tau[i], &t_hit[i], &cell_hit[i], &depth[i]);
+        hit[i] = found == 1;
+        failed += found < 0;
+    }
+    return failed;
+}
+
+/* ---- exact primary integrals through a trilinear grid ------------------------------------ */
+
+/* 4-point Gauss-Legendre on [0, 1]. */
+static const double GL4_X[4] = {0.0694318442029737, 0.3300094782075719, 0.6699905217924281,
+                                0.9305681557970263};
+static const double GL4_W[4] = {0.1739274225687269, 0.3260725774312731, 0.3260725774312731,
+                                0.1739274225687269};
+
+/* (a0 + a1 s)(b0 + b1 s...) helpers: multiply a polynomial of degree `deg` by a linear one. */
+static inline void times_linear(const double *p, int deg, double c0, double c1, double *out)
+{
+    out[0] = p[0] * c0;
+    for (int k = 1; k <= deg; ++k)
+        out[k] = p[k] * c0 + p[k - 1] * c1;
+    out[deg + 1] = p[deg] * c1;
+}
+
+/* int_0^s of the cubic with coefficients f[0..3] (in the distance s from a piece's start). */
+static inline double cubic_integral(const double *f, double s)
+{
+    return s * (f[0] + s * (f[1] / 2.0 + s * (f[2] / 3.0 + s * f[3] / 4.0)));
+}
+
+/*
+ * For each ray: T_c(t1) and int_{t0}^{t1} t T sigma_t dt (channel mean) through one grid of
+ * nodes (nx, ny, nz, channels) over [bbox_min, bbox_max], sigma_t trilinear between the nodes and
+ * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells); in a cell sigma_t is a
+ * cubic of the distance, whose coefficients come from the cell's 8 corners, so the optical depth
+ * is a quartic integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by
+ * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/16 (an
+ * error below 1e-9 relative). A ray stops once every channel's T is below 1e-18.
+ * channels is 1 (gray: one channel for all three) or 3. Returns the rays that did not finish.
+ */
+int64_t nerf_grid_primary(int64_t n, const double *origins, const double *directions,
+                          const double *t0, const double *t1, const double *nodes,
+                          const int64_t *node_shape, int64_t channels, const double *bbox_min,
+                          const double *bbox_max, double *transmittance, double *depth_num)
+{
+    const int64_t nx = node_shape[0], ny = node_shape[1], nz = node_shape[2];
+    const int64_t shape[3] = {nx, ny, nz};
+    double spacing[3];
+    for (int k = 0; k < 3; ++k)
+        spacing[k] = (bbox_max[k] - bbox_min[k]) / (double)(shape[k] - 1);
+    const int64_t max_steps = 4 * (nx + ny + nz) + 16;
+    int64_t failed = 0;
+#pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 256)
+    for (int64_t i = 0; i < n; ++i) {
+        const double *o = origins + 3 * i, *d = directions + 3 * i;
+        double trans[3] = {1.0, 1.0, 1.0}, integral[3] = {0.0, 0.0, 0.0};
+        double t_in, t_out;
+        ray_box(o, d, bbox_min, bbox_max, &t_in, &t_out);
+        const double start = fmax(t0[i], t_in), stop = fmin(t1[i], t_out);
+        int finished = 1;
+        if (t1[i] > t0[i] && start < stop) {
+            finished = 0;
+            int64_t cell[3];
+            int move[3];
+            for (int k = 0; k < 3; ++k) {
+                double rel = (o[k] + start * d[k] - bbox_min[k]) / spacing[k];
+                int64_t c = (int64_t)floor(rel);
+                /* Moving down from a node plane: the cell below it. */
+                if (d[k] < 0 && rel == floor(rel))
+                    c -= 1;
+                cell[k] = c < 0 ? 0 : (c > shape[k] - 2 ? shape[k] - 2 : c);
+                move[k] = fabs(d[k]) < 1e-300 ? 0 : (d[k] > 0 ? 1 : -1);
+            }
+            double t = start;
+            for (int64_t step = 0; step < max_steps; ++step) {
+                /* The next node plane along each axis the ray moves along. */
+                double t_next = stop;
+                int axis = -1;
+                for (int k = 0; k < 3; ++k) {
+                    if (!move[k])
+                        continue;
+                    double plane = bbox_min[k] + (double)(cell[k] + (move[k] > 0)) * spacing[k];
+                    double tk = (plane - o[k]) / d[k];
+                    if (tk < t_next) {
+                        t_next = tk;
+                        axis = k;
+                    }
+                }
+                if (t_next < t)
+                    t_next = t;
+                const double length = t_next - t;
+                const int64_t base = ((cell[0] * ny + cell[1]) * nz + cell[2]) * channels;
+                const int64_t sx = ny * nz * channels, sy = nz * channels, sz = channels;
+                const int64_t offsets[8] = {0,       sz,      sy,           sy + sz,
+                                            sx,      sx + sz, sx + sy,      sx + sy + sz};
+                int empty = 1;
+                for (int q = 0; q < 8 && empty; ++q)
+                    for (int64_t ch = 0; ch < channels; ++ch)
+                        empty &= nodes[base + offsets[q] + ch] == 0.0;
+                if (length > 0 && empty) {
+                    for (int64_t ch = 0; ch < channels; ++ch)
+                        integral[ch] += trans[ch] * length; /* no medium in this cell */
+                } else if (length > 0) {
+                    /* Local coordinates at the piece's start and their rates along the ray. */
+                    double u[3], v[3];
+                    for (int k = 0; k < 3; ++k) {
+                        double rel = (o[k] + t * d[k] - bbox_min[k]) / spacing[k] - (double)cell[k];
+                        u[k] = rel < 0 ? 0 : (rel > 1 ? 1 : rel);
+                        v[k] = d[k] / spacing[k];
+                    }
+                    /* The 8 corner weights as cubics of s: yz products, then x. */
+                    double yz[4][3], corner[8][4];
+                    for (int b = 0; b < 2; ++b)
+                        for (int c = 0; c < 2; ++c) {
+                            double y0 = b ? u[1] : 1 - u[1], y1 = b ? v[1] : -v[1];
+                            double z0 = c ? u[2] : 1 - u[2], z1 = c ? v[2] : -v[2];
+                            double *q = yz[2 * b + c];
+                            q[0] = y0 * z0;
+                            q[1] = y0 * z1 + y1 * z0;
+                            q[2] = y1 * z1;
+                        }
+                    for (int a = 0; a < 2; ++a)
+                        for (int bc = 0; bc < 4; ++bc) {
+                            double x0 = a ? u[0] : 1 - u[0], x1 = a ? v[0] : -v[0];
+                            times_linear(yz[bc], 2, x0, x1, corner[4 * a + bc]);
+                        }
+                    double f[3][4];
+                    double tau_piece[3], tau_max = 0.0;
+                    for (int64_t ch = 0; ch < channels; ++ch) {
+                        for (int k = 0; k < 4; ++k)
+                            f[ch][k] = 0.0;
+                        for (int q = 0; q < 8; ++q) {
+                            double value = nodes[base + offsets[q] + ch];
+                            for (int k = 0; k < 4; ++k)
+                                f[ch][k] += value * corner[q][k];
+                        }
+                        tau_piece[ch] = cubic_integral(f[ch], length);
+                        if (tau_piece[ch] < 0)
+                            tau_piece[ch] = 0; /* rounding of a vanishing density */
+                        tau_max = fmax(tau_max, tau_piece[ch]);
+                    }
+                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/16. */
+                    int64_t parts = (int64_t)ceil(16.0 * tau_max);
+                    parts = parts < 1 ? 1 : (parts > 4096 ? 4096 : parts);
+                    const double h = length / (double)parts;
+                    for (int64_t ch = 0; ch < channels; ++ch) {
+                        double sum = 0.0;
+                        for (int64_t p = 0; p < parts; ++p)
+                            for (int g = 0; g < 4; ++g) {
+                                double s = h * ((double)p + GL4_X[g]);
+                                double tau_s = cubic_integral(f[ch], s);
+                                sum += GL4_W[g] * exp(-(tau_s > 0 ? tau_s : 0));
+                            }
+                        integral[ch] += trans[ch] * h * sum;
+                        trans[ch] *= exp(-tau_piece[ch]);
+                    }
+                }
+                t = t_next;
+                double brightest = trans[0];
+                for (int64_t ch = 1; ch < channels; ++ch)
+                    brightest = fmax(brightest, trans[ch]);
+                if (axis < 0 || t >= stop || brightest < 1e-18) {
+                    finished = 1;
+                    break;
+                }
+                cell[axis] += move[axis];
+                if (cell[axis] < 0 || cell[axis] > shape[axis] - 2) {
+                    finished = 1;
+                    break;
+                }
+            }
+            if (channels == 1)
+                trans[1] = trans[2] = trans[0], integral[1] = integral[2] = integral[0];
+        }
+        double mean = 0.0;
+        for (int c = 0; c < 3; ++c) {
+            transmittance[3 * i + c] = trans[c];
+            if (start < stop && t1[i] > t0[i])
+                mean += start - stop * trans[c] + integral[c];
+        }
+        depth_num[i] = mean / 3.0;
+        failed += !finished;
+    }
+    return failed;
+}
+
+/* ---- media, random numbers, free flights and ratio tracking ------------------------------ */
+
+/* One medium of the scene, as nerf/reference/native.py packs it.
+ * kind 0: homogeneous box, 1: homogeneous ellipsoid inscribed in the box, 2: trilinear grid.
+ * Homogeneous: values = sigma_a[3], sigma_s[3], emission[3].
+ * Grid: values = extinction scale per channel[3] (density_scale x sigma_t_rgb_scale), albedo[3]
+ * and emission[3] where constant; shape = nodes per axis[3], density channels (1 or 3), offset
+ * of the albedo channels (-1: constant), of the emission channels (-1: constant), channels;
+ * data = (nx, ny, nz, channels) node values. */
+typedef struct {
+    int64_t kind;
+    double lo[3], hi[3];
+    double values[9];
+    int64_t shape[7];
+    const double *data;
+} Medium;
+
+typedef struct {
+    double sigma_a[3], sigma_s[3], source[3];
+} Coefficients;
+
+static inline int inside_box(const Medium *m, const double *x)
+{
+    for (int k = 0; k < 3; ++k)
+        if (!(x[k] >= m->lo[k] && x[k] <= m->hi[k]))
+            return 0;
+    return 1;
+}
+
+/* Trilinear interpolation of all channels of a grid at x (inside its box). */
+static inline void grid_values(const Medium *m, const double *x, double *out)
+{
+    const int64_t channels = m->shape[6];
+    int64_t cell[3];
+    double f[3];
+    for (int k = 0; k < 3; ++k) {
+        const int64_t nodes = m->shape[k];
+        double rel = (x[k] - m->lo[k]) / (m->hi[k] - m->lo[k]) * (double)(nodes - 1);
+        int64_t c = (int64_t)floor(rel);
+        c = c < 0 ? 0 : (c > nodes - 2 ? nodes - 2 : c);
+        cell[k] = c;
+        f[k] = rel - (double)c;
+    }
+    const int64_t sz = channels, sy = m->shape[2] * sz, sx = m->shape[1] * sy;
+    const double *base = m->data + cell[0] * sx + cell[1] * sy + cell[2] * sz;
+    for (int64_t ch = 0; ch < channels; ++ch) {
+        double c00 = base[ch] * (1 - f[2]) + base[sz + ch] * f[2];
+        double c01 = base[sy + ch] * (1 - f[2]) + base[sy + sz + ch] * f[2];
+        double c10 = base[sx + ch] * (1 - f[2]) + base[sx + sz + ch] * f[2];
+        double c11 = base[sx + sy + ch] * (1 - f[2]) + base[sx + sy + sz + ch] * f[2];
+        double c0 = c00 * (1 - f[1]) + c01 * f[1], c1 = c10 * (1 - f[1]) + c11 * f[1];
+        out[ch] = c0 * (1 - f[0]) + c1 * f[0];
+    }
+}
+
+/* One medium's sigma_a, sigma_s and emission at x; 0 outside it. */
+static inline void medium_at(const Medium *m, const double *x, double *sa, double *ss, double *le)
+{
+    for (int c = 0; c < 3; ++c)
+        sa[c] = ss[c] = le[c] = 0.0;
+    if (!inside_box(m, x))
+        return;
+    if (m->kind == 1) {
+        double r2 = 0.0;
+        for (int k = 0; k < 3; ++k) {
+            double centre = 0.5 * (m->lo[k] + m->hi[k]), radius = 0.5 * (m->hi[k] - m->lo[k]);
+            double u = (x[k] - centre) / radius;
+            r2 += u * u;
+        }
+        if (!(r2 <= 1.0))
+            return;
+    }
+    if (m->kind != 2) {
+        for (int c = 0; c < 3; ++c) {
+            sa[c] = m->values[c];
+            ss[c] = m->values[3 + c];
+            le[c] = m->values[6 + c];
+        }
+        return;
+    }
+    double v[16];
+    grid_values(m, x, v);
+    const int64_t density = m->shape[3], albedo = m->shape[4], emission = m->shape[5];
+    for (int c = 0; c < 3; ++c) {
+        double sigma_t = (density == 1 ? v[0] : v[c]) * m->values[c];
+        double a = albedo >= 0 ? v[albedo + c] : m->values[3 + c];
+        ss[c] = a * sigma_t;
+        sa[c] = sigma_t - ss[c];
+        le[c] = emission >= 0 ? v[emission + c] : m->values[6 + c];
+    }
+}
+
+/* The scene's summed coefficients at x and its phase mixture weights (as medium_coefficients). */
+static inline void scene_at(const Medium *media, int64_t count, const double *x, Coefficients *co,
+                            double *phase_weights)
+{
+    double total = 0.0;
+    for (int c = 0; c < 3; ++c)
+        co->sigma_a[c] = co->sigma_s[c] = co->source[c] = 0.0;
+    for (int64_t k = 0; k < count; ++k) {
+        double sa[3], ss[3], le[3];
+        medium_at(&media[k], x, sa, ss, le);
+        for (int c = 0; c < 3; ++c) {
+            co->sigma_a[c] += sa[c];
+            co->sigma_s[c] += ss[c];
+            co->source[c] += sa[c] * le[c];
+        }
+        phase_weights[k] = (ss[0] + ss[1] + ss[2]) / 3.0;
+        total += phase_weights[k];
+    }
+    total = total > 1e-300 ? total : 1e-300;
+    for (int64_t k = 0; k < count; ++k)
+        phase_weights[k] /= total;
+}
+
+/* splitmix64: a stream per ray from (seed, ray), a uniform double in [0, 1) per call. */
+static inline uint64_t mix64(uint64_t z)
+{
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+
+static inline double uniform(uint64_t *state)
+{
+    *state += 0x9e3779b97f4a7c15ULL;
+    return (double)(mix64(*state) >> 11) * 0x1.0p-53;
+}
+
+static inline uint64_t stream(uint64_t seed, int64_t ray)
+{
+    return mix64(seed ^ mix64((uint64_t)ray + 0x632be59bd9b4e019ULL));
+}
+
+/*
+ * Delta (Woodcock) tracking of tracking.sample_flight against the majorant grid: tentative
+ * collisions at exponential optical depths; at each one the emission sigma_a L_e / mu is added
+ * (times the weight so far), then a real collision with probability sigma_t[h] / mu (hero
+ * channel h, channel 0 where hero is NULL). absorb_by_weight: every real collision scatters,
+ * the weight multiplied by sigma_s[h] / sigma_t[h] (an absorption only where sigma_s[h] = 0);
+ * else it absorbs with probability sigma_a[h] / sigma_t[h] (the same variate). Outputs: t (inf
+ * when the ray passes t_max), event (0 passed, 1 scattered, 2 absorbed), weight (n, 3),
+ * emitted (n, 3), phase_weights (n, count) at scattering points. Returns the unfinished rays.
+ */
+int64_t nerf_delta_flights(int64_t n, const double *origins, const double *directions,
+                           const double *t_max, const int64_t *hero, int64_t absorb_by_weight,
+                           uint64_t seed, const double *rate, const int64_t *resolution,
+                           const double *bbox_min, const double *bbox_max,
+                           const double *cell_size, double eps, int64_t max_steps,
+                           const Medium *media, int64_t count, double *t_out, int64_t *event,
+                           double *weight, double *emitted, double *phase_weights)
+{
+    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
+                     bbox_max, cell_size,     eps,           max_steps};
+    int64_t failed = 0;
+#pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
+    for (int64_t i = 0; i < n; ++i) {
+        const double *o = origins + 3 * i, *d = directions + 3 * i;
+        const int h = hero ? (int)hero[i] : 0;
+        double *w = weight + 3 * i, *e = emitted + 3 * i, *pw = phase_weights + count * i;
+        uint64_t state = stream(seed, i);
+        for (int c = 0; c < 3; ++c)
+            w[c] = 1.0, e[c] = 0.0;
+        for (int64_t k = 0; k < count; ++k)
+            pw[k] = 0.0;
+        t_out[i] = INFINITY;
+        event[i] = 0;
+        double t = 0.0;
+        double mixture[64]; /* Python passes at most 64 media */
+        for (;;) {
+            double u = uniform(&state), t_hit, depth;
+            int64_t cell;
+            int found = march_one(&g, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            if (found < 0) {
+                failed += 1;
+                break;
+            }
+            if (!found)
+                break;
+            double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
+            Coefficients co;
+            scene_at(media, count, x, &co, mixture);
+            const double mu = rate[cell];
+            for (int c = 0; c < 3; ++c)
+                e[c] += w[c] * co.source[c] / mu;
+            const double xi = uniform(&state);
+            const double sa = co.sigma_a[h], ss = co.sigma_s[h];
+            const double st = fmax(sa + ss, 1e-300);
+            double real = (sa + ss) / mu;
+            real = real < 0 ? 0 : (real > 1 ? 1 : real);
+            int absorb, scatter;
+            if (absorb_by_weight) {
+                scatter = xi < real && ss > 0;
+                absorb = xi < real && !scatter;
+                if (scatter) {
+                    double albedo = ss / st;
+                    albedo = albedo < 0 ? 0 : (albedo > 1 ? 1 : albedo);
+                    for (int c = 0; c < 3; ++c)
+                        w[c] *= albedo;
+                }
+            } else {
+                absorb = xi < real * (sa / st);
+                scatter = !absorb && xi < real;
+            }
+            if (absorb || scatter) {
+                t_out[i] = t_hit;
+                event[i] = scatter ? 1 : 2;
+                for (int64_t k = 0; k < count; ++k)
+                    pw[k] = mixture[k];
+                break;
+            }
+            t = t_hit;
+        }
+    }
+    return failed;
+}
+
+/* Ratio tracking of tracking.transmittance (delta and spectral modes): T *= 1 - sigma_t / mu
+ * per channel at every tentative collision before t_max; (n, 3) into transmittance. */
+int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *directions,
+                            const double *t_max, uint64_t seed, const double *rate,
+                            const int64_t *resolution, const double *bbox_min,
+                            const double *bbox_max, const double *cell_size, double eps,
+                            int64_t max_steps, const Medium *media, int64_t count,
+                            double *transmittance)
+{
+    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
+                     bbox_max, cell_size,     eps,           max_steps};
+    int64_t failed = 0;
+#pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
+    for (int64_t i = 0; i < n; ++i) {
+        const double *o = origins + 3 * i, *d = directions + 3 * i;
+        double *tr = transmittance + 3 * i;
+        uint64_t state = stream(seed, i);
+        tr[0] = tr[1] = tr[2] = 1.0;
+        double t = 0.0;
+        while (tr[0] > 0 || tr[1] > 0 || tr[2] > 0) {
+            double u = uniform(&state), t_hit, depth;
+            int64_t cell;
+            int found = march_one(&g, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            if (found < 0)
+                failed += 1;
+            if (found != 1)
+                break;
+            double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
+            const double mu = rate[cell];
+            double sigma_t[3] = {0.0, 0.0, 0.0};
+            for (int64_t k = 0; k < count; ++k) {
+                double sa[3], ss[3], le[3];
+                medium_at(&media[k], x, sa, ss, le);
+                for (int c = 0; c < 3; ++c)
+                    sigma_t[c] += sa[c] + ss[c];
+            }
+            for (int c = 0; c < 3; ++c) {
+                double ratio = 1.0 - sigma_t[c] / mu;
+                tr[c] *= ratio < 0 ? 0 : (ratio > 1 ? 1 : ratio);
+            }
+            t = t_hit;
+        }
+    }
+    return failed;
+}

@@ -1,0 +1,301 @@
+"""The reference renderer's native volume walks: the Python side of ``csrc/volume_kernels.c``.
+
+Two routines of the renderer walk a ray cell by cell, and in PyTorch each cell costs every
+unfinished ray a few dozen small tensor operations (the per-operation overhead that dominated the
+profile of volumetric scenes). Here a ray walks its cells in compiled scalar code:
+
+* :func:`march`: :meth:`MajorantGrid.march <nerf.reference.majorant.MajorantGrid.march>`, the DDA
+  of free-flight sampling, ratio tracking and majorant optical depths, for every medium kind and
+  tracker (it only reads the scene's majorant grid);
+* :func:`grid_primary`: :func:`~nerf.reference.integrators.exact_primary` where the scene's only
+  medium is a :class:`~nerf.reference.grid.GridMedium` (the baked clouds): the exact alpha and
+  the expected depth of the primary rays, the cubic of each cell integrated in closed form.
+
+The library is compiled on first use into the kernels' cache (as
+:func:`nerf.fields.kernels.build.compile_library` does for the MLP kernels), without
+``-ffast-math``. Where it cannot be built (no C compiler), or where ``NERF_NATIVE_REFERENCE=0``,
+:func:`available` is false, a one-line warning says why (once), and the callers use their
+PyTorch code, which computes the same values (``tests/test_reference_native.py``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import threading
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+from nerf.fields.kernels import build
+
+__all__ = [
+    "SOURCE",
+    "available",
+    "delta_flights",
+    "disabled",
+    "grid_primary",
+    "march",
+    "ratio_tracking",
+]
+
+SOURCE = Path(__file__).with_name("csrc") / "volume_kernels.c"
+_ABI = 1
+
+_lock = threading.Lock()
+_library: ctypes.CDLL | None = None
+_tried = False
+_off = 0  # nesting depth of `disabled()`
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+_D = ctypes.c_double
+
+
+def _declare(library: ctypes.CDLL) -> None:
+    library.nerf_volume_abi.restype = _I
+    library.nerf_volume_abi.argtypes = []
+    if library.nerf_volume_abi() != _ABI:
+        raise build.BuildError(f"ABI {library.nerf_volume_abi()} in C but {_ABI} in Python")
+    library.nerf_march.restype = _I
+    library.nerf_march.argtypes = [_I, *[_P] * 10, _D, _I, *[_P] * 4]
+    library.nerf_grid_primary.restype = _I
+    library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 4]
+    library.nerf_delta_flights.restype = _I
+    library.nerf_delta_flights.argtypes = [
+        _I,
+        *[_P] * 4,
+        _I,
+        ctypes.c_uint64,
+        *[_P] * 5,
+        _D,
+        _I,
+        _P,
+        _I,
+        *[_P] * 5,
+    ]
+    library.nerf_ratio_tracking.restype = _I
+    library.nerf_ratio_tracking.argtypes = [
+        _I,
+        *[_P] * 3,
+        ctypes.c_uint64,
+        *[_P] * 5,
+        _D,
+        _I,
+        _P,
+        _I,
+        _P,
+    ]
+
+
+def _get() -> ctypes.CDLL | None:
+    global _library, _tried
+    if _off:
+        return None
+    if _tried:
+        return _library
+    with _lock:
+        if not _tried:
+            if os.environ.get("NERF_NATIVE_REFERENCE", "1") != "0":
+                try:
+                    with warnings.catch_warnings():  # the build's own (MLP-worded) warnings
+                        warnings.simplefilter("ignore")
+                        library, _ = build.compile_library(
+                            SOURCE, "volume_kernels", ("-fno-fast-math",)
+                        )
+                    _declare(library)
+                    _library = library
+                except build.BuildError as error:
+                    warnings.warn(
+                        f"native volume kernels unavailable ({error}); using PyTorch ops",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
+            _tried = True
+    return _library
+
+
+def available() -> bool:
+    """Whether the kernels are loaded (compiling them on the first call) and not switched off by
+    ``NERF_NATIVE_REFERENCE=0``."""
+    return _get() is not None
+
+
+@contextmanager
+def disabled() -> Iterator[None]:
+    """Within the block the callers use their PyTorch code (for comparisons and benchmarks)."""
+    global _off
+    _off += 1
+    try:
+        yield
+    finally:
+        _off -= 1
+
+
+def _f64(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().to(torch.float64).contiguous()
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+def march(grid, origins, directions, t_start, t_end, tau, rate: torch.Tensor):
+    """``(t_hit, hit, cell, optical_depth)`` of :meth:`MajorantGrid.march` through the cell
+    rates ``rate (R0, R1, R2)``; ``None`` where the kernels are not available."""
+    library = _get()
+    if library is None:
+        return None
+    o, d = _f64(origins), _f64(directions)
+    start, end, target = _f64(t_start), _f64(t_end), _f64(tau)
+    rate = _f64(rate)
+    resolution = grid.resolution.to(torch.int64).contiguous()
+    lo, hi, size = _f64(grid.bbox_min), _f64(grid.bbox_max), _f64(grid.cell_size)
+    n = o.shape[0]
+    t_hit = torch.empty(n, dtype=torch.float64)
+    hit = torch.empty(n, dtype=torch.uint8)
+    cell = torch.empty(n, dtype=torch.int64)
+    depth = torch.empty(n, dtype=torch.float64)
+    max_steps = 4 * int(resolution.sum()) + 16
+    tensors = (o, d, start, end, target, rate, resolution, lo, hi, size)
+    failed = library.nerf_march(
+        n, *map(_ptr, tensors), grid._eps, max_steps, *map(_ptr, (t_hit, hit, cell, depth))
+    )
+    if failed:
+        raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} rays")
+    return t_hit, hit.bool(), cell, depth
+
+
+class _Medium(ctypes.Structure):
+    """The C ``Medium`` (``csrc/volume_kernels.c`` documents the fields)."""
+
+    _fields_ = [
+        ("kind", _I),
+        ("lo", _D * 3),
+        ("hi", _D * 3),
+        ("values", _D * 9),
+        ("shape", _I * 7),
+        ("data", _P),
+    ]
+
+
+_MAX_MEDIA = 64
+
+
+def _pack_media(scene):
+    """The scene's media as a C array (cached on the scene, with the node tensors it points
+    to), or ``None`` when a medium has no C form (``native_form() is None``: Gaussian mixtures)
+    or there are too many."""
+    cached = getattr(scene, "_native_media", False)
+    if cached is not False:
+        return cached
+    media = scene.media
+    forms = [m.native_form() for m in media] if 0 < len(media) <= _MAX_MEDIA else [None]
+    result = None
+    if all(f is not None for f in forms):
+        packed = (_Medium * len(media))()
+        keep = []
+        for c, m, (kind, values, shape, data) in zip(packed, media, forms, strict=True):
+            c.kind = kind
+            c.lo[:], c.hi[:] = m.bbox_min.tolist(), m.bbox_max.tolist()
+            c.values[:] = [float(v) for v in values]
+            if data is not None:
+                c.shape[:] = [int(v) for v in shape]
+                c.data = data.data_ptr()
+                keep.append(data)
+        result = (packed, keep)
+    scene._native_media = result
+    return result
+
+
+def _rates(grid):
+    resolution = grid.resolution.to(torch.int64).contiguous()
+    return resolution, _f64(grid.bbox_min), _f64(grid.bbox_max), _f64(grid.cell_size)
+
+
+def _seed(generator) -> int:
+    return int(torch.randint(0, 2**62, (1,), generator=generator))
+
+
+def delta_flights(scene, origins, directions, t_max, hero, absorb_by_weight: bool, generator):
+    """``(t, event, weight, emitted, phase_weights)`` of :func:`~nerf.reference.tracking.
+    sample_flight` with delta tracking; ``None`` where the kernels or the scene's media have no
+    native form."""
+    library = _get()
+    media = _pack_media(scene) if library is not None else None
+    if media is None:
+        return None
+    packed, _ = media
+    grid = scene.majorant
+    o, d, limit = _f64(origins), _f64(directions), _f64(t_max)
+    heroes = None if hero is None else hero.to(torch.int64).contiguous()
+    rate = _f64(grid.majorant)
+    resolution, lo, hi, size = _rates(grid)
+    n, k = o.shape[0], len(scene.media)
+    t = torch.empty(n, dtype=torch.float64)
+    event = torch.empty(n, dtype=torch.int64)
+    weight = torch.empty(n, 3, dtype=torch.float64)
+    emitted = torch.empty(n, 3, dtype=torch.float64)
+    phase_weights = torch.empty(n, k, dtype=torch.float64)
+    max_steps = 4 * int(resolution.sum()) + 16
+    failed = library.nerf_delta_flights(
+        n, o.data_ptr(), d.data_ptr(), limit.data_ptr(),
+        None if heroes is None else heroes.data_ptr(), int(absorb_by_weight), _seed(generator),
+        *map(_ptr, (rate, resolution, lo, hi, size)), grid._eps, max_steps,
+        ctypes.addressof(packed), k, *map(_ptr, (t, event, weight, emitted, phase_weights)),
+    )  # fmt: skip
+    if failed:
+        raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} flights")
+    return t, event, weight, emitted, phase_weights
+
+
+def ratio_tracking(scene, origins, directions, t_max, generator):
+    """``(N, 3)`` transmittance of :func:`~nerf.reference.tracking.transmittance` by ratio
+    tracking against the full majorant; ``None`` as :func:`delta_flights`."""
+    library = _get()
+    media = _pack_media(scene) if library is not None else None
+    if media is None:
+        return None
+    packed, _ = media
+    grid = scene.majorant
+    o, d, limit = _f64(origins), _f64(directions), _f64(t_max)
+    rate = _f64(grid.majorant)
+    resolution, lo, hi, size = _rates(grid)
+    n = o.shape[0]
+    result = torch.empty(n, 3, dtype=torch.float64)
+    max_steps = 4 * int(resolution.sum()) + 16
+    failed = library.nerf_ratio_tracking(
+        n, o.data_ptr(), d.data_ptr(), limit.data_ptr(), _seed(generator),
+        *map(_ptr, (rate, resolution, lo, hi, size)), grid._eps, max_steps,
+        ctypes.addressof(packed), len(scene.media), result.data_ptr(),
+    )  # fmt: skip
+    if failed:
+        raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} shadow rays")
+    return result
+
+
+def grid_primary(medium, origins, directions, t0, t1):
+    """``(transmittance (N, 3), depth_num (N,))`` of :func:`exact_primary` for a scene whose one
+    medium is the grid ``medium``; ``None`` where the kernels are not available."""
+    library = _get()
+    if library is None:
+        return None
+    nodes = medium.extinction_nodes()
+    o, d, a, b = _f64(origins), _f64(directions), _f64(t0), _f64(t1)
+    shape = torch.tensor(nodes.shape[:3], dtype=torch.int64)
+    lo, hi = _f64(medium.bbox_min), _f64(medium.bbox_max)
+    n = o.shape[0]
+    trans = torch.empty(n, 3, dtype=torch.float64)
+    depth = torch.empty(n, dtype=torch.float64)
+    failed = library.nerf_grid_primary(
+        n,
+        *map(_ptr, (o, d, a, b, nodes, shape)),
+        nodes.shape[3],
+        *map(_ptr, (lo, hi, trans, depth)),
+    )
+    if failed:
+        raise RuntimeError(f"the grid walk did not finish for {failed} primary rays")
+    return trans, depth
