@@ -324,7 +324,8 @@ def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
     assert main([*argv, "--no-isolate", "--out", str(tmp_path)]) == 0
     renderer = json.loads((tmp_path / "bench.json").read_text())["renderer"]
     rows = {row["renderer"]: row for row in renderer["sphere"]["rows"]}
-    assert {"nerf (absorption=weight)", "nerf (absorption=event)"} <= set(rows)
+    native_off = "nerf (absorption=weight), volume walks in PyTorch"
+    assert {"nerf (absorption=weight)", "nerf (absorption=event)", native_off} <= set(rows)
     for row in rows.values():
         # efficiency is 1 / (variance x seconds per path), from the row's own figures
         per_path = row["seconds"] / row["paths"]

@@ -17,6 +17,7 @@ writer runs every render worker, :mod:`nerf.scene.workers`):
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from typing import Any
@@ -46,9 +47,13 @@ def _sample_variance(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return samples.mean(0), samples.var(0, ddof=1)
 
 
-def nerf_sphere(resolution: int, spp: int, seed: int, absorption: str = "weight") -> dict:
-    """The sphere by :func:`nerf.reference.path_trace`: ``{"mean", "variance", "seconds"}``."""
+def nerf_sphere(
+    resolution: int, spp: int, seed: int, absorption: str = "weight", native: bool = True
+) -> dict:
+    """The sphere by :func:`nerf.reference.path_trace`: ``{"mean", "variance", "seconds"}``
+    (``native=False``: the volume walks in PyTorch, :func:`nerf.reference.native.disabled`)."""
     import nerf.reference as ref
+    from nerf.reference import native as native_walks
 
     s = SPHERE
     medium = ref.HomogeneousMedium(
@@ -77,12 +82,13 @@ def nerf_sphere(resolution: int, spp: int, seed: int, absorption: str = "weight"
     rays = Rays(
         torch.stack([r.origins for r in passes]), torch.stack([r.directions for r in passes])
     )
-    start = time.perf_counter()
-    out = ref.path_trace(
-        scene, rays, spp=1, max_depth=s["max_depth"], seed=seed, progress=False,
-        absorption=absorption,
-    )  # fmt: skip
-    seconds = time.perf_counter() - start
+    with contextlib.nullcontext() if native else native_walks.disabled():
+        start = time.perf_counter()
+        out = ref.path_trace(
+            scene, rays, spp=1, max_depth=s["max_depth"], seed=seed, progress=False,
+            absorption=absorption,
+        )  # fmt: skip
+        seconds = time.perf_counter() - start
     mean, variance = _sample_variance(out.rgb.numpy())
     return {"mean": mean, "variance": variance, "seconds": seconds}
 
@@ -188,9 +194,11 @@ def sphere_benchmark(resolution: int, spp: int) -> dict[str, Any]:
     paths = resolution * resolution * spp
     weight = nerf_sphere(resolution, spp, seed=1, absorption="weight")
     event = nerf_sphere(resolution, spp, seed=2, absorption="event")
+    pytorch = nerf_sphere(resolution, spp, seed=4, absorption="weight", native=False)
     rows = [
         _row("nerf (absorption=weight)", weight, paths),
         _row("nerf (absorption=event)", event, paths),
+        _row("nerf (absorption=weight), volume walks in PyTorch", pytorch, paths),
     ]
     report: dict[str, Any] = {"resolution": resolution, "spp": spp, "rows": rows}
     if mitsuba_available():
@@ -206,10 +214,12 @@ def sphere_benchmark(resolution: int, spp: int) -> dict[str, Any]:
 
 
 def preset_view(
-    preset: str, resolution: int | None = None, tracking: str | None = None
+    preset: str, resolution: int | None = None, tracking: str | None = None, native: bool = True
 ) -> dict[str, Any]:
     """The first training view of a scene preset, rendered as the dataset writer does
-    (``tracking`` overrides the scene's free-flight sampling)."""
+    (``tracking`` overrides the scene's free-flight sampling; ``native=False`` runs the volume
+    walks in PyTorch)."""
+    from nerf.reference import native as native_walks
     from nerf.resources import find_preset
     from nerf.scene.build import build_scene, make_render_fn
     from nerf.scene.dataset import render_view
@@ -226,15 +236,20 @@ def preset_view(
     views = make_rig(description.camera, description.bbox, description.seed).splits["train"]
     settings = description.render
     spp = settings.spp if settings.integrator == "path" else 1
-    start = time.perf_counter()
-    image = render_view(
-        make_render_fn(built, spp=1), views.intrinsics, views.poses[0], 0, settings.chunk_rays, spp
-    )
-    seconds = time.perf_counter() - start
+    render_fn = make_render_fn(built, spp=1)
+    with contextlib.nullcontext() if native else native_walks.disabled():
+        start = time.perf_counter()
+        image = render_view(
+            render_fn, views.intrinsics, views.poses[0], 0, settings.chunk_rays, spp
+        )
+        seconds = time.perf_counter() - start
     pixels = views.intrinsics.width * views.intrinsics.height
     return {
         "preset": preset,
         "tracking": settings.tracking if built.media else None,
+        "walks": ("native" if native and native_walks.available() else "pytorch")
+        if built.media
+        else "-",
         "resolution": views.intrinsics.width,
         "spp": spp,
         "seconds_per_view": round(seconds, 3),
@@ -257,6 +272,8 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
                 for mode in ("delta", "spectral", "decomposition"):
                     if mode != first["tracking"]:
                         views.append(preset_view(preset, None, mode))
+                if first["walks"] == "native":  # side by side: the walks in PyTorch
+                    views.append(preset_view(preset, None, None, native=False))
     finally:
         torch.set_num_threads(before)
     return {"threads": 1, "sphere": sphere, "presets": views}

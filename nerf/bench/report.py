@@ -326,14 +326,14 @@ def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
         ]
     lines += [
         "",
-        "| preset | tracking | px | spp | s per view | paths/s | mean stderr |",
-        "|---|---|---|---|---|---|---|",
+        "| preset | tracking | volume walks | px | spp | s per view | paths/s | mean stderr |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for view in renderer["presets"]:
         stderr = "-" if view["mean_stderr"] is None else f"{view['mean_stderr']:.4f}"
         lines.append(
-            f"| {view['preset']} | {view.get('tracking') or '-'} | {view['resolution']} | "
-            f"{view['spp']} | "
+            f"| {view['preset']} | {view.get('tracking') or '-'} | {view.get('walks', '-')} | "
+            f"{view['resolution']} | {view['spp']} | "
             f"{view['seconds_per_view']:.2f} | {view['paths_per_second']:,} | {stderr} |"
         )
     return lines
