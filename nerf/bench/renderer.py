@@ -18,14 +18,22 @@ writer runs every render worker, :mod:`nerf.scene.workers`):
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from typing import Any
 
 import numpy as np
 import torch
 
-from nerf.cameras import Intrinsics, Rays, look_at, pixel_rays
+from .crosscheck import (
+    EYE,
+    FOV_DEG,
+    diffuse_solids,
+    grid_cloud,
+    mitsuba_available,
+    render_mitsuba,
+    render_ours,
+    sphere,
+)
 
 __all__ = ["SPHERE", "mitsuba_sphere", "nerf_sphere", "preset_view", "renderer_benchmarks"]
 
@@ -36,15 +44,10 @@ SPHERE = {
     "environment": (0.4, 0.5, 0.7),
     "sun_direction": (-0.4, -0.3, -1.0),  # where the light travels (Mitsuba's convention too)
     "sun_irradiance": (3.0, 3.0, 3.0),
-    "eye": (0.0, -4.0, 1.0),
-    "fov_deg": 40.0,
+    "eye": EYE,  # the cross-check scenes' camera (nerf.bench.crosscheck)
+    "fov_deg": FOV_DEG,
     "max_depth": 16,  # scattering vertices; Mitsuba's max_depth counts segments: 17
 }
-
-
-def _sample_variance(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel mean and unbiased sample variance of ``(spp, H, W, 3)`` samples."""
-    return samples.mean(0), samples.var(0, ddof=1)
 
 
 def nerf_sphere(
@@ -52,121 +55,13 @@ def nerf_sphere(
 ) -> dict:
     """The sphere by :func:`nerf.reference.path_trace`: ``{"mean", "variance", "seconds"}``
     (``native=False``: the volume walks in PyTorch, :func:`nerf.reference.native.disabled`)."""
-    import nerf.reference as ref
-    from nerf.reference import native as native_walks
-
-    s = SPHERE
-    medium = ref.HomogeneousMedium(
-        sigma_a=s["sigma_t"] * (1.0 - s["albedo"]),
-        sigma_s=s["sigma_t"] * s["albedo"],
-        g=s["g"],
-        bbox=((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
-        shape="ellipsoid",
-    )
-    scene = ref.Scene(
-        media=[medium],
-        lights=[ref.DirectionalLight(s["sun_direction"], s["sun_irradiance"])],
-        environment=ref.EnvironmentLight(kind="uniform", color=s["environment"]),
-    )
-    intrinsics = Intrinsics.from_camera_angle_x(math.radians(s["fov_deg"]), resolution, resolution)
-    pose = look_at(torch.tensor(s["eye"]), torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]))
-    generator = torch.Generator().manual_seed(seed)
-    passes = [
-        pixel_rays(
-            intrinsics,
-            pose,
-            offsets=torch.rand(resolution, resolution, 2, generator=generator, dtype=torch.float64),
-        )
-        for _ in range(spp)
-    ]
-    rays = Rays(
-        torch.stack([r.origins for r in passes]), torch.stack([r.directions for r in passes])
-    )
-    with contextlib.nullcontext() if native else native_walks.disabled():
-        start = time.perf_counter()
-        out = ref.path_trace(
-            scene, rays, spp=1, max_depth=s["max_depth"], seed=seed, progress=False,
-            absorption=absorption,
-        )  # fmt: skip
-        seconds = time.perf_counter() - start
-    mean, variance = _sample_variance(out.rgb.numpy())
-    return {"mean": mean, "variance": variance, "seconds": seconds}
-
-
-def mitsuba_available() -> bool:
-    try:
-        import mitsuba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return render_ours(sphere(SPHERE), resolution, spp, seed, native, absorption=absorption)
 
 
 def mitsuba_sphere(resolution: int, spp: int, seed: int, passes: int = 8) -> dict:
     """The sphere by Mitsuba 3 ``scalar_rgb`` ``volpath`` on one thread, in ``passes``
     independent renders (their spread gives the per-sample variance)."""
-    import drjit
-    import mitsuba
-
-    mitsuba.set_variant("scalar_rgb")
-    drjit.set_thread_count(1)
-    s = SPHERE
-    transform = mitsuba.ScalarTransform4f().look_at(
-        origin=list(s["eye"]), target=[0, 0, 0], up=[0, 0, 1]
-    )
-    scene = mitsuba.load_dict(
-        {
-            "type": "scene",
-            "integrator": {"type": "volpath", "max_depth": s["max_depth"] + 1},
-            "sensor": {
-                "type": "perspective",
-                "fov": s["fov_deg"],
-                "fov_axis": "x",
-                "to_world": transform,
-                "film": {
-                    "type": "hdrfilm",
-                    "width": resolution,
-                    "height": resolution,
-                    "rfilter": {"type": "box"},
-                    "pixel_format": "rgb",
-                },
-                "sampler": {"type": "independent", "sample_count": spp},
-            },
-            "environment": {
-                "type": "constant",
-                "radiance": {"type": "rgb", "value": list(s["environment"])},
-            },
-            "sun": {
-                "type": "directional",
-                "direction": list(s["sun_direction"]),
-                "irradiance": {"type": "rgb", "value": list(s["sun_irradiance"])},
-            },
-            "sphere": {
-                "type": "sphere",
-                "radius": 1.0,
-                "bsdf": {"type": "null"},
-                "interior": {
-                    "type": "homogeneous",
-                    "albedo": {"type": "rgb", "value": [s["albedo"]] * 3},
-                    "sigma_t": s["sigma_t"],
-                    "phase": {"type": "hg", "g": s["g"]},
-                },
-            },
-        }
-    )
-    per_pass = max(1, spp // passes)
-    start = time.perf_counter()
-    images = [
-        np.array(mitsuba.render(scene, seed=seed * passes + k, spp=per_pass), dtype=np.float64)
-        for k in range(passes)
-    ]
-    seconds = time.perf_counter() - start
-    mean, pass_variance = _sample_variance(np.stack(images))
-    return {
-        "mean": mean,
-        "variance": pass_variance * per_pass,
-        "seconds": seconds,
-        "spp": per_pass * passes,
-    }
+    return render_mitsuba(sphere(SPHERE), resolution, spp, seed, passes)
 
 
 def _row(name: str, result: dict, paths: int) -> dict[str, Any]:
@@ -211,6 +106,35 @@ def sphere_benchmark(resolution: int, spp: int) -> dict[str, Any]:
             "efficiency": best["efficiency"] / rows[-1]["efficiency"],
         }
     return report
+
+
+def crosscheck_benchmark(resolution: int, spp: int) -> list[dict[str, Any]]:
+    """The other scenes both renderers express (:mod:`nerf.bench.crosscheck`: a grid cloud, and
+    Lambertian meshes as a stand-in for ``solids``, whose 3-D textures Mitsuba has no form of):
+    ours against Mitsuba, paths/s, variance and efficiency, where Mitsuba is installed."""
+    if not mitsuba_available():
+        return []
+    out = []
+    paths = resolution * resolution * spp
+    for k, scene in enumerate((grid_cloud(), diffuse_solids())):
+        ours = render_ours(scene, resolution, spp, seed=10 + 2 * k)
+        mi = render_mitsuba(scene, resolution, spp, seed=11 + 2 * k)
+        rows = [
+            _row("nerf", ours, paths),
+            _row("mitsuba 3 scalar_rgb volpath", mi, resolution * resolution * mi["spp"]),
+        ]
+        out.append(
+            {
+                "scene": scene.name,
+                "rows": rows,
+                "agreement_with_mitsuba": _z_scores(ours, mi, spp, mi["spp"]),
+                "ratio_to_mitsuba": {
+                    "paths_per_second": rows[0]["paths_per_second"] / rows[1]["paths_per_second"],
+                    "efficiency": rows[0]["efficiency"] / rows[1]["efficiency"],
+                },
+            }
+        )
+    return out
 
 
 def preset_view(
@@ -264,6 +188,7 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
     torch.set_num_threads(1)
     try:
         sphere = sphere_benchmark(12 if quick else 48, 16 if quick else 256)
+        crosschecks = crosscheck_benchmark(12 if quick else 48, 16 if quick else 256)
         views = []
         for preset in presets:
             first = preset_view(preset, 16 if quick else None)
@@ -276,4 +201,4 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
                     views.append(preset_view(preset, None, None, native=False))
     finally:
         torch.set_num_threads(before)
-    return {"threads": 1, "sphere": sphere, "presets": views}
+    return {"threads": 1, "sphere": sphere, "crosschecks": crosschecks, "presets": views}

@@ -324,6 +324,28 @@ def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
             f"{agree['pixels']} pixel channels: std {agree['z_std']:.2f}, "
             f"{100 * agree['tail_3']:.2f} % beyond 3.",
         ]
+    if renderer.get("crosschecks"):
+        lines += [
+            "",
+            "The other scenes both renderers express (`nerf.bench.crosscheck`), same size and spp:",
+            "",
+            "| scene | renderer | paths/s | variance per sample | efficiency | ratio to Mitsuba "
+            "(paths/s, efficiency) | per-pixel z std, beyond 3 |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for check in renderer["crosschecks"]:
+            ratio, agree = check["ratio_to_mitsuba"], check["agreement_with_mitsuba"]
+            for k, row in enumerate(check["rows"]):
+                extra = (
+                    f"{ratio['paths_per_second']:.2f}x, {ratio['efficiency']:.2f}x | "
+                    f"{agree['z_std']:.2f}, {100 * agree['tail_3']:.2f} %"
+                    if k == 0
+                    else " | "
+                )
+                lines.append(
+                    f"| {check['scene']} | {row['renderer']} | {row['paths_per_second']:,} | "
+                    f"{row['variance_per_sample']:.4f} | {row['efficiency']:.3g} | {extra} |"
+                )
     lines += [
         "",
         "| preset | tracking | volume walks | px | spp | s per view | paths/s | mean stderr |",
