@@ -33,8 +33,20 @@ __all__ = [
     "format_bytes",
     "native_bf16",
     "package_version",
+    "peak_rss_bytes",
     "set_memory_retention",
 ]
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident set size in bytes (``getrusage``: kilobytes on Linux, bytes
+    on macOS); 0 where the platform has no ``resource`` module (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return 0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak) if platform.system() == "Darwin" else int(peak) * 1024
 
 
 @functools.cache

@@ -111,6 +111,12 @@ def test_quick_bench_writes_json_table_and_plot(tmp_path, blob_dataset):
     # The blob fixture carries no geometric ground truth: no depth or Chamfer, shown as '-'.
     assert run["geometry"]["depth_rmse"] is None and run["geometry"]["chamfer"] is None
     assert "| depth RMSE | Chamfer |" in table
+    # The resolution section: the test images' size, steps per training second, the peak RSS
+    # of the fresh process (at least the dataset's pixels it held), time to 28 and 30 dB.
+    assert run["resolution"] == [24, 24]  # the fixture's test images
+    assert run["steps_per_second"] == pytest.approx(run["steps"] / run["train_seconds"])
+    assert 0.1 < run["peak_rss_gb"] < 8.0
+    assert "## Resolution" in table and "| to 28 dB | to 30 dB |" in table
 
 
 @pytest.mark.parametrize("configs", ["mlp-plane", "fast,nonsense"])

@@ -26,6 +26,7 @@ from nerf.data import ImageSet, load_split
 from nerf.geometry import evaluate_geometry
 from nerf.losses import LossTerms
 from nerf.render.image import render_image
+from nerf.runtime import peak_rss_bytes
 from nerf.train.state import (
     TrainState,
     create_state,
@@ -300,6 +301,11 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
     return {
         "dataset": Path(job["data_path"]).name,
         "config": job["name"],
+        "resolution": [int(test.pixels.shape[2]), int(test.pixels.shape[1])],
+        # This process's high-water mark: the run alone in the fresh process of an isolated
+        # benchmark, everything before it too with --no-isolate.
+        "peak_rss_gb": peak_rss_bytes() / 1e9,
+        "steps_per_second": result["steps"] / seconds,
         "setup_seconds": setup,
         "rays_per_second": result["steps"] * run.config.sampling.rays_per_batch / seconds,
         "samples_per_second": run.state.samples / seconds,

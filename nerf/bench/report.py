@@ -263,6 +263,35 @@ def _training_lines(report: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _resolution_lines(report: dict[str, Any]) -> list[str]:
+    """One row per run, sorted by image size: what a resolution costs and what it reaches."""
+    runs = [r for r in report["runs"] if r.get("resolution")]
+    lines = [
+        "## Resolution: speed, time to quality and memory per image size",
+        "",
+        "| dataset | px | config | budget s | steps/s | "
+        + " | ".join(f"to {db:g} dB" for db in THRESHOLDS_DB[1:])
+        + " | final PSNR | peak RSS GB | |",
+        "|---|---|---|---|---|" + "---|" * len(THRESHOLDS_DB[1:]) + "---|---|---|",
+    ]
+    for run in sorted(runs, key=lambda r: (r["resolution"][0] * r["resolution"][1], r["config"])):
+        width, height = run["resolution"]
+        px = f"{width}" if width == height else f"{width}x{height}"
+        times = " | ".join(_crossing(run, db) for db in THRESHOLDS_DB[1:])
+        rss = run.get("peak_rss_gb")
+        lines.append(
+            f"| {run['dataset']} | {px} | {run['config']} | {run.get('budget_seconds', 0):g} "
+            f"| {run['steps_per_second']:.1f} | {times} | {run['final_psnr']:.2f} "
+            f"| {'-' if not rss else f'{rss:.2f}'} | {'busy' if run.get('busy') else ''} |"
+        )
+    lines += [
+        "",
+        "Peak RSS: the high-water mark of the process that trained and evaluated the run (a",
+        "fresh one per run unless --no-isolate).",
+    ]
+    return lines
+
+
 def _geometry(run: dict[str, Any], key: str) -> str:
     value = (run.get("geometry") or {}).get(key)
     return "-" if value is None else f"{value:.4f}"
@@ -384,6 +413,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines += [*_renderer_lines(report["renderer"]), ""]
     if report.get("runs") or not report.get("renderer"):
         lines += _training_lines(report)
+    if any(run.get("resolution") for run in report["runs"]):
+        lines += ["", *_resolution_lines(report)]
     speedups = lever_speedups(report["runs"])
     if speedups:
         lines += ["", *_speedup_lines(speedups)]
