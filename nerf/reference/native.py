@@ -61,34 +61,41 @@ def _declare(library: ctypes.CDLL) -> None:
     if library.nerf_volume_abi() != _ABI:
         raise build.BuildError(f"ABI {library.nerf_volume_abi()} in C but {_ABI} in Python")
     library.nerf_march.restype = _I
-    library.nerf_march.argtypes = [_I, *[_P] * 10, _D, _I, *[_P] * 4]
+    library.nerf_march.argtypes = [_I, *[_P] * 10]
     library.nerf_grid_primary.restype = _I
     library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 4]
     library.nerf_delta_flights.restype = _I
-    library.nerf_delta_flights.argtypes = [
-        _I,
-        *[_P] * 4,
-        _I,
-        ctypes.c_uint64,
-        *[_P] * 5,
-        _D,
-        _I,
-        _P,
-        _I,
-        *[_P] * 5,
-    ]
+    library.nerf_delta_flights.argtypes = [_I, *[_P] * 4, _I, ctypes.c_uint64, _P, _P, _I]
+    library.nerf_delta_flights.argtypes += [_P] * 5
     library.nerf_ratio_tracking.restype = _I
-    library.nerf_ratio_tracking.argtypes = [
-        _I,
-        *[_P] * 3,
-        ctypes.c_uint64,
-        *[_P] * 5,
-        _D,
-        _I,
-        _P,
-        _I,
-        _P,
+    library.nerf_ratio_tracking.argtypes = [_I, *[_P] * 3, ctypes.c_uint64, _P, _P, _I, _P]
+
+
+class _Rates(ctypes.Structure):
+    """The C ``Rates``: a majorant grid's cell rates, box and DDA settings."""
+
+    _fields_ = [
+        ("rate", _P),
+        ("r0", _I),
+        ("r1", _I),
+        ("r2", _I),
+        ("bbox_min", _P),
+        ("bbox_max", _P),
+        ("cell_size", _P),
+        ("eps", _D),
+        ("max_steps", _I),
     ]
+
+
+def _rates(grid, rate: torch.Tensor):
+    """``(struct, max_steps, tensors)`` for ``grid`` with the cell rates ``rate``; the tensors
+    the struct points to must outlive the call."""
+    tensors = [_f64(rate), _f64(grid.bbox_min), _f64(grid.bbox_max), _f64(grid.cell_size)]
+    r0, r1, r2 = (int(r) for r in grid.resolution)
+    max_steps = 4 * (r0 + r1 + r2) + 16
+    pointers = [t.data_ptr() for t in tensors]
+    struct = _Rates(pointers[0], r0, r1, r2, *pointers[1:], grid._eps, max_steps)
+    return struct, max_steps, tensors
 
 
 def _get() -> ctypes.CDLL | None:
@@ -151,19 +158,16 @@ def march(grid, origins, directions, t_start, t_end, tau, rate: torch.Tensor):
         return None
     o, d = _f64(origins), _f64(directions)
     start, end, target = _f64(t_start), _f64(t_end), _f64(tau)
-    rate = _f64(rate)
-    resolution = grid.resolution.to(torch.int64).contiguous()
-    lo, hi, size = _f64(grid.bbox_min), _f64(grid.bbox_max), _f64(grid.cell_size)
+    rates, max_steps, _keep = _rates(grid, rate)
     n = o.shape[0]
     t_hit = torch.empty(n, dtype=torch.float64)
     hit = torch.empty(n, dtype=torch.uint8)
     cell = torch.empty(n, dtype=torch.int64)
     depth = torch.empty(n, dtype=torch.float64)
-    max_steps = 4 * int(resolution.sum()) + 16
-    tensors = (o, d, start, end, target, rate, resolution, lo, hi, size)
     failed = library.nerf_march(
-        n, *map(_ptr, tensors), grid._eps, max_steps, *map(_ptr, (t_hit, hit, cell, depth))
-    )
+        n, *map(_ptr, (o, d, start, end, target)), ctypes.byref(rates),
+        *map(_ptr, (t_hit, hit, cell, depth)),
+    )  # fmt: skip
     if failed:
         raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} rays")
     return t_hit, hit.bool(), cell, depth
@@ -211,9 +215,16 @@ def _pack_media(scene):
     return result
 
 
-def _rates(grid):
-    resolution = grid.resolution.to(torch.int64).contiguous()
-    return resolution, _f64(grid.bbox_min), _f64(grid.bbox_max), _f64(grid.cell_size)
+def _scene_walk(scene, origins, directions, t_max):
+    """What a walk through the scene's media passes to C: ``(library, media, (o, d, t_max),
+    rates, max_steps, tensors to keep alive)``, or ``None`` where there is no native walk."""
+    library = _get()
+    media = _pack_media(scene) if library is not None else None
+    if media is None:
+        return None
+    rays = (_f64(origins), _f64(directions), _f64(t_max))
+    rates, max_steps, keep = _rates(scene.majorant, scene.majorant.majorant)
+    return library, media[0], rays, rates, max_steps, keep
 
 
 def _seed(generator) -> int:
@@ -224,28 +235,22 @@ def delta_flights(scene, origins, directions, t_max, hero, absorb_by_weight: boo
     """``(t, event, weight, emitted, phase_weights)`` of :func:`~nerf.reference.tracking.
     sample_flight` with delta tracking; ``None`` where the kernels or the scene's media have no
     native form."""
-    library = _get()
-    media = _pack_media(scene) if library is not None else None
-    if media is None:
+    walk = _scene_walk(scene, origins, directions, t_max)
+    if walk is None:
         return None
-    packed, _ = media
-    grid = scene.majorant
-    o, d, limit = _f64(origins), _f64(directions), _f64(t_max)
+    library, packed, (o, d, limit), rates, max_steps, _keep = walk
     heroes = None if hero is None else hero.to(torch.int64).contiguous()
-    rate = _f64(grid.majorant)
-    resolution, lo, hi, size = _rates(grid)
     n, k = o.shape[0], len(scene.media)
     t = torch.empty(n, dtype=torch.float64)
     event = torch.empty(n, dtype=torch.int64)
     weight = torch.empty(n, 3, dtype=torch.float64)
     emitted = torch.empty(n, 3, dtype=torch.float64)
     phase_weights = torch.empty(n, k, dtype=torch.float64)
-    max_steps = 4 * int(resolution.sum()) + 16
     failed = library.nerf_delta_flights(
         n, o.data_ptr(), d.data_ptr(), limit.data_ptr(),
         None if heroes is None else heroes.data_ptr(), int(absorb_by_weight), _seed(generator),
-        *map(_ptr, (rate, resolution, lo, hi, size)), grid._eps, max_steps,
-        ctypes.addressof(packed), k, *map(_ptr, (t, event, weight, emitted, phase_weights)),
+        ctypes.byref(rates), ctypes.addressof(packed), k,
+        *map(_ptr, (t, event, weight, emitted, phase_weights)),
     )  # fmt: skip
     if failed:
         raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} flights")
@@ -255,22 +260,14 @@ def delta_flights(scene, origins, directions, t_max, hero, absorb_by_weight: boo
 def ratio_tracking(scene, origins, directions, t_max, generator):
     """``(N, 3)`` transmittance of :func:`~nerf.reference.tracking.transmittance` by ratio
     tracking against the full majorant; ``None`` as :func:`delta_flights`."""
-    library = _get()
-    media = _pack_media(scene) if library is not None else None
-    if media is None:
+    walk = _scene_walk(scene, origins, directions, t_max)
+    if walk is None:
         return None
-    packed, _ = media
-    grid = scene.majorant
-    o, d, limit = _f64(origins), _f64(directions), _f64(t_max)
-    rate = _f64(grid.majorant)
-    resolution, lo, hi, size = _rates(grid)
-    n = o.shape[0]
-    result = torch.empty(n, 3, dtype=torch.float64)
-    max_steps = 4 * int(resolution.sum()) + 16
+    library, packed, (o, d, limit), rates, max_steps, _keep = walk
+    result = torch.empty(o.shape[0], 3, dtype=torch.float64)
     failed = library.nerf_ratio_tracking(
-        n, o.data_ptr(), d.data_ptr(), limit.data_ptr(), _seed(generator),
-        *map(_ptr, (rate, resolution, lo, hi, size)), grid._eps, max_steps,
-        ctypes.addressof(packed), len(scene.media), result.data_ptr(),
+        o.shape[0], o.data_ptr(), d.data_ptr(), limit.data_ptr(), _seed(generator),
+        ctypes.byref(rates), ctypes.addressof(packed), len(scene.media), result.data_ptr(),
     )  # fmt: skip
     if failed:
         raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} shadow rays")

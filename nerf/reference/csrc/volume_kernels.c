@@ -37,7 +37,8 @@ static inline void ray_box(const double *o, const double *d, const double *lo, c
     *t_out = b;
 }
 
-/* The majorant grid of a scene: piecewise-constant rates over a box. */
+/* The majorant grid of a scene: piecewise-constant rates over a box, cells per axis r0, r1, r2
+ * (native.py's _Rates mirrors it); eps and max_steps as MajorantGrid.march. */
 typedef struct {
     const double *rate;
     int64_t r0, r1, r2;
@@ -100,19 +101,15 @@ static inline int march_one(const Rates *g, const double *o, const double *d, do
 /* Returns the number of rays that did not finish within max_steps cells (0 on success). */
 int64_t nerf_march(int64_t n, const double *origins, const double *directions,
                    const double *t_start, const double *t_end, const double *tau,
-                   const double *rate, const int64_t *resolution, const double *bbox_min,
-                   const double *bbox_max, const double *cell_size, double eps,
-                   int64_t max_steps, double *t_hit, uint8_t *hit, int64_t *cell_hit,
+                   const Rates *rates, double *t_hit, uint8_t *hit, int64_t *cell_hit,
                    double *depth)
 {
-    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
-                     bbox_max, cell_size,     eps,           max_steps};
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 256) reduction(+ : failed) if (n > 2048)
     for (int64_t i = 0; i < n; ++i) {
         t_hit[i] = INFINITY;
         cell_hit[i] = 0;
-        int found = march_one(&g, origins + 3 * i, directions + 3 * i, t_start[i], t_end[i],
+        int found = march_one(rates, origins + 3 * i, directions + 3 * i, t_start[i], t_end[i],
                               tau[i], &t_hit[i], &cell_hit[i], &depth[i]);
         hit[i] = found == 1;
         failed += found < 0;
@@ -445,14 +442,10 @@ static inline uint64_t stream(uint64_t seed, int64_t ray)
  */
 int64_t nerf_delta_flights(int64_t n, const double *origins, const double *directions,
                            const double *t_max, const int64_t *hero, int64_t absorb_by_weight,
-                           uint64_t seed, const double *rate, const int64_t *resolution,
-                           const double *bbox_min, const double *bbox_max,
-                           const double *cell_size, double eps, int64_t max_steps,
-                           const Medium *media, int64_t count, double *t_out, int64_t *event,
-                           double *weight, double *emitted, double *phase_weights)
+                           uint64_t seed, const Rates *rates, const Medium *media,
+                           int64_t count, double *t_out, int64_t *event, double *weight,
+                           double *emitted, double *phase_weights)
 {
-    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
-                     bbox_max, cell_size,     eps,           max_steps};
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
     for (int64_t i = 0; i < n; ++i) {
@@ -471,7 +464,7 @@ int64_t nerf_delta_flights(int64_t n, const double *origins, const double *direc
         for (;;) {
             double u = uniform(&state), t_hit, depth;
             int64_t cell;
-            int found = march_one(&g, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            int found = march_one(rates, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
             if (found < 0) {
                 failed += 1;
                 break;
@@ -481,7 +474,7 @@ int64_t nerf_delta_flights(int64_t n, const double *origins, const double *direc
             double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
             Coefficients co;
             scene_at(media, count, x, &co, mixture);
-            const double mu = rate[cell];
+            const double mu = rates->rate[cell];
             for (int c = 0; c < 3; ++c)
                 e[c] += w[c] * co.source[c] / mu;
             const double xi = uniform(&state);
@@ -519,14 +512,9 @@ int64_t nerf_delta_flights(int64_t n, const double *origins, const double *direc
 /* Ratio tracking of tracking.transmittance (delta and spectral modes): T *= 1 - sigma_t / mu
  * per channel at every tentative collision before t_max; (n, 3) into transmittance. */
 int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *directions,
-                            const double *t_max, uint64_t seed, const double *rate,
-                            const int64_t *resolution, const double *bbox_min,
-                            const double *bbox_max, const double *cell_size, double eps,
-                            int64_t max_steps, const Medium *media, int64_t count,
-                            double *transmittance)
+                            const double *t_max, uint64_t seed, const Rates *rates,
+                            const Medium *media, int64_t count, double *transmittance)
 {
-    const Rates g = {rate,     resolution[0], resolution[1], resolution[2], bbox_min,
-                     bbox_max, cell_size,     eps,           max_steps};
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
     for (int64_t i = 0; i < n; ++i) {
@@ -538,13 +526,13 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
         while (tr[0] > 0 || tr[1] > 0 || tr[2] > 0) {
             double u = uniform(&state), t_hit, depth;
             int64_t cell;
-            int found = march_one(&g, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            int found = march_one(rates, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
             if (found < 0)
                 failed += 1;
             if (found != 1)
                 break;
             double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
-            const double mu = rate[cell];
+            const double mu = rates->rate[cell];
             double sigma_t[3] = {0.0, 0.0, 0.0};
             for (int64_t k = 0; k < count; ++k) {
                 double sa[3], ss[3], le[3];
