@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from .guiding import Guiding, RadianceCache
+from .vectors import channel_mean, channel_sum
 
 __all__ = ["GuidedWalk"]
 
@@ -58,7 +59,7 @@ class GuidedWalk:
         if self.training and self._vertices:
             vertices = (torch.cat(v) for v in zip(*self._vertices, strict=True))
             rows, points, bins, beta, snapshot = vertices
-            gathered = (radiance[rows].sum(-1) - snapshot).clamp_min(0.0)
+            gathered = (channel_sum(radiance[rows]) - snapshot).clamp_min(0.0)
             values = gathered / beta.clamp_min(1e-300)
             self.cache.record(points, bins, torch.where(beta > 0, values, 0.0))
         return radiance[: self.rows]
@@ -131,7 +132,7 @@ class GuidedWalk:
         cells = self.cache.cell_of(origins)
         pixel = self.estimate[self.root[rows]]
         handled = self.cache.learned[cells] & (pixel > 0)
-        expected = throughput.mean(-1) * self.cache.incident_radiance(cells, directions)
+        expected = channel_mean(throughput) * self.cache.incident_radiance(cells, directions)
         ratio = expected / pixel.clamp_min(1e-300)
         low, high = self.options.window_bounds
         below = handled & (ratio < low)

@@ -31,6 +31,7 @@ from . import native
 from .grid import GridMedium
 from .majorant import ray_box
 from .scene import Scene
+from .vectors import channel_mean
 
 __all__ = [
     "RenderResult",
@@ -223,7 +224,7 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
         integral = (half[..., None] * t_nodes.sum(2)).sum(1)
         t_end = torch.exp(-piece_tau.sum(1))
         trans[rows] = t_end
-        depth_num[rows] = (a[:, None] - b[:, None] * t_end + integral).mean(-1)
+        depth_num[rows] = channel_mean(a[:, None] - b[:, None] * t_end + integral)
     return trans, depth_num
 
 
@@ -251,7 +252,7 @@ def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
         )
         t_end = torch.exp(-tau.sum(1))
         trans[rows] = t_end
-        depth_num[rows] = (a[:, None] - b[:, None] * t_end + (before * inside).sum(1)).mean(-1)
+        depth_num[rows] = channel_mean(a[:, None] - b[:, None] * t_end + (before * inside).sum(1))
     return trans, depth_num
 
 
@@ -337,7 +338,7 @@ def render_emission_absorption(
             scene, o, d, t0, t1, tol, max_doublings, budget
         )
     rgb = colour + t_end * scene.environment_radiance(d)
-    alpha = 1.0 - t_end.mean(-1)
+    alpha = 1.0 - channel_mean(t_end)
     depth = torch.where(alpha > 1e-12, depth_num / alpha.clamp_min(1e-300), float("inf"))
     n = o.shape[0]
     stats = {"seconds": time.perf_counter() - start, "rays": n}

@@ -23,6 +23,7 @@ import torch
 import trimesh
 
 from .surfaces import Surface
+from .vectors import dot
 
 __all__ = ["Hit", "MeshIntersector", "embree_available"]
 
@@ -136,8 +137,8 @@ class MeshIntersector:
         rows = torch.nonzero(face >= 0).squeeze(1)
         f = face[rows]
         normal = self.face_normals[f]
-        cos = (d[rows] * normal).sum(-1)
-        dist = ((self.triangles[f, 0] - o[rows]) * normal).sum(-1) / torch.where(
+        cos = dot(d[rows], normal)
+        dist = dot(self.triangles[f, 0] - o[rows], normal) / torch.where(
             cos.abs() > 1e-12, cos, 1.0
         )
         grazing = cos.abs() <= 1e-12  # no point on the plane (trimesh drops these too)
@@ -158,13 +159,13 @@ class MeshIntersector:
             o = origins[start : start + step, None]  # (n, 1, 3)
             d = directions[start : start + step, None]
             p = torch.linalg.cross(d.expand(-1, e2.shape[0], 3), e2[None].expand(d.shape[0], -1, 3))
-            det = (e1 * p).sum(-1)  # (n, F)
+            det = dot(e1, p)  # (n, F)
             inv = 1.0 / torch.where(det.abs() < 1e-14, 1e-14, det)
             s = o - v0
-            u = (s * p).sum(-1) * inv
+            u = dot(s, p) * inv
             q = torch.linalg.cross(s, e1[None].expand_as(s))
-            v = (d * q).sum(-1) * inv
-            t = (e2 * q).sum(-1) * inv
+            v = dot(d, q) * inv
+            t = dot(e2, q) * inv
             ok = (det.abs() >= 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
             t = torch.where(ok, t, float("inf"))
             best, idx = t.min(-1)

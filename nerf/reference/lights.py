@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from .phase import uniform_sphere
+from .vectors import dot
 
 __all__ = ["AreaLights", "DirectionalLight", "EnvironmentLight", "LightSample", "PointLight"]
 
@@ -167,7 +168,7 @@ class AreaLights:
         offset = y - points
         dist = offset.norm(dim=-1).clamp_min(1e-12)
         wi = offset / dist[:, None]
-        cos_l = (self.normals[face] * wi).sum(-1).abs()
+        cos_l = dot(self.normals[face], wi).abs()
         pdf = self.pdf_from(dist, cos_l)
         value = self.emission[face] / pdf.clamp_min(1e-300)[:, None]
         value = torch.where((pdf > 0)[:, None], value, 0.0)

@@ -28,6 +28,7 @@ import torch
 
 from .majorant import MajorantGrid, ray_box
 from .phase import HenyeyGreenstein
+from .vectors import dot
 
 __all__ = [
     "GaussianMixtureMedium",
@@ -175,7 +176,8 @@ class HomogeneousMedium(Medium):
     def _inside(self, points: torch.Tensor) -> torch.Tensor:
         if self.shape == "box":
             return super()._inside(points)
-        return (((points - self._center) / self._radii) ** 2).sum(-1) <= 1.0
+        u = (points - self._center) / self._radii
+        return dot(u, u) <= 1.0
 
     def native_form(self):
         values = torch.cat([self._sigma_a, self._sigma_s, self._emission]).tolist()
@@ -197,9 +199,9 @@ class HomogeneousMedium(Medium):
             return ray_box(origins, directions, self.bbox_min, self.bbox_max)
         o = (origins - self._center) / self._radii
         d = directions / self._radii
-        a = (d * d).sum(-1)
-        b = (o * d).sum(-1)
-        c = (o * o).sum(-1) - 1.0
+        a = dot(d, d)
+        b = dot(o, d)
+        c = dot(o, o) - 1.0
         disc = b * b - a * c
         root = disc.clamp_min(0.0).sqrt()
         t_in = torch.where(disc > 0, (-b - root) / a, torch.inf)
@@ -315,8 +317,8 @@ class GaussianMixtureMedium(Medium):
         lo = torch.maximum(t0, t_in)  # (N,)
         hi = torch.minimum(t1, t_out[:, None]).clamp_min(lo[:, None])  # (N, M)
         rel = self.centers[None] - origins[:, None]  # (N, K, 3)
-        s_c = (rel * directions[:, None]).sum(-1)  # (N, K)
-        b2 = (rel * rel).sum(-1) - s_c * s_c
+        s_c = dot(rel, directions[:, None])  # (N, K)
+        b2 = dot(rel, rel) - s_c * s_c
         scale = math.sqrt(2.0) * self.radii  # (K,)
         amp = self.peaks * torch.exp(-b2.clamp_min(0.0) / (2.0 * self.radii**2))
         amp = amp * self.radii * math.sqrt(math.pi / 2.0)  # (N, K)

@@ -35,6 +35,7 @@ from .tracking import (
     TRACKING_MODES,
     sample_flight,
 )
+from .vectors import channel_mean, channel_sum, dot
 from .vertices import direct_light, power_heuristic, surface_albedo, surface_eval, surface_sample
 
 __all__ = ["path_trace"]
@@ -200,7 +201,7 @@ def _path_trace(
             vertices += n_vertices
             if not final:
                 ones = torch.ones(end - begin, dtype=_F64)
-                seen.index_add_(0, ray_id, torch.stack([radiance.mean(-1), ones], -1))
+                seen.index_add_(0, ray_id, torch.stack([channel_mean(radiance), ones], -1))
             if keep:
                 total.index_add_(0, ray_id, radiance)
                 total_sq.index_add_(0, ray_id, radiance * radiance)
@@ -291,7 +292,7 @@ def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch
         if scene.area_lights is not None and bool(on_surface.any()):
             rows = torch.nonzero(on_surface).squeeze(1)
             le = scene.area_lights.face_emission[hit.face[rows]]
-            cos_l = (hit.normal[rows] * paths.direction[rows]).sum(-1).abs()
+            cos_l = dot(hit.normal[rows], paths.direction[rows]).abs()
             p_light = p_select * scene.area_lights.pdf_from(hit.t[rows], cos_l)
             w = torch.where(mis_ok[rows], power_heuristic(paths.prev_pdf[rows], p_light), 1.0)
             radiance.index_add_(0, paths.index[rows], paths.throughput[rows] * le * w[:, None])
@@ -365,8 +366,8 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
     wi, pdf, weight = walk.sample_direction(weights, wo, cells, settings.generator)
     throughput = sub.throughput * weight[:, None]
     if walk.training:
-        snapshot = radiance[sub.index].sum(-1)
-        walk.note_vertex(sub.index, points, wi, throughput.sum(-1), snapshot)
+        snapshot = channel_sum(radiance[sub.index])
+        walk.note_vertex(sub.index, points, wi, channel_sum(throughput), snapshot)
     return _Paths(sub.index, points, wi, throughput, pdf, hero)
 
 
@@ -376,13 +377,13 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
     points = sub.origin + hit.t[rows, None] * sub.direction
     wo = -sub.direction
     normal = hit.normal[rows]
-    normal = normal * torch.where((normal * wo).sum(-1) >= 0, 1.0, -1.0)[:, None]
+    normal = normal * torch.where(dot(normal, wo) >= 0, 1.0, -1.0)[:, None]
     surface = hit.surface[rows]
     albedo = surface_albedo(scene, surface, points, normal)
 
     def bsdf_eval(r, wi):
         f, pdf = surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r], albedo[r])
-        cos = (wi * normal[r]).sum(-1).clamp_min(0.0)
+        cos = dot(wi, normal[r]).clamp_min(0.0)
         return f * cos[:, None], pdf
 
     direct = direct_light(scene, points, normal, bsdf_eval, sub.hero, settings)
@@ -398,7 +399,7 @@ def _primary(scene: Scene, o, d, tol: float):
     """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays."""
     n = o.shape[0]
     hit = scene.intersect(o, d)
-    normals = hit.normal * torch.where((hit.normal * d).sum(-1) > 0, -1.0, 1.0)[:, None]
+    normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
     t_surface = hit.t
     trans = torch.ones(n, 3, dtype=_F64)
     depth_num = torch.zeros(n, dtype=_F64)
@@ -408,7 +409,7 @@ def _primary(scene: Scene, o, d, tol: float):
             trans, depth_num = exact_primary(scene, o, d, t0, t1)
         else:
             _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
-    t_mean = trans.mean(-1)
+    t_mean = channel_mean(trans)
     alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
     surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)
     depth = torch.where(

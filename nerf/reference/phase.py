@@ -18,6 +18,8 @@ import math
 
 import torch
 
+from .vectors import dot
+
 __all__ = ["HenyeyGreenstein", "frame_from_axis", "uniform_sphere"]
 
 
@@ -74,7 +76,7 @@ class HenyeyGreenstein:
 
     def eval(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """Phase function value (= pdf of ``wi``) for unit ``wo, wi (N, 3)``; returns ``(N,)``."""
-        return self.eval_cos(-(wo * wi).sum(-1))
+        return self.eval_cos(-dot(wo, wi))
 
     def pdf(self, wo: torch.Tensor, wi: torch.Tensor) -> torch.Tensor:
         """Solid-angle pdf of :meth:`sample`, identical to :meth:`eval`."""

@@ -21,6 +21,7 @@ from .lights import AreaLights, DirectionalLight, EnvironmentLight, PointLight
 from .majorant import MajorantGrid
 from .media import Medium
 from .surfaces import Surface
+from .vectors import channel_mean
 
 __all__ = ["MediumCoefficients", "Scene"]
 
@@ -155,7 +156,7 @@ class Scene:
             sigma_a[idx] += a
             sigma_s[idx] += s
             source[idx] += a * e
-            weights[idx, k] = s.mean(-1)
+            weights[idx, k] = channel_mean(s)
         weights = weights / weights.sum(-1, keepdim=True).clamp_min(1e-300)
         return MediumCoefficients(sigma_a, sigma_s, source, weights)
 

@@ -25,6 +25,7 @@ import trimesh
 
 from .media import rgb_coefficient
 from .phase import frame_from_axis
+from .vectors import channel_mean, dot
 
 __all__ = ["Material", "Surface"]
 
@@ -97,7 +98,7 @@ class Material:
         s = self.specular
         if s == 0.0:
             return torch.zeros(albedo.shape[0], dtype=_F64)
-        diffuse = (1.0 - s) * albedo.mean(-1)
+        diffuse = (1.0 - s) * channel_mean(albedo)
         return s / (s + diffuse)
 
     def _ggx(self, n, wo, wi):
@@ -105,9 +106,9 @@ class Material:
         a2 = self.alpha**2
         h = wo + wi
         h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        cos_h = (h * n).sum(-1).clamp_min(0.0)
-        cos_o = (wo * n).sum(-1).clamp_min(1e-9)
-        cos_i = (wi * n).sum(-1).clamp_min(1e-9)
+        cos_h = dot(h, n).clamp_min(0.0)
+        cos_o = dot(wo, n).clamp_min(1e-9)
+        cos_i = dot(wi, n).clamp_min(1e-9)
         d = a2 / (math.pi * ((cos_h * cos_h) * (a2 - 1.0) + 1.0) ** 2)
 
         def lam(c):
@@ -116,7 +117,7 @@ class Material:
 
         g2 = 1.0 / (1.0 + lam(cos_o) + lam(cos_i))
         value = d * g2 / (4.0 * cos_o * cos_i)
-        pdf = d * cos_h / (4.0 * (wo * h).sum(-1).abs().clamp_min(1e-12))
+        pdf = d * cos_h / (4.0 * dot(wo, h).abs().clamp_min(1e-12))
         return value, pdf
 
     def eval(self, wo, wi, n, points, albedo=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -134,8 +135,8 @@ class Material:
         """
         if albedo is None:
             albedo = self.albedo_at(points, n)
-        cos_i = (wi * n).sum(-1)
-        upper = (cos_i > 0) & ((wo * n).sum(-1) > 0)
+        cos_i = dot(wi, n)
+        upper = (cos_i > 0) & (dot(wo, n) > 0)
         diffuse = albedo / math.pi
         p_spec = self._specular_probability(albedo)
         pdf = (1.0 - p_spec) * cos_i.clamp_min(0.0) / math.pi
@@ -172,7 +173,7 @@ class Material:
             reflected = 2.0 * (wo * h).sum(-1, keepdim=True) * h - wo
             wi = torch.where((u[:, 2] < p_spec)[:, None], reflected, wi)
         f, pdf = self.eval(wo, wi, n, points, albedo)
-        cos_i = (wi * n).sum(-1).clamp_min(0.0)
+        cos_i = dot(wi, n).clamp_min(0.0)
         weight = f * (cos_i / pdf.clamp_min(1e-300))[:, None]
         weight = torch.where((pdf > 0)[:, None], weight, 0.0)
         return wi, weight, pdf
