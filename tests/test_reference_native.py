@@ -262,3 +262,25 @@ def test_native_ratio_tracking_is_unbiased_per_channel():
         exact = torch.exp(-torch.trapezoid(sigma, t, dim=0))
         z = (estimate[:, ray].mean(0) - exact) / (estimate[:, ray].std(0) / math.sqrt(n) + 1e-12)
         assert float(z.abs().max()) < 4.5, (ray, z.tolist(), exact.tolist())
+
+
+@needs_native
+@pytest.mark.parametrize("seed", [0, 7, 2**40 + 3])
+def test_native_gradient_noise_is_bit_identical(seed):
+    """The textures' Perlin noise in C against its PyTorch code: the same float64 operations in
+    the same order (no fused multiply-adds), so every value is equal, not merely close."""
+    from nerf.scene.procedural import fbm, gradient_noise
+
+    g = torch.Generator().manual_seed(1)
+    points = (torch.rand(100_000, 3, generator=g, dtype=F64) - 0.5) * 600.0
+    points[:64] = torch.randint(-300, 300, (64, 3), generator=g).to(F64)  # lattice points
+    points[64:128] = points[64:128] * 1e-6  # near the origin, either sign
+    fast = gradient_noise(points, seed)
+    with native.disabled():
+        slow = gradient_noise(points, seed)
+    assert torch.equal(fast, slow)
+    assert float(fast.abs().max()) > 0.5  # the test is not on zeros
+    fast = fbm(points[:2000].reshape(20, 100, 3), seed, octaves=4, frequency=3.0)
+    with native.disabled():
+        slow = fbm(points[:2000].reshape(20, 100, 3), seed, octaves=4, frequency=3.0)
+    assert fast.shape == (20, 100) and torch.equal(fast, slow)

@@ -9,11 +9,14 @@ profile of volumetric scenes). Here a ray walks its cells in compiled scalar cod
   tracker (it only reads the scene's majorant grid);
 * :func:`grid_primary`: :func:`~nerf.reference.integrators.exact_primary` where the scene's only
   medium is a :class:`~nerf.reference.grid.GridMedium` (the baked clouds): the exact alpha and
-  the expected depth of the primary rays, the cubic of each cell integrated in closed form.
+  the expected depth of the primary rays, the cubic of each cell integrated in closed form;
+* :func:`delta_flights` and :func:`ratio_tracking`: delta tracking and ratio tracking of
+  :mod:`nerf.reference.tracking` where every medium has a C form (homogeneous media, grids);
+* :func:`gradient_noise`: the procedural textures' Perlin noise, bit for bit.
 
 The library is compiled on first use into the kernels' cache (as
 :func:`nerf.fields.kernels.build.compile_library` does for the MLP kernels), without
-``-ffast-math``. Where it cannot be built (no C compiler), or where ``NERF_NATIVE_REFERENCE=0``,
+``-ffast-math`` and without fused multiply-adds. Where it cannot be built (no C compiler), or where ``NERF_NATIVE_REFERENCE=0``,
 :func:`available` is false, a one-line warning says why (once), and the callers use their
 PyTorch code, which computes the same values (``tests/test_reference_native.py``).
 """
@@ -37,6 +40,7 @@ __all__ = [
     "available",
     "delta_flights",
     "disabled",
+    "gradient_noise",
     "grid_primary",
     "march",
     "ratio_tracking",
@@ -67,6 +71,8 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_delta_flights.restype = _I
     library.nerf_delta_flights.argtypes = [_I, *[_P] * 4, _I, ctypes.c_uint64, _P, _P, _I]
     library.nerf_delta_flights.argtypes += [_P] * 5
+    library.nerf_gradient_noise.restype = None
+    library.nerf_gradient_noise.argtypes = [_I, _P, _P, _P]
     library.nerf_ratio_tracking.restype = _I
     library.nerf_ratio_tracking.argtypes = [_I, *[_P] * 3, ctypes.c_uint64, _P, _P, _I, _P]
 
@@ -111,7 +117,7 @@ def _get() -> ctypes.CDLL | None:
                     with warnings.catch_warnings():  # the build's own (MLP-worded) warnings
                         warnings.simplefilter("ignore")
                         library, _ = build.compile_library(
-                            SOURCE, "volume_kernels", ("-fno-fast-math",)
+                            SOURCE, "volume_kernels", ("-fno-fast-math", "-ffp-contract=off")
                         )
                     _declare(library)
                     _library = library
@@ -272,6 +278,19 @@ def ratio_tracking(scene, origins, directions, t_max, generator):
     if failed:
         raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} shadow rays")
     return result
+
+
+def gradient_noise(points: torch.Tensor, permutation: torch.Tensor) -> torch.Tensor | None:
+    """:func:`nerf.scene.procedural.gradient_noise` (float64, bit for bit) of ``points (..., 3)``
+    with the doubled permutation table ``(512,)``; ``None`` where the kernels are not available."""
+    library = _get()
+    if library is None:
+        return None
+    flat = _f64(points).reshape(-1, 3).contiguous()
+    perm = permutation.to(torch.int64).contiguous()
+    out = torch.empty(flat.shape[0], dtype=torch.float64)
+    library.nerf_gradient_noise(flat.shape[0], flat.data_ptr(), perm.data_ptr(), out.data_ptr())
+    return out.reshape(points.shape[:-1])
 
 
 def grid_primary(medium, origins, directions, t0, t1):

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import torch
 
+from nerf.reference import native
+
 __all__ = [
     "CheckerTexture",
     "GaussianBlobs",
@@ -112,10 +114,13 @@ def gradient_noise(points: torch.Tensor, seed: int = 0) -> torch.Tensor:
         raise ValueError(f"points must be (..., 3), got {tuple(points.shape)}")
     dtype = points.dtype if points.is_floating_point() else torch.float32
     p = points.to(torch.float64)
+    perm = _permutation(int(seed))
+    fast = native.gradient_noise(p, perm) if p.device.type == "cpu" else None
+    if fast is not None:  # the same operations in C, bit for bit
+        return fast.to(dtype)
     cell = torch.floor(p)
     frac = p - cell  # (..., 3) in [0, 1)
     index = cell.to(torch.int64) & 255
-    perm = _permutation(int(seed))
     fade = _fade(frac)
     xi, yi, zi = index.unbind(-1)
     fx, fy, fz = fade.unbind(-1)

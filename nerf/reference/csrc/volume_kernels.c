@@ -549,3 +549,49 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
     }
     return failed;
 }
+
+/* ---- procedural textures ------------------------------------------------------------------ */
+
+/* Perlin's improved gradient set: the 12 edge midpoints of the cube. */
+static const double GRADIENTS[12][3] = {
+    {1, 1, 0}, {-1, 1, 0}, {1, -1, 0}, {-1, -1, 0}, {1, 0, 1}, {-1, 0, 1},
+    {1, 0, -1}, {-1, 0, -1}, {0, 1, 1}, {0, -1, 1}, {0, 1, -1}, {0, -1, -1},
+};
+
+static inline double fade(double t) { return t * t * t * (t * (t * 6.0 - 15.0) + 10.0); }
+
+/*
+ * nerf.scene.procedural.gradient_noise at n points (n, 3) with the doubled permutation perm
+ * (512): the same float64 operations in the same order (the library is built with
+ * -ffp-contract=off, so no fused multiply-adds), hence bit for bit the same values.
+ */
+void nerf_gradient_noise(int64_t n, const double *points, const int64_t *perm, double *out)
+{
+#pragma omp parallel for schedule(static) if (n > 8192)
+    for (int64_t i = 0; i < n; ++i) {
+        const double *p = points + 3 * i;
+        double frac[3], weight[3];
+        int64_t index[3];
+        for (int k = 0; k < 3; ++k) {
+            double cell = floor(p[k]);
+            frac[k] = p[k] - cell;
+            index[k] = ((int64_t)cell) & 255;
+            weight[k] = fade(frac[k]);
+        }
+        const int64_t hx[2] = {perm[index[0]], perm[index[0] + 1]};
+        int64_t hxy[4];
+        for (int dy = 0; dy < 2; ++dy)
+            for (int dx = 0; dx < 2; ++dx)
+                hxy[dx + 2 * dy] = perm[hx[dx] + index[1] + dy];
+        double result = 0.0;
+        for (int corner = 0; corner < 8; ++corner) {
+            const int dx = corner & 1, dy = (corner >> 1) & 1, dz = (corner >> 2) & 1;
+            const double *g = GRADIENTS[perm[hxy[dx + 2 * dy] + index[2] + dz] % 12];
+            double dot = g[0] * (frac[0] - dx) + g[1] * (frac[1] - dy) + g[2] * (frac[2] - dz);
+            double w = (dx ? weight[0] : 1.0 - weight[0]) * (dy ? weight[1] : 1.0 - weight[1]) *
+                       (dz ? weight[2] : 1.0 - weight[2]);
+            result = result + w * dot;
+        }
+        out[i] = result;
+    }
+}
