@@ -27,7 +27,7 @@ from .media import rgb_coefficient
 from .phase import frame_from_axis
 from .vectors import channel_mean, dot
 
-__all__ = ["Material", "Surface"]
+__all__ = ["Material", "Surface", "lobes_eval", "lobes_sample"]
 
 _F64 = torch.float64
 
@@ -94,32 +94,6 @@ class Material:
             return value.clamp(0.0, 1.0)
         return self.albedo.expand(points.shape[0], 3)
 
-    def _specular_probability(self, albedo: torch.Tensor) -> torch.Tensor:
-        s = self.specular
-        if s == 0.0:
-            return torch.zeros(albedo.shape[0], dtype=_F64)
-        diffuse = (1.0 - s) * channel_mean(albedo)
-        return s / (s + diffuse)
-
-    def _ggx(self, n, wo, wi):
-        """``(D G2 / (4 cos_o cos_i), pdf of wi from the half-vector sampler)``, each ``(N,)``."""
-        a2 = self.alpha**2
-        h = wo + wi
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        cos_h = dot(h, n).clamp_min(0.0)
-        cos_o = dot(wo, n).clamp_min(1e-9)
-        cos_i = dot(wi, n).clamp_min(1e-9)
-        d = a2 / (math.pi * ((cos_h * cos_h) * (a2 - 1.0) + 1.0) ** 2)
-
-        def lam(c):
-            tan2 = (1.0 - c * c).clamp_min(0.0) / (c * c)
-            return 0.5 * (-1.0 + (1.0 + a2 * tan2).sqrt())
-
-        g2 = 1.0 / (1.0 + lam(cos_o) + lam(cos_i))
-        value = d * g2 / (4.0 * cos_o * cos_i)
-        pdf = d * cos_h / (4.0 * dot(wo, h).abs().clamp_min(1e-12))
-        return value, pdf
-
     def eval(self, wo, wi, n, points, albedo=None) -> tuple[torch.Tensor, torch.Tensor]:
         """BRDF and sampling pdf.
 
@@ -135,18 +109,7 @@ class Material:
         """
         if albedo is None:
             albedo = self.albedo_at(points, n)
-        cos_i = dot(wi, n)
-        upper = (cos_i > 0) & (dot(wo, n) > 0)
-        diffuse = albedo / math.pi
-        p_spec = self._specular_probability(albedo)
-        pdf = (1.0 - p_spec) * cos_i.clamp_min(0.0) / math.pi
-        if self.specular > 0:
-            spec, spec_pdf = self._ggx(n, wo, wi)
-            f = (1.0 - self.specular) * diffuse + self.specular * spec[:, None]
-            pdf = pdf + p_spec * spec_pdf
-        else:
-            f = diffuse
-        return f * upper[:, None], pdf * upper
+        return lobes_eval(wo, wi, n, albedo, self.specular, self.alpha)
 
     def sample(
         self, wo, n, points, u, albedo=None
@@ -160,23 +123,85 @@ class Material:
         """
         if albedo is None:
             albedo = self.albedo_at(points, n)
-        p_spec = self._specular_probability(albedo)
-        wi = _cosine_hemisphere(n, u[:, :2])
-        if self.specular > 0:
-            a2 = self.alpha**2
-            cos2 = (1.0 - u[:, 0]) / (1.0 + (a2 - 1.0) * u[:, 0])
-            phi = 2.0 * math.pi * u[:, 1]
-            s, t = frame_from_axis(n)
-            sin = (1.0 - cos2).clamp_min(0.0).sqrt()
-            h = (sin * torch.cos(phi))[:, None] * s + (sin * torch.sin(phi))[:, None] * t
-            h = h + cos2.sqrt()[:, None] * n
-            reflected = 2.0 * (wo * h).sum(-1, keepdim=True) * h - wo
-            wi = torch.where((u[:, 2] < p_spec)[:, None], reflected, wi)
-        f, pdf = self.eval(wo, wi, n, points, albedo)
-        cos_i = dot(wi, n).clamp_min(0.0)
-        weight = f * (cos_i / pdf.clamp_min(1e-300))[:, None]
-        weight = torch.where((pdf > 0)[:, None], weight, 0.0)
-        return wi, weight, pdf
+        return lobes_sample(wo, n, u, albedo, self.specular, self.alpha)
+
+
+Parameter = float | torch.Tensor
+"""A lobe parameter: one value for every row, or one per row ``(N,)``."""
+
+
+def _specular_probability(albedo: torch.Tensor, specular: Parameter) -> torch.Tensor:
+    """The probability of sampling the GGX lobe: its share of the blend's directional albedo
+    (0 for diffuse rows)."""
+    diffuse = (1.0 - specular) * channel_mean(albedo)
+    if isinstance(specular, float):
+        if specular == 0.0:
+            return torch.zeros(albedo.shape[0], dtype=_F64)
+        return specular / (specular + diffuse)
+    return torch.where(specular > 0, specular / (specular + diffuse).clamp_min(1e-300), 0.0)
+
+
+def _ggx(n, wo, wi, alpha: Parameter):
+    """``(D G2 / (4 cos_o cos_i), pdf of wi from the half-vector sampler)``, each ``(N,)``."""
+    a2 = alpha**2
+    h = wo + wi
+    h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    cos_h = dot(h, n).clamp_min(0.0)
+    cos_o = dot(wo, n).clamp_min(1e-9)
+    cos_i = dot(wi, n).clamp_min(1e-9)
+    d = a2 / (math.pi * ((cos_h * cos_h) * (a2 - 1.0) + 1.0) ** 2)
+
+    def lam(c):
+        tan2 = (1.0 - c * c).clamp_min(0.0) / (c * c)
+        return 0.5 * (-1.0 + (1.0 + a2 * tan2).sqrt())
+
+    g2 = 1.0 / (1.0 + lam(cos_o) + lam(cos_i))
+    value = d * g2 / (4.0 * cos_o * cos_i)
+    pdf = d * cos_h / (4.0 * dot(wo, h).abs().clamp_min(1e-12))
+    return value, pdf
+
+
+def _has_gloss(specular: Parameter) -> bool:
+    return specular > 0 if isinstance(specular, float) else bool((specular > 0).any())
+
+
+def lobes_eval(wo, wi, n, albedo, specular: Parameter, alpha: Parameter):
+    """The blend's ``(f (N, 3), pdf (N,))`` (:meth:`Material.eval`) for rows of any materials:
+    ``specular`` and GGX ``alpha`` per row (``specular = 0``: Lambertian) or one for all."""
+    cos_i = dot(wi, n)
+    upper = (cos_i > 0) & (dot(wo, n) > 0)
+    diffuse = albedo / math.pi
+    p_spec = _specular_probability(albedo, specular)
+    pdf = (1.0 - p_spec) * cos_i.clamp_min(0.0) / math.pi
+    if _has_gloss(specular):
+        spec, spec_pdf = _ggx(n, wo, wi, alpha)
+        weight = specular if isinstance(specular, float) else specular[:, None]
+        f = (1.0 - weight) * diffuse + weight * spec[:, None]
+        pdf = pdf + p_spec * spec_pdf
+    else:
+        f = diffuse
+    return f * upper[:, None], pdf * upper
+
+
+def lobes_sample(wo, n, u, albedo, specular: Parameter, alpha: Parameter):
+    """:meth:`Material.sample` for rows of any materials (parameters as :func:`lobes_eval`)."""
+    p_spec = _specular_probability(albedo, specular)
+    wi = _cosine_hemisphere(n, u[:, :2])
+    if _has_gloss(specular):
+        a2 = alpha**2
+        cos2 = (1.0 - u[:, 0]) / (1.0 + (a2 - 1.0) * u[:, 0])
+        phi = 2.0 * math.pi * u[:, 1]
+        s, t = frame_from_axis(n)
+        sin = (1.0 - cos2).clamp_min(0.0).sqrt()
+        h = (sin * torch.cos(phi))[:, None] * s + (sin * torch.sin(phi))[:, None] * t
+        h = h + cos2.sqrt()[:, None] * n
+        reflected = 2.0 * dot(wo, h)[:, None] * h - wo
+        wi = torch.where((u[:, 2] < p_spec)[:, None], reflected, wi)
+    f, pdf = lobes_eval(wo, wi, n, albedo, specular, alpha)
+    cos_i = dot(wi, n).clamp_min(0.0)
+    weight = f * (cos_i / pdf.clamp_min(1e-300))[:, None]
+    weight = torch.where((pdf > 0)[:, None], weight, 0.0)
+    return wi, weight, pdf
 
 
 class Surface:

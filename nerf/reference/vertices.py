@@ -2,7 +2,8 @@
 
 :func:`direct_light` samples one light group per vertex and weights area lights and the
 environment against BSDF / phase sampling with the power heuristic; the ``surface_*`` helpers
-dispatch a batch of hits on several surfaces to their materials (one call per material).
+evaluate and sample a batch of hits on several surfaces at once (textures per surface, then the
+lobes with per-row parameters).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from .scene import Scene
+from .surfaces import lobes_eval, lobes_sample
 from .tracking import transmittance
 
 __all__ = ["direct_light", "power_heuristic", "surface_albedo", "surface_eval", "surface_sample"]
@@ -32,28 +34,30 @@ def surface_albedo(scene: Scene, surface, points, n):
     return albedo
 
 
+def _lobe_table(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(specular (K,), alpha (K,))`` of the scene's K surfaces' materials (cached)."""
+    table = getattr(scene, "_lobe_table", None)
+    if table is None:
+        materials = [s.material for s in scene.surfaces]
+        table = (
+            torch.tensor([m.specular for m in materials], dtype=_F64),
+            torch.tensor([m.alpha for m in materials], dtype=_F64),
+        )
+        scene._lobe_table = table
+    return table
+
+
 def surface_eval(scene: Scene, surface, wo, wi, n, points, albedo):
-    """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces (one call per material)."""
-    f = torch.zeros_like(wo)
-    pdf = torch.zeros(wo.shape[0], dtype=_F64)
-    for k, s in enumerate(scene.surfaces):
-        sel = surface == k
-        if bool(sel.any()):
-            f[sel], pdf[sel] = s.material.eval(wo[sel], wi[sel], n[sel], points[sel], albedo[sel])
-    return f, pdf
+    """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces, in one batch: the materials
+    differ only in their lobe parameters once the albedo is known."""
+    specular, alpha = _lobe_table(scene)
+    return lobes_eval(wo, wi, n, albedo, specular[surface], alpha[surface])
 
 
 def surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
-    wi = torch.zeros_like(wo)
-    weight = torch.zeros_like(wo)
-    pdf = torch.zeros(wo.shape[0], dtype=_F64)
-    for k, s in enumerate(scene.surfaces):
-        sel = surface == k
-        if bool(sel.any()):
-            wi[sel], weight[sel], pdf[sel] = s.material.sample(
-                wo[sel], n[sel], points[sel], u[sel], albedo[sel]
-            )
-    return wi, weight, pdf
+    """``(wi, weight, pdf)`` sampled from the hits' materials (as :func:`surface_eval`)."""
+    specular, alpha = _lobe_table(scene)
+    return lobes_sample(wo, n, u, albedo, specular[surface], alpha[surface])
 
 
 def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings, record=None):
