@@ -60,12 +60,13 @@ def surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
     return lobes_sample(wo, n, u, albedo, specular[surface], alpha[surface])
 
 
-def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings, record=None):
+def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings):
     """Next-event estimate ``(n, 3)`` (to be multiplied by the throughput) at ``points (n, 3)``.
 
     One light group is chosen uniformly; area lights and the environment are weighted against
     BSDF / phase sampling with the power heuristic, delta lights are not. ``scatter_eval(rows,
-    wi) -> (f * cos or phase (m, 3), pdf (m,))`` evaluates the vertex for a subset of rows.
+    wi) -> (f * cos or phase (m, 3), pdf (m,))`` evaluates the vertex for a subset of rows. Each
+    group samples its own rows; the vertex evaluation and the shadow rays then run once for all.
     """
     n, generator, eps = points.shape[0], settings.generator, settings.eps
     result = torch.zeros(n, 3, dtype=_F64)
@@ -75,34 +76,40 @@ def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settin
     choice = torch.randint(len(groups), (n,), generator=generator)
     p_select = 1.0 / len(groups)
     u = torch.rand(n, 3, dtype=_F64, generator=generator)
+    wi = torch.zeros(n, 3, dtype=_F64)
+    value = torch.zeros(n, 3, dtype=_F64)
+    pdf_light = torch.zeros(n, dtype=_F64)
+    dist = torch.zeros(n, dtype=_F64)
     for j, light in enumerate(groups):
-        rows = torch.nonzero(choice == j).squeeze(1)
+        rows = torch.nonzero(choice == j).squeeze(1) if len(groups) > 1 else torch.arange(n)
         if rows.numel() == 0:
             continue
         sample = light.sample(points[rows], u[rows])
-        f, pdf_f = scatter_eval(rows, sample.wi)
-        origin = points[rows]
-        if offset_normal is not None:
-            origin = origin + eps * offset_normal[rows]
-        contribution = f * sample.value / p_select
-        mis = torch.where(sample.pdf > 0, power_heuristic(p_select * sample.pdf, pdf_f), 1.0)
-        contribution = contribution * mis[:, None]
-        live = torch.nonzero((contribution > 0).any(-1)).squeeze(1)
-        if live.numel() == 0:
-            continue
-        o, wi, dist = origin[live], sample.wi[live], sample.distance[live]
-        visible = torch.ones(live.numel(), 3, dtype=_F64)
-        if scene.intersector is not None:
-            t_max = torch.where(torch.isfinite(dist), dist * (1.0 - 1e-6) - 2.0 * eps, dist)
-            visible = visible * (~scene.intersector.occluded(o, wi, t_max))[:, None]
-        if scene.majorant is not None and scene.has_analytic_optical_depth:
-            # Closed-form optical depth (homogeneous media, Gaussian mixtures): the exact
-            # transmittance, no ratio-tracking noise.
-            tau = scene.optical_depth(o, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
-            visible = visible * torch.exp(-tau)
-        elif scene.majorant is not None:
-            visible = visible * transmittance(
-                scene, o, wi, dist, mode=settings.tracking, generator=generator
-            )
-        result[rows[live]] = contribution[live] * visible
+        wi[rows], value[rows], pdf_light[rows] = sample.wi, sample.value, sample.pdf
+        dist[rows] = sample.distance
+    f, pdf_f = scatter_eval(torch.arange(n), wi)
+    contribution = f * value / p_select
+    mis = torch.where(pdf_light > 0, power_heuristic(p_select * pdf_light, pdf_f), 1.0)
+    contribution = contribution * mis[:, None]
+    live = torch.nonzero((contribution > 0).any(-1)).squeeze(1)
+    if live.numel() == 0:
+        return result
+    origin = points[live]
+    if offset_normal is not None:
+        origin = origin + eps * offset_normal[live]
+    wi, dist = wi[live], dist[live]
+    visible = torch.ones(live.numel(), 3, dtype=_F64)
+    if scene.intersector is not None:
+        t_max = torch.where(torch.isfinite(dist), dist * (1.0 - 1e-6) - 2.0 * eps, dist)
+        visible = visible * (~scene.intersector.occluded(origin, wi, t_max))[:, None]
+    if scene.majorant is not None and scene.has_analytic_optical_depth:
+        # Closed-form optical depth (homogeneous media, Gaussian mixtures): the exact
+        # transmittance, no ratio-tracking noise.
+        tau = scene.optical_depth(origin, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
+        visible = visible * torch.exp(-tau)
+    elif scene.majorant is not None:
+        visible = visible * transmittance(
+            scene, origin, wi, dist, mode=settings.tracking, generator=generator
+        )
+    result[live] = contribution[live] * visible
     return result
