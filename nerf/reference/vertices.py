@@ -25,13 +25,30 @@ def power_heuristic(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def surface_albedo(scene: Scene, surface, points, n):
-    """Reflectance ``(n, 3)`` of hits on several surfaces (textures evaluated once per vertex)."""
-    albedo = torch.zeros_like(points)
-    for k, s in enumerate(scene.surfaces):
+    """Reflectance ``(n, 3)`` of hits on several surfaces: constant ones from a table, textures
+    evaluated once per vertex on their own rows."""
+    constant, textured = _albedo_table(scene)
+    albedo = constant[surface.clamp_min(0)]
+    for k in textured:
         sel = surface == k
         if bool(sel.any()):
-            albedo[sel] = s.material.albedo_at(points[sel], n[sel])
+            albedo[sel] = scene.surfaces[k].material.albedo_at(points[sel], n[sel])
     return albedo
+
+
+def _albedo_table(scene: Scene) -> tuple[torch.Tensor, list[int]]:
+    """``(albedo (K, 3) of the constant materials (0 for textures), textured surfaces)``."""
+    table = getattr(scene, "_albedo_table", None)
+    if table is None:
+        materials = [s.material for s in scene.surfaces]
+        textured = [k for k, m in enumerate(materials) if callable(m.albedo)]
+        constant = torch.zeros(len(materials), 3, dtype=_F64)
+        for k, m in enumerate(materials):
+            if k not in textured:
+                constant[k] = m.albedo
+        table = (constant, textured)
+        scene._albedo_table = table
+    return table
 
 
 def _lobe_table(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
