@@ -114,13 +114,15 @@ def test_grid_primary_is_exact(chromatic):
     torch.testing.assert_close(depth_torch, depth, rtol=1e-3, atol=1e-10)
 
 
-def test_homogeneous_primary_is_exact():
-    """Two overlapping homogeneous media (a chromatic box, a gray ellipsoid): the closed form."""
+@pytest.mark.parametrize("which", ["both", "box", "ball"])
+def test_homogeneous_primary_is_exact(which):
+    """Two overlapping homogeneous media (a chromatic box, a gray ellipsoid; the pieces between
+    all chord ends) and each alone (its chord): the closed form."""
     box = ref.HomogeneousMedium((0.3, 0.6, 0.9), 0.8, bbox=((-1, -1, -0.5), (0.6, 0.9, 1.0)))
     ball = ref.HomogeneousMedium(
         0.5, 2.0, bbox=((-0.3, -0.6, -0.9), (0.9, 0.6, 0.5)), shape="ellipsoid"
     )
-    scene = ref.Scene(media=[box, ball])
+    scene = ref.Scene(media={"both": [box, ball], "box": [box], "ball": [ball]}[which])
     n = 500
     o, d = _rays(n, 4)
     t0, t1 = media_interval(scene, o, d, 0.0, torch.full((n,), math.inf, dtype=F64))

@@ -231,6 +231,8 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
 def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
     """:func:`exact_primary` where every medium is constant between its breakpoints
     (homogeneous media): on each piece ``T`` is an exponential, so ``int T dt`` is closed form."""
+    if len(scene.media) == 1:
+        return _chord_primary(scene.media[0], o, d, t0, t1)
     n = o.shape[0]
     trans = torch.ones(n, 3, dtype=_F64)
     depth_num = torch.zeros(n, dtype=_F64)
@@ -253,6 +255,28 @@ def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
         t_end = torch.exp(-tau.sum(1))
         trans[rows] = t_end
         depth_num[rows] = channel_mean(a[:, None] - b[:, None] * t_end + (before * inside).sum(1))
+    return trans, depth_num
+
+
+def _chord_primary(medium, o, d, t0, t1):
+    """:func:`_constant_primary` for one homogeneous medium: its chord ``[lo, hi]`` within
+    ``[t0, t1]`` is the only piece with extinction, so no sorting and no lookups."""
+    t_in, t_out = medium.chord(o, d)
+    lo = torch.minimum(torch.maximum(t_in, t0), t1)
+    length = (torch.minimum(torch.maximum(t_out, t0), t1) - lo).clamp_min(0.0)
+    sigma_t = medium.sigma_t_constant()  # (3,)
+    tau = sigma_t * length[:, None]
+    t_end = torch.exp(-tau)
+    inside = torch.where(
+        tau > 1e-12, -torch.expm1(-tau) / sigma_t.clamp_min(1e-300), length[:, None]
+    )
+    # int T over [t0, t1]: 1 before the chord, the exponential on it, T(t1) after it.
+    integral = (lo - t0)[:, None] + inside + (t1 - lo - length)[:, None] * t_end
+    active = (t1 > t0)[:, None]
+    trans = torch.where(active, t_end, 1.0)
+    depth_num = torch.where(
+        active[:, 0], channel_mean(t0[:, None] - t1[:, None] * t_end + integral), 0.0
+    )
     return trans, depth_num
 
 

@@ -179,6 +179,10 @@ class HomogeneousMedium(Medium):
         u = (points - self._center) / self._radii
         return dot(u, u) <= 1.0
 
+    def sigma_t_constant(self) -> torch.Tensor:
+        """``(3,)`` the extinction inside the medium."""
+        return self._sigma_a + self._sigma_s
+
     def native_form(self):
         values = torch.cat([self._sigma_a, self._sigma_s, self._emission]).tolist()
         return (0 if self.shape == "box" else 1), values, None, None
