@@ -15,7 +15,12 @@ import torch
 from nerf import reference as ref
 from nerf.cli import gallery_main
 from nerf.gallery import FIGURES, SIZES, GalleryContext, make_gallery
-from nerf.gallery.equal_time import pool_rounds, render_for_seconds
+from nerf.gallery.equal_time import (
+    REFERENCE_FACTOR,
+    extend_reference,
+    pool_rounds,
+    render_for_seconds,
+)
 from nerf.gallery.lighting import direct_vs_path
 from nerf.gallery.tracking import REFERENCE_TRACKING, TRACKERS
 from nerf.io import read_image
@@ -231,3 +236,28 @@ def test_out_that_is_a_file_is_refused(tmp_path, capsys):
     assert gallery_main([str(out), "--quick", "--quiet", "--overwrite"]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
     assert out.read_text() == "x"
+
+
+def _constant_render(value: float, spp: int, seconds: float) -> ref.RenderResult:
+    rgb = torch.full((2, 2, 3), value, dtype=torch.float64)
+    stats = {"seconds": seconds, "trace_seconds": seconds, "paths": 4 * spp}
+    return ref.RenderResult(
+        rgb, torch.ones(2, 2), torch.ones(2, 2), torch.zeros(2, 2, 3), torch.zeros_like(rgb), stats
+    )
+
+
+def test_the_reference_grows_with_what_the_budget_buys():
+    calls = []
+
+    def render(spp):
+        calls.append(spp)
+        return _constant_render(2.0, spp, 0.1 * spp)
+
+    reference = _constant_render(1.0, 10, 1.0)  # 0.1 s a sample per pixel
+    # A 0.2 s budget buys 2 spp at the reference's rate: 10 spp is already 4x that.
+    assert extend_reference(render, reference, 10, 0.2) == (reference, 10) and not calls
+    # A 2 s budget buys 20: the reference grows to 80 spp, a 70-spp round pooled in.
+    pooled, spp = extend_reference(render, reference, 10, 2.0)
+    assert calls == [70] and spp == REFERENCE_FACTOR * 20 == 80
+    expected = torch.full((2, 2, 3), (10 * 1.0 + 70 * 2.0) / 80, dtype=torch.float64)
+    torch.testing.assert_close(pooled.rgb, expected)

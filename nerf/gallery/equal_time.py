@@ -20,10 +20,31 @@ import torch
 
 from nerf import reference as ref
 
-__all__ = ["pool_rounds", "render_for_seconds"]
+__all__ = ["REFERENCE_FACTOR", "extend_reference", "pool_rounds", "render_for_seconds"]
 
 MAX_ROUNDS = 6
 """Rounds per equal-time render at most (each pays the latency once)."""
+REFERENCE_FACTOR = 4
+"""A figure's reference holds at least this many times the spp that the equal-time budget buys
+at the reference's own rate: at most half the noise of the fastest equal-time render."""
+
+
+def extend_reference(
+    render: Callable[[int], ref.RenderResult],
+    reference: ref.RenderResult,
+    spp: int,
+    seconds: float,
+) -> tuple[ref.RenderResult, int]:
+    """The reference, pooled with a further independent round ``render(spp)`` where the budget
+    of ``seconds`` buys its own renderer more than ``spp / REFERENCE_FACTOR`` samples (a faster
+    renderer, e.g. the native walks, would otherwise outgrow a fixed-spp reference and its
+    noise would dominate every score); returns ``(reference, its spp)``."""
+    per_spp = float(reference.stats["trace_seconds"]) / spp
+    wanted = REFERENCE_FACTOR * math.ceil(seconds / max(per_spp, 1e-12))
+    if wanted <= spp:
+        return reference, spp
+    more = render(wanted - spp)
+    return pool_rounds([reference, more], [spp, wanted - spp]), wanted
 
 
 def pool_rounds(results: list[ref.RenderResult], spp: list[int]) -> ref.RenderResult:

@@ -12,7 +12,7 @@ from nerf.metrics import RELATIVE_MSE_EPSILON
 from nerf.reference.guiding import Guiding
 
 from .compare import comparison_panels, reference_numbers, scored_numbers
-from .equal_time import render_for_seconds
+from .equal_time import extend_reference, render_for_seconds
 from .figure import Figure, GalleryContext
 from .lighting import VIEW
 from .scenes import camera_rays
@@ -39,6 +39,14 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
         scene, rays, (name, "reference"), spp=size.guiding_reference_spp, max_depth=depth
     )
     per_spp = float(reference.stats["trace_seconds"]) / size.guiding_reference_spp
+    reference, reference_spp = extend_reference(
+        lambda spp: context.render(
+            scene, rays, (name, "reference", "round 2"), spp=spp, max_depth=depth
+        ),
+        reference,
+        size.guiding_reference_spp,
+        size.guiding_seconds,
+    )
     first_spp = max(2, int(FIRST_ROUND_SHARE * size.guiding_seconds / per_spp))
     renders, maps, rows = {}, {}, []
     for label, guiding in (("unguided", None), ("guided", GUIDING)):
@@ -67,7 +75,7 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
         rows[1]["relmse_x_seconds"], 1e-300
     )
     reference_row = reference_numbers(
-        "reference (unguided)", reference, spp=size.guiding_reference_spp, max_depth=depth
+        "reference (unguided)", reference, spp=reference_spp, max_depth=depth
     )
     panels = comparison_panels(
         {"unguided": "unguided", "guided": "guided"},
@@ -76,7 +84,7 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
         maps,
         reference,
         reference_row,
-        f"Reference: {size.guiding_reference_spp} spp unguided",
+        f"Reference: {reference_spp} spp unguided",
     )
     caption = (
         f"The `{SCENE}` preset, test view {VIEW}, {size.guiding_resolution}x"
@@ -87,7 +95,7 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
         f"{GUIDING.candidates} phase-function candidates by the learned incident radiance, "
         "and Russian roulette / splitting in a weight window around the pixel estimate. "
         f"relMSE = mean of (L - L_ref)^2 / (L_ref^2 + {RELATIVE_MSE_EPSILON:g}) against an "
-        f"independent {size.guiding_reference_spp}-spp unguided reference, whose own variance "
+        f"independent {reference_spp}-spp unguided reference, whose own variance "
         "is part of every measured figure. The gain is the ratio of relMSE x seconds."
     )
     settings = {
@@ -97,7 +105,7 @@ def guided_vs_unguided(context: GalleryContext) -> Figure:
         "resolution": size.guiding_resolution,
         "max_depth": depth,
         "seconds": size.guiding_seconds,
-        "reference_spp": size.guiding_reference_spp,
+        "reference_spp": reference_spp,
         "guiding": {k: getattr(GUIDING, k) for k in GUIDING.__dataclass_fields__},
         "relmse_epsilon": RELATIVE_MSE_EPSILON,
     }

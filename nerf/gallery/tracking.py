@@ -9,12 +9,10 @@ a budget was over- or undershot).
 
 from __future__ import annotations
 
-import math
-
 from nerf.metrics import RELATIVE_MSE_EPSILON
 
 from .compare import comparison_panels, reference_numbers, scored_numbers
-from .equal_time import pool_rounds, render_for_seconds
+from .equal_time import extend_reference, render_for_seconds
 from .figure import Figure, GalleryContext
 from .lighting import VIEW
 from .scenes import camera_rays, chromatic_variant
@@ -37,9 +35,6 @@ FIRST_ROUND_SHARE = 0.85
 REFERENCE_TRACKING = "delta"
 """The reference's tracker (any unbiased one would do; its seed is its own): the fastest one,
 delta tracking, which runs natively (:mod:`nerf.reference.native`)."""
-REFERENCE_FACTOR = 4
-"""The reference holds at least this many times the spp that the equal-time budget buys at its
-own rate: half the noise of the fastest tracker's render, or less."""
 
 
 def _expected_relmse(result, reference) -> float:
@@ -68,21 +63,15 @@ def tracking_at_equal_time(context: GalleryContext) -> Figure:
     # The first round of each tracker: FIRST_ROUND_SHARE of the time at the reference's rate.
     per_spp = float(reference.stats["trace_seconds"]) / size.reference_spp
     first_spp = max(1, int(FIRST_ROUND_SHARE * size.tracker_seconds / per_spp))
-    # A second reference round where the budget buys its tracker more than 1/REFERENCE_FACTOR
-    # of the reference's spp (pooled: one estimate, as if rendered in one go).
-    reference_spp = size.reference_spp
-    wanted = REFERENCE_FACTOR * math.ceil(size.tracker_seconds / per_spp)
-    if wanted > reference_spp:
-        more = context.render(
-            scene,
-            rays,
-            (name, "reference", "round 2"),
-            spp=wanted - reference_spp,
-            max_depth=MAX_DEPTH,
+    reference, reference_spp = extend_reference(
+        lambda spp: context.render(
+            scene, rays, (name, "reference", "round 2"), spp=spp, max_depth=MAX_DEPTH,
             tracking=REFERENCE_TRACKING,
-        )
-        reference = pool_rounds([reference, more], [reference_spp, wanted - reference_spp])
-        reference_spp = wanted
+        ),
+        reference,
+        size.reference_spp,
+        size.tracker_seconds,
+    )  # fmt: skip
     renders, maps, rows, round_log = {}, {}, [], {}
     for tracker in TRACKERS:
 
