@@ -188,16 +188,21 @@ def _media_scene():
     return ref.Scene(media=[grid, ball, box])
 
 
-def _flight_samples(scene, absorption, seed, n):
+def _flight_samples(scene, absorption, seed, n, mode="delta"):
     o, d = _rays(8, 5, spread=2.5, degenerate=False)
     o, d = o.repeat(n // 8, 1), d.repeat(n // 8, 1)
     hero = torch.randint(3, (o.shape[0],), generator=torch.Generator().manual_seed(seed))
     t_max = torch.full((o.shape[0],), math.inf, dtype=F64)
     t_max[1::8] = 2.0  # a surface part-way
     generator = torch.Generator().manual_seed(seed + 1)
+    hero = None if mode == "spectral" else hero
+    throughput = None
+    if mode == "spectral":  # a path's history: uneven channels
+        throughput = 0.5 + torch.rand(o.shape[0], 3, generator=generator, dtype=F64)
     flight = ref.sample_flight(
-        scene, o, d, t_max, hero=hero, generator=generator, absorption=absorption
-    )
+        scene, o, d, t_max, hero=hero, generator=generator, absorption=absorption, mode=mode,
+        throughput=throughput,
+    )  # fmt: skip
     scattered = (flight.event == 1).to(F64)
     columns = [
         scattered, (flight.event == 2).to(F64), torch.where(flight.event == 1, flight.t, 0.0),
@@ -208,16 +213,17 @@ def _flight_samples(scene, absorption, seed, n):
 
 
 @needs_native
+@pytest.mark.parametrize("mode", ["delta", "spectral", "decomposition"])
 @pytest.mark.parametrize("absorption", ["weight", "event"])
-def test_native_delta_flights_agree_with_pytorch_in_distribution(absorption):
+def test_native_flights_agree_with_pytorch_in_distribution(mode, absorption):
     """Per ray and quantity (scatter and absorb frequencies, distance, emission, weights, phase
     mixture weights), the two-sample z of native against PyTorch flights: independent streams
     of one estimator; the Sidak-corrected bound over all the comparisons (p = 1e-3)."""
     scene = _media_scene()
     n = 160_000
-    fast = _flight_samples(scene, absorption, 3, n)
+    fast = _flight_samples(scene, absorption, 3, n, mode)
     with native.disabled():
-        slow = _flight_samples(scene, absorption, 4, n)
+        slow = _flight_samples(scene, absorption, 4, n, mode)
     difference = fast.mean(0) - slow.mean(0)
     error = torch.sqrt((fast.var(0) + slow.var(0)) / fast.shape[0])
     varied = error > 1e-12

@@ -32,9 +32,9 @@ TRACKERS = ("delta", "spectral", "decomposition")
 FIRST_ROUND_SHARE = 0.85
 """The share of the equal time a tracker's first round is sized for, at the reference's rate
 (the rest absorbs a slower tracker and the first round's latency, or holds further rounds)."""
-REFERENCE_TRACKING = "delta"
-"""The reference's tracker (any unbiased one would do; its seed is its own): the fastest one,
-delta tracking, which runs natively (:mod:`nerf.reference.native`)."""
+REFERENCE_TRACKING = "spectral"
+"""The reference's tracker (any unbiased one would do; its seed is its own): the one with the
+least noise per second on this chromatic cloud, which carries all three channels on every path."""
 
 
 def _expected_relmse(result, reference) -> float:

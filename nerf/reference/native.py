@@ -10,8 +10,9 @@ profile of volumetric scenes). Here a ray walks its cells in compiled scalar cod
 * :func:`grid_primary`: :func:`~nerf.reference.integrators.exact_primary` where the scene's only
   medium is a :class:`~nerf.reference.grid.GridMedium` (the baked clouds): the exact alpha and
   the expected depth of the primary rays, the cubic of each cell integrated in closed form;
-* :func:`delta_flights` and :func:`ratio_tracking`: delta tracking and ratio tracking of
-  :mod:`nerf.reference.tracking` where every medium has a C form (homogeneous media, grids);
+* :func:`flights` and :func:`ratio_tracking`: delta, spectral and decomposition tracking and
+  ratio tracking of :mod:`nerf.reference.tracking` where every medium has a C form (homogeneous
+  media, grids);
 * :func:`gradient_noise`: the procedural textures' Perlin noise, bit for bit.
 
 The library is compiled on first use into the kernels' cache (as
@@ -38,8 +39,8 @@ from nerf.fields.kernels import build
 __all__ = [
     "SOURCE",
     "available",
-    "delta_flights",
     "disabled",
+    "flights",
     "gradient_noise",
     "grid_primary",
     "march",
@@ -68,9 +69,9 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_march.argtypes = [_I, *[_P] * 10]
     library.nerf_grid_primary.restype = _I
     library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 4]
-    library.nerf_delta_flights.restype = _I
-    library.nerf_delta_flights.argtypes = [_I, *[_P] * 4, _I, ctypes.c_uint64, _P, _P, _I]
-    library.nerf_delta_flights.argtypes += [_P] * 5
+    library.nerf_flights.restype = _I
+    library.nerf_flights.argtypes = [_I, *[_P] * 5, _I, _I, ctypes.c_uint64, *[_P] * 5, _I]
+    library.nerf_flights.argtypes += [_P] * 5
     library.nerf_gradient_noise.restype = None
     library.nerf_gradient_noise.argtypes = [_I, _P, _P, _P]
     library.nerf_ratio_tracking.restype = _I
@@ -237,25 +238,42 @@ def _seed(generator) -> int:
     return int(torch.randint(0, 2**62, (1,), generator=generator))
 
 
-def delta_flights(scene, origins, directions, t_max, hero, absorb_by_weight: bool, generator):
+_MODES = {"delta": 0, "spectral": 1, "decomposition": 2}
+
+
+def flights(scene, origins, directions, t_max, hero, throughput, mode, absorb_by_weight, generator):
     """``(t, event, weight, emitted, phase_weights)`` of :func:`~nerf.reference.tracking.
-    sample_flight` with delta tracking; ``None`` where the kernels or the scene's media have no
-    native form."""
+    sample_flight` (``mode``: delta, spectral or decomposition tracking; ``throughput (N, 3)``
+    is the paths' own, spectral tracking's history); ``None`` where the kernels or the scene's
+    media have no native form."""
     walk = _scene_walk(scene, origins, directions, t_max)
     if walk is None:
         return None
-    library, packed, (o, d, limit), rates, max_steps, _keep = walk
+    library, packed, (o, d, limit), rates, max_steps, keep = walk
+    grid = scene.majorant
     heroes = None if hero is None else hero.to(torch.int64).contiguous()
+    history = None
+    if mode == "spectral":
+        history = torch.ones_like(o) if throughput is None else _f64(throughput)
+    control = None
+    if mode == "decomposition":  # the residual is marched; the control collision comes first
+        rates, max_steps, residual = _rates(grid, grid.residual)
+        control, _, minorant = _rates(grid, grid.minorant)
+        keep = [*keep, *residual, *minorant]
+    majorant, minorant = _f64(grid.majorant), _f64(grid.minorant)
     n, k = o.shape[0], len(scene.media)
     t = torch.empty(n, dtype=torch.float64)
     event = torch.empty(n, dtype=torch.int64)
     weight = torch.empty(n, 3, dtype=torch.float64)
     emitted = torch.empty(n, 3, dtype=torch.float64)
     phase_weights = torch.empty(n, k, dtype=torch.float64)
-    failed = library.nerf_delta_flights(
+    failed = library.nerf_flights(
         n, o.data_ptr(), d.data_ptr(), limit.data_ptr(),
-        None if heroes is None else heroes.data_ptr(), int(absorb_by_weight), _seed(generator),
-        ctypes.byref(rates), ctypes.addressof(packed), k,
+        None if heroes is None else heroes.data_ptr(),
+        None if history is None else history.data_ptr(),
+        _MODES[mode], int(absorb_by_weight), _seed(generator), ctypes.byref(rates),
+        None if control is None else ctypes.byref(control), majorant.data_ptr(),
+        minorant.data_ptr(), ctypes.addressof(packed), k,
         *map(_ptr, (t, event, weight, emitted, phase_weights)),
     )  # fmt: skip
     if failed:
@@ -265,7 +283,7 @@ def delta_flights(scene, origins, directions, t_max, hero, absorb_by_weight: boo
 
 def ratio_tracking(scene, origins, directions, t_max, generator):
     """``(N, 3)`` transmittance of :func:`~nerf.reference.tracking.transmittance` by ratio
-    tracking against the full majorant; ``None`` as :func:`delta_flights`."""
+    tracking against the full majorant; ``None`` as :func:`flights`."""
     walk = _scene_walk(scene, origins, directions, t_max)
     if walk is None:
         return None

@@ -128,10 +128,11 @@ def sample_flight(
     grid = scene.majorant
     if grid is None or n == 0:
         return flight
-    if mode == "delta":
-        flown = native.delta_flights(scene, origins, directions, t_max, hero, weighted, generator)
-        if flown is not None:
-            return Flight(*flown)
+    flown = native.flights(
+        scene, origins, directions, t_max, hero, throughput, mode, weighted, generator
+    )
+    if flown is not None:
+        return Flight(*flown)
     if throughput is None:
         throughput = torch.ones(n, 3, dtype=_F64)
     majorant = grid.majorant.reshape(-1)

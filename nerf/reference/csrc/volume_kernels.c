@@ -430,21 +430,80 @@ static inline uint64_t stream(uint64_t seed, int64_t ray)
     return mix64(seed ^ mix64((uint64_t)ray + 0x632be59bd9b4e019ULL));
 }
 
+/* The absorb / scatter / null choice at a tentative collision of delta or decomposition
+ * tracking: a real collision with probability real (sigma_t[h] / mu, or the residual's
+ * acceptance); absorb_by_weight as the module says. Returns 0 (null), 1 (scatter), 2 (absorb). */
+static inline int hero_event(double real, double sa, double ss, double xi, int absorb_by_weight,
+                             double *w)
+{
+    const double st = fmax(sa + ss, 1e-300);
+    real = real < 0 ? 0 : (real > 1 ? 1 : real);
+    if (absorb_by_weight) {
+        if (!(xi < real))
+            return 0;
+        if (!(ss > 0))
+            return 2;
+        double albedo = ss / st;
+        albedo = albedo < 0 ? 0 : (albedo > 1 ? 1 : albedo);
+        for (int c = 0; c < 3; ++c)
+            w[c] *= albedo;
+        return 1;
+    }
+    if (xi < real * (sa / st))
+        return 2;
+    return xi < real ? 1 : 0;
+}
+
+/* Spectral tracking's choice (Kutz et al. 2017, Sec. 5): history-aware max probabilities over
+ * the channels of |throughput x weight|, per-channel weights. Returns as hero_event. */
+static inline int spectral_event(const Coefficients *co, double mu, const double *throughput,
+                                 double xi, int absorb_by_weight, double *w)
+{
+    double ca = 0.0, cs = 0.0, cn = 0.0, sn[3];
+    for (int c = 0; c < 3; ++c) {
+        const double history = fabs(throughput[c] * w[c]);
+        sn[c] = fmax(mu - (co->sigma_a[c] + co->sigma_s[c]), 0.0);
+        ca = fmax(ca, co->sigma_a[c] * history);
+        cs = fmax(cs, co->sigma_s[c] * history);
+        cn = fmax(cn, sn[c] * history);
+    }
+    const double total = fmax(ca + cs + cn, 1e-300);
+    double pa = ca / total, ps = cs / total;
+    const double pn = cn / total;
+    int absorb, scatter;
+    if (absorb_by_weight) {
+        const int real = xi < pa + ps;
+        absorb = real && cs <= 0;
+        scatter = real && !absorb;
+        ps = pa + ps;
+    } else {
+        absorb = xi < pa;
+        scatter = !absorb && xi < pa + ps;
+    }
+    if (absorb)
+        return 2;
+    for (int c = 0; c < 3; ++c)
+        w[c] *= scatter ? co->sigma_s[c] / fmax(mu * ps, 1e-300) : sn[c] / fmax(mu * pn, 1e-300);
+    return scatter ? 1 : 0;
+}
+
 /*
- * Delta (Woodcock) tracking of tracking.sample_flight against the majorant grid: tentative
- * collisions at exponential optical depths; at each one the emission sigma_a L_e / mu is added
- * (times the weight so far), then a real collision with probability sigma_t[h] / mu (hero
- * channel h, channel 0 where hero is NULL). absorb_by_weight: every real collision scatters,
- * the weight multiplied by sigma_s[h] / sigma_t[h] (an absorption only where sigma_s[h] = 0);
- * else it absorbs with probability sigma_a[h] / sigma_t[h] (the same variate). Outputs: t (inf
- * when the ray passes t_max), event (0 passed, 1 scattered, 2 absorbed), weight (n, 3),
- * emitted (n, 3), phase_weights (n, count) at scattering points. Returns the unfinished rays.
+ * tracking.sample_flight against the majorant grid, mode 0 (delta), 1 (spectral) or 2
+ * (decomposition): tentative collisions at exponential optical depths of the march rates (the
+ * majorant; the residual mu - sigma_c for decomposition, whose control collision is first drawn
+ * against control, the minorant); at each one the emission sigma_a L_e / mu is added (times the
+ * weight so far), then the absorb / scatter / null choice (hero_event, spectral_event; hero
+ * channel h, channel 0 where hero is NULL; throughput is the path's, for spectral tracking).
+ * majorant and minorant are the cells' mu and sigma_c. Outputs: t (inf when the ray passes
+ * t_max), event (0 passed, 1 scattered, 2 absorbed), weight (n, 3), emitted (n, 3),
+ * phase_weights (n, count) at scattering points. Returns the unfinished rays.
  */
-int64_t nerf_delta_flights(int64_t n, const double *origins, const double *directions,
-                           const double *t_max, const int64_t *hero, int64_t absorb_by_weight,
-                           uint64_t seed, const Rates *rates, const Medium *media,
-                           int64_t count, double *t_out, int64_t *event, double *weight,
-                           double *emitted, double *phase_weights)
+int64_t nerf_flights(int64_t n, const double *origins, const double *directions,
+                     const double *t_max, const int64_t *hero, const double *throughput,
+                     int64_t mode, int64_t absorb_by_weight, uint64_t seed, const Rates *rates,
+                     const Rates *control, const double *majorant, const double *minorant,
+                     const Medium *media, int64_t count, double *t_out, int64_t *event,
+                     double *weight, double *emitted, double *phase_weights)
 {
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
@@ -459,50 +518,63 @@ int64_t nerf_delta_flights(int64_t n, const double *origins, const double *direc
             pw[k] = 0.0;
         t_out[i] = INFINITY;
         event[i] = 0;
-        double t = 0.0;
+        double t = 0.0, t_limit = t_max[i], t_control = INFINITY;
+        int64_t cell_control = 0;
+        if (mode == 2) { /* the control component's collision, analytically (no lookups) */
+            double depth, u = uniform(&state);
+            int found = march_one(control, o, d, 0.0, t_max[i], -log1p(-u), &t_control,
+                                  &cell_control, &depth);
+            if (found < 0)
+                failed += 1;
+            if (found != 1)
+                t_control = INFINITY;
+            t_limit = fmin(t_max[i], t_control);
+        }
         double mixture[64]; /* Python passes at most 64 media */
         for (;;) {
             double u = uniform(&state), t_hit, depth;
             int64_t cell;
-            int found = march_one(rates, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            int found = march_one(rates, o, d, t, t_limit, -log1p(-u), &t_hit, &cell, &depth);
             if (found < 0) {
                 failed += 1;
                 break;
             }
-            if (!found)
-                break;
+            int at_control = 0;
+            if (!found) {
+                /* Decomposition: the residual found nothing before the control collision. */
+                if (!(mode == 2 && isfinite(t_control) && t_control < t_max[i]))
+                    break;
+                at_control = 1;
+                t_hit = t_control;
+                cell = cell_control;
+            }
             double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
             Coefficients co;
             scene_at(media, count, x, &co, mixture);
-            const double mu = rates->rate[cell];
+            const double mu = majorant[cell];
             for (int c = 0; c < 3; ++c)
                 e[c] += w[c] * co.source[c] / mu;
             const double xi = uniform(&state);
             const double sa = co.sigma_a[h], ss = co.sigma_s[h];
-            const double st = fmax(sa + ss, 1e-300);
-            double real = (sa + ss) / mu;
-            real = real < 0 ? 0 : (real > 1 ? 1 : real);
-            int absorb, scatter;
-            if (absorb_by_weight) {
-                scatter = xi < real && ss > 0;
-                absorb = xi < real && !scatter;
-                if (scatter) {
-                    double albedo = ss / st;
-                    albedo = albedo < 0 ? 0 : (albedo > 1 ? 1 : albedo);
-                    for (int c = 0; c < 3; ++c)
-                        w[c] *= albedo;
-                }
-            } else {
-                absorb = xi < real * (sa / st);
-                scatter = !absorb && xi < real;
-            }
-            if (absorb || scatter) {
+            int outcome;
+            if (mode == 1)
+                outcome = spectral_event(&co, mu, throughput + 3 * i, xi, absorb_by_weight, w);
+            else if (mode == 0)
+                outcome = hero_event((sa + ss) / mu, sa, ss, xi, absorb_by_weight, w);
+            else if (at_control)
+                outcome = hero_event(1.0, sa, ss, xi, absorb_by_weight, w);
+            else
+                outcome = hero_event((sa + ss - minorant[cell]) / (mu - minorant[cell]), sa, ss,
+                                     xi, absorb_by_weight, w);
+            if (outcome) {
                 t_out[i] = t_hit;
-                event[i] = scatter ? 1 : 2;
+                event[i] = outcome;
                 for (int64_t k = 0; k < count; ++k)
                     pw[k] = mixture[k];
                 break;
             }
+            if (at_control) /* cannot happen: a control collision is real */
+                break;
             t = t_hit;
         }
     }
