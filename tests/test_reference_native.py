@@ -251,7 +251,8 @@ def test_native_flights_are_reproducible_and_independent_of_threads():
 
 
 @needs_native
-def test_native_ratio_tracking_is_unbiased_per_channel():
+@pytest.mark.parametrize("mode", ["delta", "decomposition"])
+def test_native_ratio_tracking_is_unbiased_per_channel(mode):
     scene = _media_scene()
     o, d = _rays(6, 6, spread=2.5, degenerate=False)
     n = 20_000
@@ -259,7 +260,8 @@ def test_native_ratio_tracking_is_unbiased_per_channel():
     t_max = torch.full((o.shape[0],), math.inf, dtype=F64)
     t0, t1 = media_interval(scene, o[:6], d[:6], 0.0, t_max[:6])
     t_max[:] = t1.clamp_min(0.0).repeat(n)
-    estimate = ref.transmittance(scene, o, d, t_max, generator=torch.Generator().manual_seed(9))
+    generator = torch.Generator().manual_seed(9)
+    estimate = ref.transmittance(scene, o, d, t_max, mode=mode, generator=generator)
     estimate = estimate.reshape(n, 6, 3)
     s = torch.linspace(0.0, 1.0, 200_001, dtype=F64)
     for ray in range(6):

@@ -75,7 +75,7 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_gradient_noise.restype = None
     library.nerf_gradient_noise.argtypes = [_I, _P, _P, _P]
     library.nerf_ratio_tracking.restype = _I
-    library.nerf_ratio_tracking.argtypes = [_I, *[_P] * 3, ctypes.c_uint64, _P, _P, _I, _P]
+    library.nerf_ratio_tracking.argtypes = [_I, *[_P] * 3, ctypes.c_uint64, _P, _P, _P, _I, _P]
 
 
 class _Rates(ctypes.Structure):
@@ -281,17 +281,26 @@ def flights(scene, origins, directions, t_max, hero, throughput, mode, absorb_by
     return t, event, weight, emitted, phase_weights
 
 
-def ratio_tracking(scene, origins, directions, t_max, generator):
+def ratio_tracking(scene, origins, directions, t_max, generator, start=None, residual=False):
     """``(N, 3)`` transmittance of :func:`~nerf.reference.tracking.transmittance` by ratio
-    tracking against the full majorant; ``None`` as :func:`flights`."""
+    tracking against the full majorant, or (``residual``) decomposition tracking's residual
+    ``mu - sigma_c`` with ``sigma_t - sigma_c`` per collision, times ``start (N, 3)`` (default
+    1); ``None`` as :func:`flights`."""
     walk = _scene_walk(scene, origins, directions, t_max)
     if walk is None:
         return None
     library, packed, (o, d, limit), rates, max_steps, _keep = walk
-    result = torch.empty(o.shape[0], 3, dtype=torch.float64)
+    grid = scene.majorant
+    control = None
+    if residual:
+        rates, max_steps, _keep = _rates(grid, grid.residual)
+        control = _f64(grid.minorant)
+    result = torch.ones(o.shape[0], 3, dtype=torch.float64) if start is None else _f64(start)
+    result = result.clone()
     failed = library.nerf_ratio_tracking(
         o.shape[0], o.data_ptr(), d.data_ptr(), limit.data_ptr(), _seed(generator),
-        ctypes.byref(rates), ctypes.addressof(packed), len(scene.media), result.data_ptr(),
+        ctypes.byref(rates), None if control is None else control.data_ptr(),
+        ctypes.addressof(packed), len(scene.media), result.data_ptr(),
     )  # fmt: skip
     if failed:
         raise RuntimeError(f"DDA did not finish after {max_steps} cells for {failed} shadow rays")

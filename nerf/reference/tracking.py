@@ -266,16 +266,17 @@ def transmittance(
     grid = scene.majorant
     if grid is None or n == 0:
         return result
-    if mode != "decomposition":
-        tracked = native.ratio_tracking(scene, origins, directions, t_max, generator)
-        if tracked is not None:
-            return tracked
     which = "majorant"
     t = torch.zeros(n, dtype=_F64)
     if mode == "decomposition":
         which = "residual"
         tau_c = grid.optical_depth(origins, directions, t, t_max, "minorant")
         result = result * torch.exp(-tau_c)[:, None]
+    tracked = native.ratio_tracking(
+        scene, origins, directions, t_max, generator, result, residual=mode == "decomposition"
+    )
+    if tracked is not None:
+        return tracked
     control = grid.minorant.reshape(-1) if mode == "decomposition" else None
     rate = getattr(grid, which).reshape(-1)
     idx = torch.nonzero(result[:, 0] > 0).squeeze(1)

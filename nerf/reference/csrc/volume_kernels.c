@@ -581,11 +581,14 @@ int64_t nerf_flights(int64_t n, const double *origins, const double *directions,
     return failed;
 }
 
-/* Ratio tracking of tracking.transmittance (delta and spectral modes): T *= 1 - sigma_t / mu
- * per channel at every tentative collision before t_max; (n, 3) into transmittance. */
+/* Ratio tracking of tracking.transmittance: T *= 1 - (sigma_t - sigma_c) / rate per channel at
+ * every tentative collision of the rates before t_max, sigma_c = control[cell] (decomposition
+ * tracking's residual, the caller multiplying by exp(-int sigma_c)) or 0 where control is NULL
+ * (the full majorant); (n, 3) into transmittance, which holds the starting values. */
 int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *directions,
                             const double *t_max, uint64_t seed, const Rates *rates,
-                            const Medium *media, int64_t count, double *transmittance)
+                            const double *control, const Medium *media, int64_t count,
+                            double *transmittance)
 {
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 512)
@@ -593,7 +596,6 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
         const double *o = origins + 3 * i, *d = directions + 3 * i;
         double *tr = transmittance + 3 * i;
         uint64_t state = stream(seed, i);
-        tr[0] = tr[1] = tr[2] = 1.0;
         double t = 0.0;
         while (tr[0] > 0 || tr[1] > 0 || tr[2] > 0) {
             double u = uniform(&state), t_hit, depth;
@@ -604,7 +606,7 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
             if (found != 1)
                 break;
             double x[3] = {o[0] + t_hit * d[0], o[1] + t_hit * d[1], o[2] + t_hit * d[2]};
-            const double mu = rates->rate[cell];
+            const double mu = rates->rate[cell], sigma_c = control ? control[cell] : 0.0;
             double sigma_t[3] = {0.0, 0.0, 0.0};
             for (int64_t k = 0; k < count; ++k) {
                 double sa[3], ss[3], le[3];
@@ -613,7 +615,7 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
                     sigma_t[c] += sa[c] + ss[c];
             }
             for (int c = 0; c < 3; ++c) {
-                double ratio = 1.0 - sigma_t[c] / mu;
+                double ratio = 1.0 - (sigma_t[c] - sigma_c) / mu;
                 tr[c] *= ratio < 0 ? 0 : (ratio > 1 ? 1 : ratio);
             }
             t = t_hit;
