@@ -45,6 +45,7 @@ from nerf import distributed
 from nerf import io as nerf_io
 from nerf.cameras import Intrinsics, Rays, pixel_rays
 from nerf.errors import DatasetError
+from nerf.reference import native
 
 from .procedural import derive_seed
 from .rig import SPLITS, Rig
@@ -456,6 +457,8 @@ def write_dataset(
             "wall_time_s": round(time.perf_counter() - start, 3),
             "render_time_s": {s: round(t, 3) for s, t in split_times.items()},
             "render_processes": processes,
+            # The reference renderer's C volume walks (same estimators either way; speed only).
+            "native_volume_walks": native.available(),
             "ranks_shared": "chunks of each view" if few else "views",
             **group.describe(),
             "rays_per_s": round(n_rays / max(render_wall, 1e-9), 1),
