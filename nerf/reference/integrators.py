@@ -228,6 +228,12 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
     return trans, depth_num
 
 
+def _exponential_integral(tau, sigma_t, length):
+    """``int_0^L exp(-sigma_t s) ds = (1 - exp(-tau)) / sigma_t`` for ``tau = sigma_t L`` (-> ``L``
+    as ``sigma_t -> 0``): the transmittance integrated over a constant piece, per channel."""
+    return torch.where(tau > 1e-12, -torch.expm1(-tau) / sigma_t.clamp_min(1e-300), length)
+
+
 def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
     """:func:`exact_primary` where every medium is constant between its breakpoints
     (homogeneous media): on each piece ``T`` is an exponential, so ``int T dt`` is closed form."""
@@ -248,10 +254,7 @@ def _constant_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20):
         sigma_t = scene.extinction(middle.reshape(-1, 3)).reshape(*length.shape, 3)
         tau = sigma_t * length[..., None]
         before = torch.exp(-(torch.cumsum(tau, 1) - tau))  # T at each piece's start
-        # int_piece T = T_start (1 - exp(-sigma L)) / sigma (-> T_start L as sigma -> 0).
-        inside = torch.where(
-            tau > 1e-12, -torch.expm1(-tau) / sigma_t.clamp_min(1e-300), length[..., None]
-        )
+        inside = _exponential_integral(tau, sigma_t, length[..., None])
         t_end = torch.exp(-tau.sum(1))
         trans[rows] = t_end
         depth_num[rows] = channel_mean(a[:, None] - b[:, None] * t_end + (before * inside).sum(1))
@@ -267,9 +270,7 @@ def _chord_primary(medium, o, d, t0, t1):
     sigma_t = medium.sigma_t_constant()  # (3,)
     tau = sigma_t * length[:, None]
     t_end = torch.exp(-tau)
-    inside = torch.where(
-        tau > 1e-12, -torch.expm1(-tau) / sigma_t.clamp_min(1e-300), length[:, None]
-    )
+    inside = _exponential_integral(tau, sigma_t, length[:, None])
     # int T over [t0, t1]: 1 before the chord, the exponential on it, T(t1) after it.
     integral = (lo - t0)[:, None] + inside + (t1 - lo - length)[:, None] * t_end
     active = (t1 > t0)[:, None]

@@ -28,6 +28,7 @@ import ctypes
 import os
 import threading
 import warnings
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -194,15 +195,16 @@ class _Medium(ctypes.Structure):
 
 
 _MAX_MEDIA = 64
+_packed: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Scene -> its packed media (or ``None``), for as long as the scene lives."""
 
 
 def _pack_media(scene):
-    """The scene's media as a C array (cached on the scene, with the node tensors it points
-    to), or ``None`` when a medium has no C form (``native_form() is None``: Gaussian mixtures)
-    or there are too many."""
-    cached = getattr(scene, "_native_media", False)
-    if cached is not False:
-        return cached
+    """The scene's media as a C array (cached per scene, with the node tensors it points to),
+    or ``None`` when a medium has no C form (``native_form() is None``: Gaussian mixtures) or
+    there are too many."""
+    if scene in _packed:
+        return _packed[scene]
     media = scene.media
     forms = [m.native_form() for m in media] if 0 < len(media) <= _MAX_MEDIA else [None]
     result = None
@@ -218,7 +220,7 @@ def _pack_media(scene):
                 c.data = data.data_ptr()
                 keep.append(data)
         result = (packed, keep)
-    scene._native_media = result
+    _packed[scene] = result
     return result
 
 
@@ -257,9 +259,9 @@ def flights(scene, origins, directions, t_max, hero, throughput, mode, absorb_by
         history = torch.ones_like(o) if throughput is None else _f64(throughput)
     control = None
     if mode == "decomposition":  # the residual is marched; the control collision comes first
-        rates, max_steps, residual = _rates(grid, grid.residual)
-        control, _, minorant = _rates(grid, grid.minorant)
-        keep = [*keep, *residual, *minorant]
+        rates, max_steps, residual_tensors = _rates(grid, grid.residual)
+        control, _, control_tensors = _rates(grid, grid.minorant)
+        keep = [*keep, *residual_tensors, *control_tensors]
     majorant, minorant = _f64(grid.majorant), _f64(grid.minorant)
     n, k = o.shape[0], len(scene.media)
     t = torch.empty(n, dtype=torch.float64)

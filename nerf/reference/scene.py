@@ -93,6 +93,7 @@ class Scene:
             )
         self.is_gray = all(m.is_gray for m in self.media)
         self.intersector = MeshIntersector(self.surfaces, intersector) if self.surfaces else None
+        self._material_tables()
         self.area_lights = self._area_lights()
         self.bbox = self._bbox(bbox)
 
@@ -101,6 +102,19 @@ class Scene:
             f"Scene(media={self.media}, surfaces={self.surfaces}, lights={self.lights}, "
             f"environment={self.environment})"
         )
+
+    def _material_tables(self) -> None:
+        """Per-surface tables the path tracer gathers by surface index: ``surface_specular``
+        and ``surface_alpha`` (K,) of the materials' lobes, ``surface_albedo`` (K, 3) of the
+        constant albedos (0 for textures) and ``textured_surfaces`` (the indices with one)."""
+        materials = [s.material for s in self.surfaces]
+        self.surface_specular = torch.tensor([m.specular for m in materials], dtype=_F64)
+        self.surface_alpha = torch.tensor([m.alpha for m in materials], dtype=_F64)
+        self.textured_surfaces = [k for k, m in enumerate(materials) if callable(m.albedo)]
+        self.surface_albedo = torch.zeros(len(materials), 3, dtype=_F64)
+        for k, m in enumerate(materials):
+            if not callable(m.albedo):
+                self.surface_albedo[k] = m.albedo
 
     def _area_lights(self) -> AreaLights | None:
         if self.intersector is None:

@@ -25,56 +25,27 @@ def power_heuristic(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def surface_albedo(scene: Scene, surface, points, n):
-    """Reflectance ``(n, 3)`` of hits on several surfaces: constant ones from a table, textures
-    evaluated once per vertex on their own rows."""
-    constant, textured = _albedo_table(scene)
-    albedo = constant[surface.clamp_min(0)]
-    for k in textured:
+    """Reflectance ``(n, 3)`` of hits on several surfaces: constant ones from the scene's table,
+    textures evaluated once per vertex on their own rows."""
+    albedo = scene.surface_albedo[surface.clamp_min(0)]
+    for k in scene.textured_surfaces:
         sel = surface == k
         if bool(sel.any()):
             albedo[sel] = scene.surfaces[k].material.albedo_at(points[sel], n[sel])
     return albedo
 
 
-def _albedo_table(scene: Scene) -> tuple[torch.Tensor, list[int]]:
-    """``(albedo (K, 3) of the constant materials (0 for textures), textured surfaces)``."""
-    table = getattr(scene, "_albedo_table", None)
-    if table is None:
-        materials = [s.material for s in scene.surfaces]
-        textured = [k for k, m in enumerate(materials) if callable(m.albedo)]
-        constant = torch.zeros(len(materials), 3, dtype=_F64)
-        for k, m in enumerate(materials):
-            if k not in textured:
-                constant[k] = m.albedo
-        table = (constant, textured)
-        scene._albedo_table = table
-    return table
-
-
-def _lobe_table(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(specular (K,), alpha (K,))`` of the scene's K surfaces' materials (cached)."""
-    table = getattr(scene, "_lobe_table", None)
-    if table is None:
-        materials = [s.material for s in scene.surfaces]
-        table = (
-            torch.tensor([m.specular for m in materials], dtype=_F64),
-            torch.tensor([m.alpha for m in materials], dtype=_F64),
-        )
-        scene._lobe_table = table
-    return table
-
-
 def surface_eval(scene: Scene, surface, wo, wi, n, points, albedo):
     """BRDF ``f`` (n, 3) and pdf (n,) for hits on several surfaces, in one batch: the materials
     differ only in their lobe parameters once the albedo is known."""
-    specular, alpha = _lobe_table(scene)
-    return lobes_eval(wo, wi, n, albedo, specular[surface], alpha[surface])
+    specular, alpha = scene.surface_specular[surface], scene.surface_alpha[surface]
+    return lobes_eval(wo, wi, n, albedo, specular, alpha)
 
 
 def surface_sample(scene: Scene, surface, wo, n, points, u, albedo):
     """``(wi, weight, pdf)`` sampled from the hits' materials (as :func:`surface_eval`)."""
-    specular, alpha = _lobe_table(scene)
-    return lobes_sample(wo, n, u, albedo, specular[surface], alpha[surface])
+    specular, alpha = scene.surface_specular[surface], scene.surface_alpha[surface]
+    return lobes_sample(wo, n, u, albedo, specular, alpha)
 
 
 def direct_light(scene: Scene, points, offset_normal, scatter_eval, hero, settings):
