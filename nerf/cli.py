@@ -408,10 +408,10 @@ def _make_scene_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="scene seed (overrides the file's `seed`)")
     parser.add_argument("--resolution", type=int, help="square image size in pixels")
     parser.add_argument("--spp", type=int, help="samples per pixel (path integrator)")
+    backend = "who path traces (render.backend): ours or Mitsuba 3 (pip install '.[mitsuba]')"
+    parser.add_argument("--backend", choices=("reference", "mitsuba"), help=backend)
     for split in ("train", "val", "test"):
-        parser.add_argument(
-            f"--{split}-views", type=int, metavar="N", help=f"number of {split} views"
-        )
+        parser.add_argument(f"--{split}-views", type=int, metavar="N", help=f"{split} views")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     parser.add_argument(
         "--layout",
@@ -472,6 +472,7 @@ def make_scene_main(argv: Sequence[str] | None = None) -> int:
             progress=not args.quiet and distributed.current().is_main,
             layout=args.layout,
             workers=args.workers,
+            backend=args.backend,
         )
         if not args.quiet and distributed.current().is_main:
             print(

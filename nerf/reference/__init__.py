@@ -20,7 +20,7 @@ from .intersect import Hit, MeshIntersector, embree_available
 from .lights import AreaLights, DirectionalLight, EnvironmentLight, LightSample, PointLight
 from .majorant import MajorantGrid
 from .media import GaussianMixtureMedium, HomogeneousMedium, Medium
-from .path_tracing import path_trace
+from .path_tracing import path_trace, primary_pass
 from .phase import HenyeyGreenstein
 from .scene import MediumCoefficients, Scene
 from .surfaces import Material, Surface
@@ -50,6 +50,7 @@ __all__ = [
     "bake_medium",
     "embree_available",
     "path_trace",
+    "primary_pass",
     "render_emission_absorption",
     "sample_flight",
     "transmittance",

@@ -38,7 +38,7 @@ from .tracking import (
 from .vectors import channel_mean, channel_sum, dot
 from .vertices import direct_light, power_heuristic, surface_albedo, surface_eval, surface_sample
 
-__all__ = ["path_trace"]
+__all__ = ["path_trace", "primary_pass"]
 
 _F64 = torch.float64
 
@@ -221,7 +221,7 @@ def _path_trace(
     var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
     var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
     stderr = (var / count[:, None]).sqrt()
-    alpha, depth, normals = _primary(scene, o_all, d_all, primary_tol)
+    alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol)
     stats = {
         "seconds": time.perf_counter() - start_time,
         "trace_seconds": trace_seconds,
@@ -395,8 +395,12 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
     )
 
 
-def _primary(scene: Scene, o, d, tol: float):
-    """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays."""
+def primary_pass(scene: Scene, o: torch.Tensor, d: torch.Tensor, tol: float = 1e-4):
+    """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
+    ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
+    distance of the first interaction (medium or surface), and the first surface's normal
+    facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
+    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`)."""
     n = o.shape[0]
     hit = scene.intersect(o, d)
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]

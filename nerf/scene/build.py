@@ -365,7 +365,10 @@ def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays,
         else:
             background = environment.radiance(directions)
         alpha = result.alpha.clamp(0.0, 1.0)
-        rgb = (result.rgb - (1.0 - alpha)[:, None] * background).clamp_min(0.0)
+        # Not clamped here: a ray's estimate may lie below the environment it removes (one path
+        # that is absorbed), and clamping it per ray would bias the pixel upwards. The pixel's
+        # mean is clamped once, after averaging (render_view).
+        rgb = result.rgb - (1.0 - alpha)[:, None] * background
         normals = result.normals if has_surfaces else None
         # The EA quadrature's error estimate is not a noise level: only Monte Carlo has one.
         error = result.rgb_error if settings.integrator == "path" else None

@@ -28,6 +28,7 @@ deleted). On any error or Ctrl-C the temporary folder is removed and the old dat
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -403,8 +404,9 @@ def write_dataset(
         split_render = render_fn[split] if isinstance(render_fn, Mapping) else render_fn
         samples = pixel_samples[split] if isinstance(pixel_samples, Mapping) else pixel_samples
         view_start = time.perf_counter()
-        images = render_view(
-            split_render,
+        # A view renderer (the Mitsuba backend) renders whole views; a RenderFn batches of rays.
+        whole_view = getattr(split_render, "render_view", None)
+        images = (whole_view or functools.partial(render_view, split_render))(
             views.intrinsics,
             views.poses[index],
             derive_seed(seed, split, index),

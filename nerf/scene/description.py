@@ -123,6 +123,13 @@ class RenderConfig:
 
     integrator: Literal["emission_absorption", "path"] = "emission_absorption"
     """``emission_absorption`` (deterministic quadrature) or ``path`` (Monte Carlo)."""
+    backend: Literal["reference", "mitsuba"] = "reference"
+    """Who path traces: ``reference`` (``nerf.reference.path_trace``) or ``mitsuba`` (Mitsuba 3's
+    ``volpath``, ``pip install ".[mitsuba]"``; ``nerf.scene.mitsuba``) for scenes it expresses
+    exactly: homogeneous and grid media without emission, constant or checker albedos, closed
+    emitters. Alpha, depth and normals come from the reference's primary pass either way; the
+    images agree per pixel within Monte Carlo error. Needs ``integrator: path``;
+    ``tracking`` and ``guiding`` are the reference's own."""
     spp: int = 16
     """Samples per pixel of the training views (path tracing)."""
     eval_spp: int | None = None
@@ -165,6 +172,14 @@ class RenderConfig:
             raise ValueError(f"eval_spp must be >= 1 or null, got {self.eval_spp}")
         if self.tolerance <= 0:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
+        if self.backend == "mitsuba":
+            if self.integrator != "path":
+                raise ValueError("the Mitsuba backend path traces: it needs integrator: path")
+            if self.tracking != "delta" or self.guiding is not None:
+                raise ValueError(
+                    "with the Mitsuba backend tracking must be delta and guiding null: they "
+                    "choose the reference renderer's estimators, Mitsuba samples its own"
+                )
 
 
 @dataclass(kw_only=True)
@@ -293,6 +308,7 @@ def resolve(
     resolution: int | None = None,
     spp: int | None = None,
     views: dict[str, int] | None = None,
+    backend: str | None = None,
 ) -> SceneDescription:
     """A copy of ``scene`` with overrides applied and every unset seed made explicit.
 
@@ -305,6 +321,7 @@ def resolve(
         resolution: new square image size in pixels.
         spp: new samples per pixel.
         views: new view counts, e.g. ``{"train": 10}``.
+        backend: new ``render.backend`` (``reference`` or ``mitsuba``).
 
     Raises:
         SceneError: an override value is invalid.
@@ -321,6 +338,10 @@ def resolve(
             out.render = dataclasses.replace(out.render, spp=int(spp))
         if views:
             out.camera.views = dataclasses.replace(out.camera.views, **views)
+        if backend is not None:
+            if backend not in ("reference", "mitsuba"):
+                raise ValueError(f"backend must be 'reference' or 'mitsuba', got {backend!r}")
+            out.render = dataclasses.replace(out.render, backend=backend)
     except (ValueError, TypeError) as error:
         raise SceneError(f"{scene.name or '<scene>'}: bad override: {error}") from None
     for index, volume in enumerate(out.volumes):

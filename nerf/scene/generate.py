@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import os
@@ -35,6 +36,7 @@ from .description import (
     scene_to_dict,
     scene_to_yaml,
 )
+from .mitsuba import MitsubaViews
 from .rig import make_rig
 from .workers import available_workers
 
@@ -115,13 +117,15 @@ def make_dataset(
     render_fn: Callable[[BuiltScene], RenderFn] | None = None,
     layout: str = "blender",
     workers: int | None = None,
+    backend: str | None = None,
 ) -> Path:
     """Renders the dataset of a scene file into ``out_dir`` (atomically).
 
     Args:
         scene_yaml: the scene file (or an already loaded description).
         out_dir: destination folder; an existing dataset is replaced only with ``overwrite``.
-        seed, resolution, spp, views: overrides of the file's values.
+        seed, resolution, spp, views, backend: overrides of the file's values
+            (``backend``: ``render.backend``).
         overwrite: replace an existing dataset.
         progress: show a progress bar.
         render_fn: builds the renderer callable from the built scene (default
@@ -143,7 +147,9 @@ def make_dataset(
             loaded = scene_yaml
         else:
             loaded = load_scene_description(scene_yaml)
-        loaded = resolve(loaded, seed=seed, resolution=resolution, spp=spp, views=views)
+        loaded = resolve(
+            loaded, seed=seed, resolution=resolution, spp=spp, views=views, backend=backend
+        )
         return loaded, build_scene(loaded)
 
     # In a torchrun job every rank loads the scene; a bad file is reported once, by rank 0.
@@ -158,7 +164,7 @@ def make_dataset(
         renderer = render_fn(built)
     else:
         # The samples per pixel are split among the pixel's rays (at least one path each).
-        eval_spp = settings_render.eval_spp or 4 * settings_render.spp
+        eval_spp = eval_total = settings_render.eval_spp or 4 * settings_render.spp
         if pixel_samples == 0:
             samples = {"train": settings_render.spp, "val": eval_spp, "test": eval_spp}
             train_spp = eval_spp = 1
@@ -166,11 +172,24 @@ def make_dataset(
             samples = pixel_samples
             train_spp = max(1, math.ceil(settings_render.spp / pixel_samples))
             eval_spp = max(1, math.ceil(eval_spp / pixel_samples))
-        renderer = {
-            "train": make_render_fn(built, spp=train_spp),
-            "val": make_render_fn(built, spp=eval_spp),
-            "test": make_render_fn(built, spp=eval_spp),
-        }
+        if settings_render.backend == "mitsuba":
+            per_pixel = {"train": settings_render.spp, "val": eval_total, "test": eval_total}
+            renderer = {
+                split: MitsubaViews(
+                    built.scene,
+                    spp=count,
+                    max_depth=settings_render.max_depth,
+                    tolerance=settings_render.tolerance,
+                    name=description.name or "the scene",
+                )
+                for split, count in per_pixel.items()
+            }
+        else:
+            renderer = {
+                "train": make_render_fn(built, spp=train_spp),
+                "val": make_render_fn(built, spp=eval_spp),
+                "test": make_render_fn(built, spp=eval_spp),
+            }
     settings = scene_to_dict(description)
     metadata = {
         "scene": description.name,
@@ -178,7 +197,10 @@ def make_dataset(
         "settings": {"render": settings["render"], "camera": settings["camera"]},
         "pixel_samples": "spp" if pixel_samples == 0 else pixel_samples,
         "ground_truth": [],
+        "backend": settings_render.backend,
     }
+    if settings_render.backend == "mitsuba" and render_fn is None:
+        metadata["mitsuba"] = importlib.metadata.version("mitsuba")
 
     def extras(folder: Path) -> None:
         metadata["ground_truth"] = write_ground_truth(built, folder)
