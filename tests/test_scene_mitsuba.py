@@ -278,7 +278,7 @@ def test_a_dataset_written_by_mitsuba(tmp_path):
     description = parse_scene_description(MIXED, "mixed.yaml")
     out = make_dataset(description, tmp_path / "data", progress=False, workers=1)
     manifest = json.loads((out / "dataset.json").read_text())
-    assert manifest["backend"] == "mitsuba" and manifest["mitsuba"]
+    assert manifest["renderer"] == "mitsuba" and manifest["mitsuba"]
     assert manifest["settings"]["render"]["backend"] == "mitsuba"
     assert (out / "test" / "r_0.png").exists() and (out / "test" / "r_0_normal.exr").exists()
     reference = make_dataset(

@@ -197,7 +197,7 @@ def make_dataset(
         "settings": {"render": settings["render"], "camera": settings["camera"]},
         "pixel_samples": "spp" if pixel_samples == 0 else pixel_samples,
         "ground_truth": [],
-        "backend": settings_render.backend,
+        "renderer": settings_render.backend,
     }
     if settings_render.backend == "mitsuba" and render_fn is None:
         metadata["mitsuba"] = importlib.metadata.version("mitsuba")
