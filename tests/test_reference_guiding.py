@@ -69,14 +69,17 @@ def _unguided_hetero_render():
         Guiding(directional=False),
         Guiding(),
         Guiding(combine="discard", training_fraction=0.5),
+        Guiding(directional=False, roulette=False, distance=True),
+        Guiding(distance=True, distance_mix=0.1),
     ],
-    ids=["directional", "roulette", "both", "discard"],
+    ids=["directional", "roulette", "both", "discard", "distance", "all three"],
 )
 def test_guided_render_agrees_with_unguided_per_pixel(options):
     scene, rays = _hetero_scene(), _rays(5, fov=0.7)
     plain = path_trace(scene, rays, spp=768, max_depth=10, seed=1, progress=False)
     guided = path_trace(scene, rays, spp=768, max_depth=10, seed=2, progress=False, guiding=options)
     assert guided.stats["guiding"]["learned_cells"] > 0  # the cache did guide
+    assert (guided.stats["guiding"]["distance_flights"] > 0) == options.distance
     err = (plain.rgb_error**2 + guided.rgb_error**2).sqrt().clamp_min(1e-12)
     z = (plain.rgb - guided.rgb) / err
     assert float(z.abs().max()) < _sidak_z(z.numel())  # the channels are correlated: conservative
@@ -99,27 +102,34 @@ def test_guided_render_of_media_and_surfaces_agrees_with_unguided_per_pixel():
     intrinsics = Intrinsics.from_camera_angle_x(0.6, 5, 5)
     rays = pixel_rays(intrinsics, look_at((0.0, -4.0, 0.0), (0, 0, -0.3)), dtype=F64).reshape(-1)
     plain = path_trace(scene, rays, spp=512, max_depth=6, seed=1, progress=False)
-    guided = path_trace(
-        scene, rays, spp=512, max_depth=6, seed=2, progress=False, guiding=Guiding()
-    )
-    assert guided.stats["guiding"]["learned_cells"] > 0
-    assert guided.stats["guiding"]["splits"] > 0
+    for options in (Guiding(), Guiding(distance=True)):
+        guided = path_trace(
+            scene, rays, spp=512, max_depth=6, seed=2, progress=False, guiding=options
+        )
+        assert guided.stats["guiding"]["learned_cells"] > 0
+        assert guided.stats["guiding"]["splits"] > 0
+        assert (guided.stats["guiding"]["distance_flights"] > 0) == options.distance
+        z = (plain.rgb - guided.rgb) / (plain.rgb_error**2 + guided.rgb_error**2).sqrt()
+        assert float(z.abs().max()) < _sidak_z(z.numel())
     z = (plain.rgb - guided.rgb) / (plain.rgb_error**2 + guided.rgb_error**2).sqrt()
     assert float(z.abs().max()) < _sidak_z(z.numel())
 
 
+@pytest.mark.parametrize("distance", [False, True], ids=["", "distance"])
 @pytest.mark.parametrize("g", [-0.5, 0.0, 0.8])
-def test_white_furnace_holds_with_guiding(g):
+def test_white_furnace_holds_with_guiding(g, distance):
     medium = HomogeneousMedium(0.0, 2.0, bbox=((-1, -1, -1), (1, 1, 1)), shape="ellipsoid", g=g)
     scene = Scene(media=[medium], environment=EnvironmentLight(color=(1.0, 1.0, 1.0)))
     rays = _rays(4, fov=0.4)
     result = path_trace(
-        scene, rays, spp=512, max_depth=1000, seed=5, progress=False, guiding=Guiding()
-    )
+        scene, rays, spp=512, max_depth=1000, seed=5, progress=False,
+        guiding=Guiding(distance=distance),
+    )  # fmt: skip
     rgb, rgb_error = result.rgb[:, 0], result.rgb_error[:, 0]  # gray: the channels are one
     mean, err = rgb.mean(), rgb_error.square().sum().sqrt() / rgb.numel()
     assert abs(float(mean) - 1.0) < 4.0 * float(err)
     assert result.stats["guiding"]["learned_cells"] > 0
+    assert (result.stats["guiding"]["distance_flights"] > 0) == distance
 
 
 def _trained_walk(g=0.6):
@@ -281,3 +291,56 @@ def test_scene_render_guiding_reaches_the_path_tracer(monkeypatch):
         render(_rays(2), 0)
     assert seen["guiding"] == Guiding(roulette=False)
     assert load_scene_description("room").render.guiding is None  # off by default
+
+
+def test_guided_distances_are_unbiased_for_any_cache():
+    """The one-sample estimator of guided distance sampling on its own, against closed forms:
+    through a homogeneous box, with a cache whose in-scattered radiance is arbitrary (random per
+    cell), the mean of ``w 1{pass}`` is ``T(t1)`` and the mean of ``w 1{scatter} f(t)`` is
+    ``int T(t) sigma_s f(t) dt`` for a test function ``f``; every ray is guided."""
+    from nerf.reference.guided_distance import guided_flight
+    from nerf.reference.tracking import PASSED, SCATTERED
+
+    sigma_a, sigma_s = 0.3, 1.2
+    medium = HomogeneousMedium(sigma_a, sigma_s, bbox=((-1, -1, -1), (1, 1, 1)))
+    scene = Scene(media=[medium])
+    walk = GuidedWalk(scene, Guiding(cells=4, distance=True, segments=8))
+    generator = torch.Generator().manual_seed(4)
+    walk.cache.learned[:] = True
+    walk.cache.scattered = torch.rand(walk.cache.n_cells, dtype=F64, generator=generator) ** 4
+    n = 200_000
+    origins = torch.tensor([[-3.0, 0.1, -0.2]], dtype=F64).expand(n, 3)
+    direction = torch.tensor([1.0, 0.05, 0.1], dtype=F64)
+    directions = (direction / direction.norm()).expand(n, 3)
+
+    def never(rows):
+        raise AssertionError("a ray through learned cells took the plain free flight")
+
+    inf = torch.full((n,), float("inf"), dtype=F64)
+    flight = guided_flight(walk, origins, directions, inf, never, "delta", generator)
+    t_in = (-1.0 - origins[0, 0]) / directions[0, 0]
+    length = 2.0 / float(directions[0, 0])
+    sigma_t = sigma_a + sigma_s
+    w = flight.weight[:, 0]
+    passed = torch.where(flight.event == PASSED, w, 0.0)
+    assert abs(float(passed.mean()) - math.exp(-sigma_t * length)) < 4.0 * float(
+        passed.std() / math.sqrt(n)
+    )
+
+    def f(s):  # a test function of the distance into the box
+        return 1.0 + torch.cos(3.0 * s)
+
+    s = torch.where(flight.event == SCATTERED, flight.t - t_in, 0.0)
+    scattered = torch.where(flight.event == SCATTERED, w * f(s), 0.0)
+    grid = torch.linspace(0.0, length, 200_001, dtype=F64)
+    integrand = torch.exp(-sigma_t * grid) * sigma_s * f(grid)
+    exact = float(torch.trapezoid(integrand, grid))
+    assert abs(float(scattered.mean()) - exact) < 4.0 * float(scattered.std() / math.sqrt(n))
+    assert walk.distance_flights == n
+
+
+def test_guided_distances_refuse_emissive_media():
+    medium = HomogeneousMedium(0.5, 0.5, emission=(1.0, 0.5, 0.2), bbox=((-1, -1, -1), (1, 1, 1)))
+    with pytest.raises(ValueError, match=r"guiding\.distance needs media without emission"):
+        GuidedWalk(Scene(media=[medium]), Guiding(distance=True))
+    GuidedWalk(Scene(media=[medium]), Guiding())  # the other components do not mind

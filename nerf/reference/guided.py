@@ -32,11 +32,17 @@ class GuidedWalk:
     def __init__(self, scene, options: Guiding) -> None:
         self.options = options
         self.scene = scene
+        if options.distance and any(m.emits() for m in scene.media):
+            raise ValueError(
+                "guiding.distance needs media without emission (homogeneous or grid media; "
+                "its estimator does not collect emission)"
+            )
         self.cache = RadianceCache(scene.bbox[0], scene.bbox[1], options)
         self.training = True
         self.estimate: torch.Tensor | None = None
         self.splits = 0
         self.killed = 0
+        self.distance_flights = 0
         self._begin_batch(0)
 
     # -- batch bookkeeping ----------------------------------------------------------------------
@@ -58,10 +64,11 @@ class GuidedWalk:
             radiance.index_add_(0, parents, radiance[start : start + parents.numel()].clone())
         if self.training and self._vertices:
             vertices = (torch.cat(v) for v in zip(*self._vertices, strict=True))
-            rows, points, bins, beta, snapshot = vertices
+            rows, points, bins, beta, snapshot, direct = vertices
             gathered = (channel_sum(radiance[rows]) - snapshot).clamp_min(0.0)
-            values = gathered / beta.clamp_min(1e-300)
-            self.cache.record(points, bins, torch.where(beta > 0, values, 0.0))
+            values = torch.where(beta > 0, gathered / beta.clamp_min(1e-300), 0.0)
+            self.cache.record(points, bins, values)
+            self.cache.record_scattered(points, direct + values)
         return radiance[: self.rows]
 
     def end_round(self, last_training_round: bool) -> None:
@@ -108,11 +115,13 @@ class GuidedWalk:
 
     # -- records --------------------------------------------------------------------------------
 
-    def note_vertex(self, rows, points, wi, beta, snapshot) -> None:
+    def note_vertex(self, rows, points, wi, beta, snapshot, direct) -> None:
         """A medium vertex: its row, position and sampled direction, the throughput after it
-        (summed over channels) and its row's radiance (summed) so far."""
+        (summed over channels), its row's radiance (summed) so far and its next-event estimate
+        per unit throughput (summed; for the in-scattered radiance the distance guide learns)."""
         if self.training:
-            self._vertices.append((rows, points, self.cache.bin_of(wi), beta, snapshot))
+            bins = self.cache.bin_of(wi)
+            self._vertices.append((rows, points, bins, beta, snapshot, direct))
 
     # -- Russian roulette and splitting ---------------------------------------------------------
 

@@ -61,6 +61,16 @@ class Guiding:
     """Guided direction sampling at medium scattering vertices (resampled phase samples)."""
     roulette: bool = True
     """Guided Russian roulette and splitting (weight window around the pixel estimate)."""
+    distance: bool = False
+    """Guided distance sampling: free-flight distances drawn from the product of an approximate
+    transmittance and the cache's in-scattered radiance along the ray
+    (:mod:`nerf.reference.guided_distance`; media without emission). Off by default: measured
+    not to pay on the study's scenes (README, "Volume path guiding")."""
+    segments: int = 16
+    """Piecewise-constant segments of the guided distance proposal along a ray's media interval."""
+    distance_mix: float = 0.5
+    """Share of the guided distance proposal that follows the approximate transmittance alone
+    (the free-flight density of delta tracking), for robustness where the cache is wrong."""
     cells: int = 16
     """Cells per axis of the finest level of the spatial pyramid over the scene box."""
     cos_bins: int = 4
@@ -93,6 +103,8 @@ class Guiding:
             ("cos_bins", self.cos_bins >= 1, ">= 1"),
             ("phi_bins", self.phi_bins >= 1, ">= 1"),
             ("candidates", self.candidates >= 1, ">= 1"),
+            ("segments", self.segments >= 1, ">= 1"),
+            ("distance_mix", 0.0 <= self.distance_mix <= 1.0, "in [0, 1]"),
             ("prior_vertices", self.prior_vertices > 0.0, "> 0"),
             ("min_vertices", self.min_vertices >= 1, ">= 1"),
             ("training_fraction", 0.0 < self.training_fraction < 1.0, "in (0, 1)"),
@@ -166,6 +178,10 @@ class RadianceCache:
         self.learned = torch.zeros(self.n_cells, dtype=torch.bool)
         self.probability = torch.full((self.n_cells, self.n_bins), 1.0 / self.n_bins, dtype=_F64)
         self.radiance = torch.zeros(self.n_cells, self.n_bins, dtype=_F64)
+        # In-scattered radiance per cell (direct light included): the distance proposal's guide.
+        self.scatter_sums = torch.zeros(self.n_cells, dtype=_F64)
+        self.scatter_counts = torch.zeros(self.n_cells, dtype=_F64)
+        self.scattered = torch.zeros(self.n_cells, dtype=_F64)
         every = torch.arange(self.n_bins)
         self.centres = self.direction_in_bin(every, torch.full((self.n_bins, 2), 0.5, dtype=_F64))
 
@@ -217,6 +233,17 @@ class RadianceCache:
             self.counts.index_add_(0, cells * self.n_bins + bins, ones)
             self.vertices.index_add_(0, cells, ones)
 
+    def record_scattered(self, points: torch.Tensor, values: torch.Tensor) -> None:
+        """Add estimates ``values (N,)`` of the radiance scattered towards the path at medium
+        vertices ``points (N, 3)`` (next-event estimate plus continuation, per unit
+        throughput)."""
+        ok = torch.isfinite(values) & (values >= 0)
+        points, values = points[ok], values[ok]
+        for level in range(len(self.levels)):
+            cells = self._cells_on(level, points)
+            self.scatter_sums.index_add_(0, cells, values)
+            self.scatter_counts.index_add_(0, cells, torch.ones_like(values))
+
     def refit(self) -> None:
         """Build the radiance table and the normalised histograms from everything recorded.
 
@@ -237,6 +264,8 @@ class RadianceCache:
         shape = radiance / radiance.sum(-1, keepdim=True).clamp_min(1e-300)
         uniform = torch.full_like(shape, 1.0 / self.n_bins)
         self.probability = torch.where(self.learned[:, None], shape, uniform)
+        scattered = self.scatter_sums / self.scatter_counts.clamp_min(1.0)
+        self.scattered = torch.where(self.learned, scattered, 0.0)
 
     def incident_radiance(self, cells: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """The learned mean incident radiance ``(N,)`` of the bins of ``directions``."""

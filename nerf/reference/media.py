@@ -125,6 +125,17 @@ class Medium:
         the medium has no C form and the walks stay in PyTorch."""
         return None
 
+    def emits(self) -> bool:
+        """Whether the medium may emit light (one without a C form is assumed to)."""
+        form = self.native_form()
+        if form is None:
+            return True
+        kind, values, shape, data = form
+        if any(v != 0.0 for v in values[6:9]):
+            return True
+        grid = kind == 2 and shape[5] >= 0
+        return grid and bool((data[..., shape[5] : shape[5] + 3] != 0).any())
+
 
 class HomogeneousMedium(Medium):
     """Constant coefficients inside a box, or inside the ellipsoid inscribed in it.
@@ -297,6 +308,9 @@ class GaussianMixtureMedium(Medium):
 
     def __repr__(self) -> str:
         return f"GaussianMixtureMedium(K={self.centers.shape[0]})"
+
+    def emits(self) -> bool:
+        return bool((self.colors > 0).any()) and bool((self.albedo < 1).any())
 
     def _blobs(self, points: torch.Tensor) -> torch.Tensor:
         """``a_k G_k(x)`` of shape ``(N, K)`` (zero outside the box)."""

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from ..cameras import Rays
 from .guided import GuidedWalk
+from .guided_distance import guided_flight
 from .guiding import Guiding, round_ranges
 from .integrators import (
     RenderResult,
@@ -238,6 +239,7 @@ def _path_trace(
             "learned_cells": int(walk.cache.learned.sum()),
             "splits": walk.splits,
             "roulette_kills": walk.killed,
+            "distance_flights": walk.distance_flights,
         }
         stats["guiding_cache"] = walk.cache
     return RenderResult(
@@ -270,11 +272,23 @@ def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch
         if paths.index.numel() == 0:
             break
         hit = scene.intersect(paths.origin, paths.direction)
-        flight = sample_flight(
-            scene, paths.origin, paths.direction, hit.t,
-            throughput=paths.throughput, hero=paths.hero, mode=settings.tracking,
-            generator=generator, absorption=settings.absorption,
-        )  # fmt: skip
+
+        def free_flight(rows=None, p=paths, t_hit=hit.t):
+            pick = (lambda x: x) if rows is None else (lambda x: None if x is None else x[rows])
+            return sample_flight(
+                scene, pick(p.origin), pick(p.direction), pick(t_hit),
+                throughput=pick(p.throughput), hero=pick(p.hero), mode=settings.tracking,
+                generator=generator, absorption=settings.absorption,
+            )  # fmt: skip
+
+        walk = settings.walk
+        if walk is not None and walk.options.distance and scene.majorant is not None:
+            flight = guided_flight(
+                walk, paths.origin, paths.direction, hit.t, free_flight, settings.tracking,
+                generator,
+            )  # fmt: skip
+        else:
+            flight = free_flight()
         radiance.index_add_(0, paths.index, paths.throughput * flight.emitted)
         paths.throughput = paths.throughput * flight.weight
         passed = flight.event == PASSED
@@ -367,7 +381,9 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
     throughput = sub.throughput * weight[:, None]
     if walk.training:
         snapshot = channel_sum(radiance[sub.index])
-        walk.note_vertex(sub.index, points, wi, channel_sum(throughput), snapshot)
+        walk.note_vertex(
+            sub.index, points, wi, channel_sum(throughput), snapshot, channel_sum(direct)
+        )
     return _Paths(sub.index, points, wi, throughput, pdf, hero)
 
 

@@ -88,15 +88,6 @@ def _medium_form(medium: ref.Medium) -> tuple[int, list[float], Any, Any] | None
     return None
 
 
-def _is_emissive(form) -> bool:
-    kind, values, shape, data = form
-    if any(v != 0.0 for v in values[6:9]):
-        return True
-    if kind == 2 and shape[5] >= 0:
-        return bool((data[..., shape[5] : shape[5] + 3] != 0).any())
-    return False
-
-
 def _boxes_overlap(a: ref.Medium, b: ref.Medium) -> bool:
     lo = torch.maximum(a.bbox_min, b.bbox_min)
     hi = torch.minimum(a.bbox_max, b.bbox_max)
@@ -114,7 +105,7 @@ def unsupported(scene: ref.Scene) -> list[str]:
                 "media)"
             )
             continue
-        if _is_emissive(form):
+        if medium.emits():
             reasons.append(f"volume {k} is emissive (Mitsuba's volpath has no medium emission)")
         if form[0] == 1:
             radii = medium.bbox_max - medium.bbox_min
