@@ -5,7 +5,7 @@
 
 For each scene preset, one camera made for the study (the cloud seen against the sun; the room
 from inside), and each method — unguided (delta tracking), guided directions only, guided
-Russian roulette and splitting only, both — it measures:
+Russian roulette and splitting only, both, guided distances only, all three — it measures:
 
 - **equal samples**: every method at the spp that fills ``--seconds`` for the unguided
   renderer (a short calibration run sets it): relMSE, seconds, and the efficiency gain, the
@@ -18,7 +18,8 @@ relMSE is ``mean((x - ref)^2 / (ref^2 + 0.01))`` over pixels and channels (Müll
 denominator). The reference is the unguided renderer at ``--reference-spp`` with another seed;
 its own expected relMSE (from its standard errors) is reported beside it, and subtracted from
 nothing: a figure near it means "as good as the reference can tell". Guided distance sampling
-(the paper's third component) is not built; the table says so.
+(the paper's third component, ``Guiding(distance=True)``) is measured alone and with the other
+two.
 
 Writes ``OUT/guiding.json`` (figures, settings, versions), ``OUT/guiding.md`` (the tables) and per
 scene ``OUT/<scene>.png``: unguided | guided | reference | error of each at equal time. The
@@ -56,6 +57,8 @@ METHODS = {
     "guided directions": Guiding(roulette=False),
     "guided roulette + splitting": Guiding(directional=False),
     "guided (both)": Guiding(),
+    "guided distances": Guiding(directional=False, roulette=False, distance=True),
+    "guided (all three)": Guiding(distance=True),
 }
 
 
@@ -174,7 +177,7 @@ def markdown(results) -> str:
                 f"{s['efficiency_gain']:.2f}x | {t['spp']} | {t['seconds']:.1f} | "
                 f"{t['rel_mse']:.4g} | {t['gain']:.2f}x | {t['training_seconds']:.1f} |"
             )
-        lines += ["| guided distance sampling | not built | | | | | | | |", ""]
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 

@@ -317,7 +317,7 @@ def test_guided_distances_are_unbiased_for_any_cache():
         raise AssertionError("a ray through learned cells took the plain free flight")
 
     inf = torch.full((n,), float("inf"), dtype=F64)
-    flight = guided_flight(walk, origins, directions, inf, never, "delta", generator)
+    flight = guided_flight(walk, origins, directions, inf, never, generator)
     t_in = (-1.0 - origins[0, 0]) / directions[0, 0]
     length = 2.0 / float(directions[0, 0])
     sigma_t = sigma_a + sigma_s
@@ -344,3 +344,16 @@ def test_guided_distances_refuse_emissive_media():
     with pytest.raises(ValueError, match=r"guiding\.distance needs media without emission"):
         GuidedWalk(Scene(media=[medium]), Guiding(distance=True))
     GuidedWalk(Scene(media=[medium]), Guiding())  # the other components do not mind
+
+
+def test_a_scene_file_asking_distance_guiding_of_emissive_volumes_is_refused():
+    from nerf.errors import SceneError
+    from nerf.scene.description import load_scene_description
+
+    with pytest.raises(SceneError, match=r"render\.guiding\.distance needs volumes without"):
+        load_scene_description(
+            "configs/scenes/blob.yaml",
+            overrides=["render.integrator=path", "render.guiding={distance: true}"],
+        )
+    room = load_scene_description("configs/scenes/room.yaml", ["render.guiding={distance: true}"])
+    assert room.render.guiding.distance

@@ -12,15 +12,20 @@ interval, from the coefficients at each piece's midpoint and the cache's in-scat
 (:attr:`RadianceCache.scattered`, the mean of what medium vertices in the cell gathered, next
 event estimation included):
 
-    q_k ~ (1 - mix) T~_k sigma_s,k S_k  +  mix (0.95 T~_k sigma_t,k + 0.05 / K),
+    q_k ~ (1 - mix) T~_k sigma_s,k S_k  +  mix T~_k mu_k,
 
-each term normalised over the pieces, ``T~`` the transmittance of the midpoint rule and ``mix``
-:attr:`Guiding.distance_mix`; the uniform floor keeps ``q > 0`` wherever the medium could be.
+each term normalised over the pieces, ``T~`` the transmittance of the midpoint rule, ``mu_k``
+the piece's mean majorant and ``mix`` :attr:`Guiding.distance_mix`. The majorant term keeps
+``q > 0`` wherever the medium could be, and ``q`` within a factor of ``sigma_s / mu`` of the
+integrand's density there, which bounds the weights: with the midpoint's ``sigma_t`` in its place
+a piece whose midpoint misses a dense spot of a heterogeneous cloud drew its samples there with a
+tiny ``q`` (weights of ~1000: the study measured relMSE 358 on ``backlit_cloud``).
 The one-sample estimator then passes the interval with probability ``P = clamp(T~(t1), 0.05,
 0.95)`` (weight ``T(t1) / P``) or scatters at ``t ~ q`` (weight ``T(t) sigma_s(t) / ((1 - P)
-q(t))``, per RGB channel), with ``T`` exact where the media have closed forms (else ratio
-tracking's unbiased estimate) and ``sigma_s`` exact at ``t``: unbiased for any cache, however
-wrong. Emission is not estimated, so
+q(t))``, per RGB channel), with ``T`` exact where the media have closed forms, else residual
+ratio tracking's unbiased estimate (decomposition: the minorant's part analytically; plain ratio
+tracking against a tight majorant is nearly binary and gave 7x the variance in ``room``), and
+``sigma_s`` exact at ``t``: unbiased for any cache, however wrong. Emission is not estimated, so
 the scene's media must not emit (checked by :class:`~nerf.reference.guided.GuidedWalk`).
 
 Rays whose interval crosses no learned cell take the renderer's own free flight.
@@ -37,25 +42,31 @@ from .vectors import channel_mean
 __all__ = ["guided_flight"]
 
 _F64 = torch.float64
-_FLOOR = 0.05  # the uniform share inside the transmittance-only proposal
 _PASS = (0.05, 0.95)  # bounds of the probability of passing the interval
 
 
-def _proposal(scene, cache, options, points, cells, length):
+def _proposal(scene, cache, options, rays, t0, length, points, cells):
     """``(q (m, K) piece probabilities, T~(t1) (m,))`` of the rows' distance proposals from
     their pieces' midpoints ``points (m, K, 3)`` and cache cells ``(m, K)``."""
     m, k = cells.shape
     coefficients = scene.medium_coefficients(points.reshape(-1, 3))
     sigma_t = channel_mean(coefficients.sigma_t).reshape(m, k)
     sigma_s = channel_mean(coefficients.sigma_s).reshape(m, k)
-    depth = sigma_t * (length / k)[:, None]
+    dt = length / k
+    depth = sigma_t * dt[:, None]
     trans = torch.exp(-(torch.cumsum(depth, -1) - 0.5 * depth))
+    # The majorant's mean over each piece: it bounds sigma_t everywhere in the piece (up to the
+    # majorant's own variation there), where the midpoint's sigma_t can miss a dense spot.
+    start = (t0[:, None] + dt[:, None] * torch.arange(k, dtype=_F64)[None]).reshape(-1)
+    origins, directions = (x.repeat_interleave(k, 0) for x in rays)
+    end = start + dt.repeat_interleave(k)
+    mu_depth = scene.majorant.optical_depth(origins, directions, start, end).reshape(m, k)
 
     def normalised(w):
         total = w.sum(-1, keepdim=True)
         return torch.where(total > 0, w / total.clamp_min(1e-300), 1.0 / k)
 
-    plain = (1.0 - _FLOOR) * normalised(trans * sigma_t) + _FLOOR / k
+    plain = normalised(trans * mu_depth)
     guided = trans * sigma_s * cache.scattered[cells]
     has_guide = (guided.sum(-1) > 0)[:, None]
     mix = options.distance_mix
@@ -63,7 +74,7 @@ def _proposal(scene, cache, options, points, cells, length):
     return q, torch.exp(-depth.sum(-1))
 
 
-def guided_flight(walk, origins, directions, t_surface, free_flight, tracking, generator) -> Flight:
+def guided_flight(walk, origins, directions, t_surface, free_flight, generator) -> Flight:
     """The flights of rays ``(N, 3)`` towards ``t_surface (N,)``: guided where the interval
     crosses a learned cell, ``free_flight(rows) -> Flight`` (the renderer's own) elsewhere."""
     scene, cache, options = walk.scene, walk.cache, walk.options
@@ -91,7 +102,7 @@ def guided_flight(walk, origins, directions, t_surface, free_flight, tracking, g
         return Flight(t, event, weight, emitted, phase_weights)
     walk.distance_flights += rows.numel()
     o, d, a, span = origins[rows], directions[rows], t0[rows], length[rows]
-    q, trans_end = _proposal(scene, cache, options, points[rows], cells[rows], span)
+    q, trans_end = _proposal(scene, cache, options, (o, d), a, span, points[rows], cells[rows])
     m, k = q.shape
     p_pass = trans_end.clamp(*_PASS)
     u = torch.rand(m, 3, dtype=_F64, generator=generator)
@@ -106,7 +117,7 @@ def guided_flight(walk, origins, directions, t_surface, free_flight, tracking, g
         tau = scene.optical_depth(o, d, torch.zeros_like(t_end), t_end[:, None])[:, 0]
         trans = torch.exp(-tau)
     else:
-        trans = transmittance(scene, o, d, t_end, mode=tracking, generator=generator)
+        trans = transmittance(scene, o, d, t_end, mode="decomposition", generator=generator)
     w = trans / p_pass[:, None]
     sel = torch.nonzero(scatter).squeeze(1)
     if sel.numel():

@@ -284,9 +284,8 @@ def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch
         walk = settings.walk
         if walk is not None and walk.options.distance and scene.majorant is not None:
             flight = guided_flight(
-                walk, paths.origin, paths.direction, hit.t, free_flight, settings.tracking,
-                generator,
-            )  # fmt: skip
+                walk, paths.origin, paths.direction, hit.t, free_flight, generator
+            )
         else:
             flight = free_flight()
         radiance.index_add_(0, paths.index, paths.throughput * flight.emitted)

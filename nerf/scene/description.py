@@ -231,6 +231,18 @@ class SceneDescription:
             )
         if not self.volumes and not self.surfaces:
             raise ValueError("the scene has no volumes and no surfaces")
+        guiding = self.render.guiding
+        if guiding is not None and guiding.distance:
+            emissive = [
+                k
+                for k, v in enumerate(self.volumes)
+                if (any(v.emission) if hasattr(v, "emission") else v.emission_scale > 0)
+            ]
+            if emissive:
+                raise ValueError(
+                    f"render.guiding.distance needs volumes without emission; volume(s) "
+                    f"{emissive} emit (set their emission to 0, or distance: false)"
+                )
         if self.render.integrator == "emission_absorption" and self.surfaces:
             raise ValueError(
                 "render.integrator 'emission_absorption' renders media only; scenes with "
