@@ -197,20 +197,6 @@ def test_the_sensor_sends_our_pixel_rays():
         backend.sensor_dict(mi, Intrinsics(30.0, 31.0, 20.0, 15.0, 40, 30), c2w, 1)  # fmt: skip
 
 
-def _agree(ours, theirs):
-    """Per-pixel agreement of two ``(mean, standard error)`` ``(H, W, 3)`` radiance images
-    (the criteria of tests/test_reference_mitsuba.py)."""
-    scale = (ours[1] ** 2 + theirs[1] ** 2).sqrt()
-    noisy = scale > 1e-6
-    difference = ours[0] - theirs[0]
-    z = difference[noisy] / scale[noisy]
-    assert z.numel() > 300
-    image_z = difference.sum((0, 1)) / (scale**2).sum((0, 1)).sqrt()
-    assert bool((image_z.abs() < 4.0).all()), image_z
-    assert float((z.abs() > 3.0).double().mean()) < 0.02
-    assert 0.8 < float(z.std()) < 1.25
-
-
 def _both(scene, intrinsics, pose, spp: int, max_depth: int, tolerance: float = 1e-4):
     """The radiance of one view, environment included and unclamped (each pixel's estimate
     as it is, so noise cannot bias a clamped mean), by both renderers: ``path_trace``, every
@@ -237,25 +223,19 @@ def _preset_view(description, split: str = "test", view: int = 0):
     return views.intrinsics, views.poses[view]
 
 
-@needs_mitsuba
-@pytest.mark.slow
-def test_views_agree_with_the_reference_on_media_and_surfaces():
+def _media_and_surfaces():
+    """A chromatic-albedo grid medium beside checkered, glossy and emissive surfaces."""
     description = resolve(parse_scene_description(_mixed(backend="reference"), "mixed.yaml"))
-    built = build_scene(description)
-    _agree(*_both(built.scene, *_preset_view(description), spp=256, max_depth=4))
+    return build_scene(description).scene, *_preset_view(description), 4
 
 
-@needs_mitsuba
-@pytest.mark.slow
-def test_views_agree_with_a_camera_inside_a_medium():
+def _camera_inside_a_medium():
+    """The room preset: the camera's paths start inside the haze."""
     description = resolve(load_scene_description("configs/scenes/room.yaml"), resolution=24)
-    built = build_scene(description)
-    _agree(*_both(built.scene, *_preset_view(description), spp=256, max_depth=8))
+    return build_scene(description).scene, *_preset_view(description), 8
 
 
-@needs_mitsuba
-@pytest.mark.slow
-def test_radiance_agrees_on_a_homogeneous_sphere():
+def _homogeneous_sphere():
     """A chromatic homogeneous sphere (Mitsuba's ``sphere`` shape) under a sun and a sky."""
     medium = ref.HomogeneousMedium(
         (0.2, 0.4, 0.6), (2.0, 1.5, 1.0), g=0.7, bbox=((-0.6,) * 3, (0.6,) * 3), shape="ellipsoid"
@@ -267,7 +247,34 @@ def test_radiance_agrees_on_a_homogeneous_sphere():
     )
     intrinsics = Intrinsics.from_camera_angle_x(math.radians(40.0), 24, 24)
     pose = look_at(torch.tensor([0.0, -3.0, 0.8]), torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]))
-    _agree(*_both(scene, intrinsics, pose, spp=256, max_depth=16))
+    return scene, intrinsics, pose, 16
+
+
+AGREEMENT_CASES = {
+    "media and surfaces": _media_and_surfaces,
+    "camera inside a medium": _camera_inside_a_medium,
+    "homogeneous sphere": _homogeneous_sphere,
+}
+
+
+@needs_mitsuba
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(AGREEMENT_CASES))
+def test_views_agree_with_the_reference_per_pixel(case):
+    """Both renderers' radiance of one view, 24x24 at 256 spp, per pixel within Monte Carlo
+    error (the criteria of tests/test_reference_mitsuba.py)."""
+    scene, intrinsics, pose, max_depth = AGREEMENT_CASES[case]()
+    (ours, ours_error), (theirs, theirs_error) = _both(
+        scene, intrinsics, pose, spp=256, max_depth=max_depth
+    )
+    scale = (ours_error**2 + theirs_error**2).sqrt()
+    noisy = scale > 1e-6
+    z = (ours - theirs)[noisy] / scale[noisy]
+    assert z.numel() > 300  # the scene covers most of the image
+    image_z = (ours - theirs).sum((0, 1)) / (scale**2).sum((0, 1)).sqrt()
+    assert bool((image_z.abs() < 4.0).all()), image_z  # no bias per channel over the image
+    assert float((z.abs() > 3.0).double().mean()) < 0.02
+    assert 0.8 < float(z.std()) < 1.25  # the standard errors are right on both sides
 
 
 @needs_mitsuba

@@ -118,7 +118,7 @@ class GridMedium(Medium):
         grid = rel.reshape(1, 1, 1, n, 3)
         values = F.grid_sample(self._volume, grid, mode="bilinear", align_corners=True)
         values = values.reshape(-1, n).T  # (N, C)
-        values = values * self._inside(points)[:, None]
+        values = values * self.contains(points)[:, None]
         k = self._n_density
         density = values[:, :k].expand(n, 3) if k == 1 else values[:, :k]
         sigma_t = density * (self.density_scale * self.rgb_scale)
@@ -129,7 +129,7 @@ class GridMedium(Medium):
         else:
             albedo = self._albedo.expand(n, 3)
         emission = values[:, offset : offset + 3] if self._emission is None else self._emission
-        emission = emission * self._inside(points)[:, None]
+        emission = emission * self.contains(points)[:, None]
         sigma_s = albedo * sigma_t
         return sigma_t - sigma_s, sigma_s, emission
 
@@ -186,7 +186,7 @@ class GridMedium(Medium):
 
     def sigma_t(self, points: torch.Tensor) -> torch.Tensor:
         """Extinction ``(N, 3)`` alone (one interpolated channel for gray media), 0 outside."""
-        return self._sigma_t_at(points) * self._inside(points)[:, None]
+        return self._sigma_t_at(points) * self.contains(points)[:, None]
 
     def optical_depth(self, origins, directions, t0, t1):
         """Exact ``int_{t0}^{t1} sigma_t ds`` ``(N, M, 3)`` for ``t1 (N, M)`` (see the class).

@@ -116,7 +116,8 @@ class Medium:
         """
         raise NotImplementedError(f"{type(self).__name__} has no closed-form optical depth")
 
-    def _inside(self, points: torch.Tensor) -> torch.Tensor:
+    def contains(self, points: torch.Tensor) -> torch.Tensor:
+        """``(N,)`` whether ``points (N, 3)`` lie in the medium's support (its box here)."""
         return ((points >= self.bbox_min) & (points <= self.bbox_max)).all(-1)
 
     def native_form(self):
@@ -184,9 +185,9 @@ class HomogeneousMedium(Medium):
             f" shape={self.shape!r})"
         )
 
-    def _inside(self, points: torch.Tensor) -> torch.Tensor:
+    def contains(self, points: torch.Tensor) -> torch.Tensor:
         if self.shape == "box":
-            return super()._inside(points)
+            return super().contains(points)
         u = (points - self._center) / self._radii
         return dot(u, u) <= 1.0
 
@@ -199,7 +200,7 @@ class HomogeneousMedium(Medium):
         return (0 if self.shape == "box" else 1), values, None, None
 
     def coefficients(self, points):
-        inside = self._inside(points)[:, None].to(_F64)
+        inside = self.contains(points)[:, None].to(_F64)
         return (
             inside * self._sigma_a,
             inside * self._sigma_s,
@@ -316,7 +317,7 @@ class GaussianMixtureMedium(Medium):
         """``a_k G_k(x)`` of shape ``(N, K)`` (zero outside the box)."""
         d2 = torch.cdist(points, self.centers).square()
         g = self.peaks * torch.exp(-d2 / (2.0 * self.radii**2))
-        return g * self._inside(points)[:, None]
+        return g * self.contains(points)[:, None]
 
     def coefficients(self, points):
         g = self._blobs(points)

@@ -173,17 +173,15 @@ def make_dataset(
             train_spp = max(1, math.ceil(settings_render.spp / pixel_samples))
             eval_spp = max(1, math.ceil(eval_spp / pixel_samples))
         if settings_render.backend == "mitsuba":
-            per_pixel = {"train": settings_render.spp, "val": eval_total, "test": eval_total}
-            renderer = {
-                split: MitsubaViews(
-                    built.scene,
-                    spp=count,
-                    max_depth=settings_render.max_depth,
-                    tolerance=settings_render.tolerance,
-                    name=description.name or "the scene",
-                )
-                for split, count in per_pixel.items()
-            }
+            train = MitsubaViews(
+                built.scene,
+                spp=settings_render.spp,
+                max_depth=settings_render.max_depth,
+                tolerance=settings_render.tolerance,
+                name=description.name or "the scene",
+            )
+            evaluation = train.with_spp(eval_total)  # one translated scene for every split
+            renderer = {"train": train, "val": evaluation, "test": evaluation}
         else:
             renderer = {
                 "train": make_render_fn(built, spp=train_spp),

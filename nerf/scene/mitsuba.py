@@ -37,6 +37,7 @@ their images agree per pixel within Monte Carlo error (``tests/test_scene_mitsub
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib.util
 import math
@@ -373,14 +374,6 @@ def sensor_dict(mi, intrinsics: Intrinsics, c2w, spp: int, medium=None) -> dict:
     return out
 
 
-def _contains(medium: ref.Medium, point: torch.Tensor) -> bool:
-    lo, hi = medium.bbox_min, medium.bbox_max
-    if medium.native_form()[0] == 1:
-        u = (point - 0.5 * (lo + hi)) / (0.5 * (hi - lo))
-        return bool((u * u).sum() < 1.0)
-    return bool(((point > lo) & (point < hi)).all())
-
-
 def _pass_counts(spp: int, passes: int) -> list[int]:
     count = max(1, min(passes, spp))
     return [spp // count + (k < spp % count) for k in range(count)]
@@ -416,10 +409,17 @@ class MitsubaViews:
         check_expressible(scene, name)
         self.scene, self.spp, self.max_depth = scene, int(spp), int(max_depth)
         self.tolerance, self.passes = float(tolerance), int(passes)
-        self._loaded: tuple[int, Any, list] | None = None  # (pid, scene, media)
+        self._loaded: dict[str, Any] = {}  # pid, scene, media: shared by with_spp copies
+
+    def with_spp(self, spp: int) -> MitsubaViews:
+        """The same views at another ``spp``, sharing the translated scene (loaded once per
+        process for all of them)."""
+        other = copy.copy(self)
+        other.spp = int(spp)
+        return other
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_loaded": None}  # Mitsuba objects stay in their process
+        return {**self.__dict__, "_loaded": {}}  # Mitsuba objects stay in their process
 
     def _mitsuba(self):
         """``(mitsuba, loaded scene, media)``, loaded once per process (never across a fork:
@@ -427,14 +427,14 @@ class MitsubaViews:
         import drjit
         import mitsuba as mi
 
-        if self._loaded is None or self._loaded[0] != os.getpid():
+        if self._loaded.get("pid") != os.getpid():
             mi.set_variant(VARIANT)
             drjit.set_thread_count(max(1, torch.get_num_threads()))
             with tempfile.TemporaryDirectory() as folder:
                 scene_dict, media = _scene_dict(mi, self.scene, self.max_depth, Path(folder))
                 loaded = mi.load_dict(scene_dict)
-            self._loaded = (os.getpid(), loaded, media)
-        return mi, self._loaded[1], self._loaded[2]
+            self._loaded.update(pid=os.getpid(), scene=loaded, media=media)
+        return mi, self._loaded["scene"], self._loaded["media"]
 
     def radiance(
         self, intrinsics: Intrinsics, c2w, seed: int
@@ -443,9 +443,8 @@ class MitsubaViews:
         the radiance (environment included) from :meth:`passes` independent renders."""
         mi, loaded, media = self._mitsuba()
         origin = torch.as_tensor(c2w, dtype=torch.float64)[:3, 3]
-        medium = next(
-            (media[k] for k, m in enumerate(self.scene.media) if _contains(m, origin)), None
-        )
+        inside = [k for k, m in enumerate(self.scene.media) if bool(m.contains(origin[None])[0])]
+        medium = media[inside[0]] if inside else None  # media do not overlap (unsupported())
         counts = _pass_counts(self.spp, self.passes)
         sensor = mi.load_dict(sensor_dict(mi, intrinsics, c2w, counts[0], medium))
         images = []
