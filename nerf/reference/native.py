@@ -44,6 +44,7 @@ __all__ = [
     "flights",
     "gradient_noise",
     "grid_primary",
+    "load_library",
     "march",
     "ratio_tracking",
 ]
@@ -52,8 +53,7 @@ SOURCE = Path(__file__).with_name("csrc") / "volume_kernels.c"
 _ABI = 1
 
 _lock = threading.Lock()
-_library: ctypes.CDLL | None = None
-_tried = False
+_libraries: dict[str, ctypes.CDLL | None] = {}  # by stem: loaded, or None after a failure
 _off = 0  # nesting depth of `disabled()`
 
 _P = ctypes.c_void_p
@@ -106,31 +106,38 @@ def _rates(grid, rate: torch.Tensor):
     return struct, max_steps, tensors
 
 
-def _get() -> ctypes.CDLL | None:
-    global _library, _tried
+def load_library(source: Path, stem: str, declare) -> ctypes.CDLL | None:
+    """The compiled ``source`` (built on first use into the kernels' cache as ``stem``, then
+    checked by ``declare(library)``), or ``None`` where it cannot be built, within
+    :func:`disabled` or with ``NERF_NATIVE_REFERENCE=0``. One warning names the reason."""
     if _off:
         return None
-    if _tried:
-        return _library
+    if stem in _libraries:
+        return _libraries[stem]
     with _lock:
-        if not _tried:
+        if stem not in _libraries:
+            library = None
             if os.environ.get("NERF_NATIVE_REFERENCE", "1") != "0":
                 try:
                     with warnings.catch_warnings():  # the build's own (MLP-worded) warnings
                         warnings.simplefilter("ignore")
                         library, _ = build.compile_library(
-                            SOURCE, "volume_kernels", ("-fno-fast-math", "-ffp-contract=off")
+                            source, stem, ("-fno-fast-math", "-ffp-contract=off")
                         )
-                    _declare(library)
-                    _library = library
+                    declare(library)
                 except build.BuildError as error:
+                    library = None
                     warnings.warn(
-                        f"native volume kernels unavailable ({error}); using PyTorch ops",
+                        f"native {stem.replace('_', ' ')} unavailable ({error}); using PyTorch ops",
                         RuntimeWarning,
                         stacklevel=4,
                     )
-            _tried = True
-    return _library
+            _libraries[stem] = library
+    return _libraries[stem]
+
+
+def _get() -> ctypes.CDLL | None:
+    return load_library(SOURCE, "volume_kernels", _declare)
 
 
 def available() -> bool:

@@ -37,7 +37,7 @@ from .tracking import (
     sample_flight,
 )
 from .vectors import channel_mean, channel_sum, dot
-from .vertices import direct_light, power_heuristic, surface_albedo, surface_eval, surface_sample
+from .vertices import direct_light, power_heuristic, shadow_rays, surface_vertex
 
 __all__ = ["path_trace", "primary_pass"]
 
@@ -365,12 +365,12 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
     walk = settings.walk
     cells = None if walk is None else walk.cache.cell_of(points)
 
-    def phase_eval(r, wi):
-        p = scene.phase_eval(weights[r], wo[r], wi)
+    def phase_eval(wi):
+        p = scene.phase_eval(weights, wo, wi)
         return p[:, None].expand(-1, 3), p
 
     hero = sub.hero
-    direct = direct_light(scene, points, None, phase_eval, hero, settings)
+    direct = direct_light(scene, points, phase_eval, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
     if walk is None:
         u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
@@ -389,25 +389,21 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
 def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) -> _Paths:
     """NEE and BSDF sampling at surface hits ``rows``; returns their continued paths."""
     sub = paths.select(rows)
-    points = sub.origin + hit.t[rows, None] * sub.direction
-    wo = -sub.direction
-    normal = hit.normal[rows]
-    normal = normal * torch.where(dot(normal, wo) >= 0, 1.0, -1.0)[:, None]
-    surface = hit.surface[rows]
-    albedo = surface_albedo(scene, surface, points, normal)
-
-    def bsdf_eval(r, wi):
-        f, pdf = surface_eval(scene, surface[r], wo[r], wi, normal[r], points[r], albedo[r])
-        cos = dot(wi, normal[r]).clamp_min(0.0)
-        return f * cos[:, None], pdf
-
-    direct = direct_light(scene, points, normal, bsdf_eval, sub.hero, settings)
-    radiance.index_add_(0, sub.index, sub.throughput * direct)
-    u = torch.rand(rows.numel(), 3, dtype=_F64, generator=settings.generator)
-    wi, weight, pdf = surface_sample(scene, surface, wo, normal, points, u, albedo)
+    u = torch.rand(rows.numel(), 7, dtype=_F64, generator=settings.generator)
+    vertex = surface_vertex(
+        scene, sub.origin, sub.direction, hit.t[rows], hit.normal[rows], hit.surface[rows], u,
+        settings.eps,
+    )  # fmt: skip
+    if scene.light_groups():
+        direct = shadow_rays(
+            scene, vertex.shadow_origin, vertex.shadow_direction, vertex.shadow_distance,
+            vertex.contribution, settings,
+        )  # fmt: skip
+        radiance.index_add_(0, sub.index, sub.throughput * direct)
     return _Paths(
-        sub.index, points + settings.eps * normal, wi, sub.throughput * weight, pdf, sub.hero
-    )
+        sub.index, vertex.next_origin, vertex.next_direction, sub.throughput * vertex.next_weight,
+        vertex.next_pdf, sub.hero,
+    )  # fmt: skip
 
 
 def primary_pass(scene: Scene, o: torch.Tensor, d: torch.Tensor, tol: float = 1e-4):

@@ -1,0 +1,287 @@
+/* Native surface vertices of the reference path tracer (float64, one path per iteration).
+ *
+ * The Python side is nerf/reference/native_surfaces.py. nerf_surface_vertex computes for each
+ * surface hit what nerf.reference.vertices.surface_vertex computes in PyTorch from the same
+ * seven uniform numbers (tests/test_reference_native_surfaces.py holds them to it):
+ *
+ *   - the shading frame: the hit point, the geometric normal flipped to the side of wo;
+ *   - next-event estimation: one light group chosen uniformly by u[0], a point, directional,
+ *     environment or area-light sample from u[1..3], the BSDF times the cosine there and the
+ *     power-heuristic MIS weight; what it returns is the unoccluded contribution and the shadow
+ *     ray (occlusion and the media's transmittance stay with the caller: Embree and the volume
+ *     kernels);
+ *   - BSDF sampling from u[4..6]: the Lambertian + GGX blend of nerf.reference.surfaces, its
+ *     weight f cos / pdf and pdf, and the continuation ray's origin.
+ *
+ * In PyTorch a vertex is about two hundred small tensor operations on every live path; here it
+ * is one pass of scalar arithmetic. Compiled without -ffast-math and without contractions.
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#define NERF_SURFACE_ABI 1
+#define PI 3.14159265358979323846
+
+enum { LIGHT_POINT = 0, LIGHT_DIRECTIONAL = 1, LIGHT_ENVIRONMENT = 2, LIGHT_AREA = 3 };
+
+int64_t nerf_surface_abi(void) { return NERF_SURFACE_ABI; }
+
+/* The light groups of a scene, in Scene.light_groups() order (native_surfaces.py's _Lights
+ * mirrors it). Group g has kind[g] and six parameters param[6g..6g+5]: a point light's position
+ * and intensity, a directional light's direction towards the light and irradiance, the
+ * environment's top and bottom radiance (unused for area lights). The area lights: n_area
+ * triangles (9 doubles each), their area cdf, unit normals, emission and total area. */
+typedef struct {
+    int64_t n_groups;
+    const int64_t *kind;
+    const double *param;
+    int64_t n_area;
+    const double *triangles;
+    const double *cdf;
+    const double *normals;
+    const double *emission;
+    double total_area;
+} Lights;
+
+/* The materials: per surface index the GGX weight s (0: Lambertian) and GGX alpha, and the
+ * constant albedos (rows of textured surfaces are read from the per-hit albedo instead). */
+typedef struct {
+    const double *specular;
+    const double *alpha;
+    const double *albedo;
+} Materials;
+
+static inline double dot3(const double *a, const double *b)
+{
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+static inline double power_heuristic(double a, double b)
+{
+    double a2 = a * a, b2 = b * b;
+    return a2 + b2 > 0.0 ? a2 / fmax(a2 + b2, 1e-300) : 1.0;
+}
+
+/* phase.frame_from_axis: Duff et al. 2017. */
+static inline void frame(const double *n, double *s, double *t)
+{
+    double sign = n[2] >= 0.0 ? 1.0 : -1.0;
+    double a = -1.0 / (sign + n[2]);
+    double b = n[0] * n[1] * a;
+    s[0] = 1.0 + sign * n[0] * n[0] * a;
+    s[1] = sign * b;
+    s[2] = -sign * n[0];
+    t[0] = b;
+    t[1] = sign + n[1] * n[1] * a;
+    t[2] = -n[1];
+}
+
+/* surfaces._specular_probability */
+static inline double specular_probability(const double *albedo, double specular)
+{
+    if (!(specular > 0.0))
+        return 0.0;
+    double mean = (albedo[0] + albedo[1] + albedo[2]) / 3.0;
+    return specular / fmax(specular + (1.0 - specular) * mean, 1e-300);
+}
+
+/* surfaces._ggx: D G2 / (4 cos_o cos_i) and the half-vector sampler's pdf of wi. */
+static inline void ggx(const double *n, const double *wo, const double *wi, double alpha,
+                       double *value, double *pdf)
+{
+    double a2 = alpha * alpha;
+    double h[3] = {wo[0] + wi[0], wo[1] + wi[1], wo[2] + wi[2]};
+    double norm = fmax(sqrt(dot3(h, h)), 1e-12);
+    h[0] /= norm;
+    h[1] /= norm;
+    h[2] /= norm;
+    double cos_h = fmax(dot3(h, n), 0.0);
+    double cos_o = fmax(dot3(wo, n), 1e-9), cos_i = fmax(dot3(wi, n), 1e-9);
+    double q = (cos_h * cos_h) * (a2 - 1.0) + 1.0;
+    double d = a2 / (PI * (q * q));
+    double tan2_o = fmax(1.0 - cos_o * cos_o, 0.0) / (cos_o * cos_o);
+    double tan2_i = fmax(1.0 - cos_i * cos_i, 0.0) / (cos_i * cos_i);
+    double lam_o = 0.5 * (-1.0 + sqrt(1.0 + a2 * tan2_o));
+    double lam_i = 0.5 * (-1.0 + sqrt(1.0 + a2 * tan2_i));
+    double g2 = 1.0 / (1.0 + lam_o + lam_i);
+    *value = d * g2 / (4.0 * cos_o * cos_i);
+    *pdf = d * cos_h / (4.0 * fmax(fabs(dot3(wo, h)), 1e-12));
+}
+
+/* surfaces.lobes_eval for one row: f (3) and the pdf of wi. */
+static inline double lobes_eval(const double *wo, const double *wi, const double *n,
+                                const double *albedo, double specular, double alpha, double *f)
+{
+    double cos_i = dot3(wi, n);
+    int upper = cos_i > 0.0 && dot3(wo, n) > 0.0;
+    double p_spec = specular_probability(albedo, specular);
+    double pdf = (1.0 - p_spec) * fmax(cos_i, 0.0) / PI;
+    for (int c = 0; c < 3; ++c)
+        f[c] = albedo[c] / PI;
+    if (specular > 0.0) {
+        double spec, spec_pdf;
+        ggx(n, wo, wi, alpha, &spec, &spec_pdf);
+        for (int c = 0; c < 3; ++c)
+            f[c] = (1.0 - specular) * f[c] + specular * spec;
+        pdf = pdf + p_spec * spec_pdf;
+    }
+    if (!upper) {
+        f[0] = f[1] = f[2] = 0.0;
+        pdf = 0.0;
+    }
+    return pdf;
+}
+
+/* surfaces.lobes_sample for one row from u (3): wi, weight f cos / pdf; returns the pdf. */
+static inline double lobes_sample(const double *wo, const double *n, const double *u,
+                                  const double *albedo, double specular, double alpha,
+                                  double *wi, double *weight)
+{
+    double s[3], t[3];
+    frame(n, s, t);
+    double p_spec = specular_probability(albedo, specular);
+    double phi = 2.0 * PI * u[1], cos_phi = cos(phi), sin_phi = sin(phi);
+    if (u[2] < p_spec) {
+        double a2 = alpha * alpha;
+        double cos2 = (1.0 - u[0]) / (1.0 + (a2 - 1.0) * u[0]);
+        double sin_h = sqrt(fmax(1.0 - cos2, 0.0)), cos_h = sqrt(cos2);
+        double h[3];
+        for (int k = 0; k < 3; ++k)
+            h[k] = (sin_h * cos_phi) * s[k] + (sin_h * sin_phi) * t[k] + cos_h * n[k];
+        double wo_h = dot3(wo, h);
+        for (int k = 0; k < 3; ++k)
+            wi[k] = 2.0 * wo_h * h[k] - wo[k];
+    } else {
+        double r = sqrt(u[0]), z = sqrt(fmax(1.0 - u[0], 0.0));
+        for (int k = 0; k < 3; ++k)
+            wi[k] = (r * cos_phi) * s[k] + (r * sin_phi) * t[k] + z * n[k];
+    }
+    double f[3];
+    double pdf = lobes_eval(wo, wi, n, albedo, specular, alpha, f);
+    double cos_i = fmax(dot3(wi, n), 0.0);
+    for (int c = 0; c < 3; ++c)
+        weight[c] = pdf > 0.0 ? f[c] * (cos_i / fmax(pdf, 1e-300)) : 0.0;
+    return pdf;
+}
+
+/* The light sample of group g seen from p with u (3): wi, distance, value = radiance / pdf (the
+ * irradiance for delta lights); returns the solid-angle pdf (0 for delta lights). */
+static double sample_light(const Lights *lights, int64_t g, const double *p, const double *u,
+                           double *wi, double *distance, double *value)
+{
+    const double *q = lights->param + 6 * g;
+    switch (lights->kind[g]) {
+    case LIGHT_POINT: {
+        double offset[3] = {q[0] - p[0], q[1] - p[1], q[2] - p[2]};
+        double dist = fmax(sqrt(dot3(offset, offset)), 1e-12);
+        for (int k = 0; k < 3; ++k) {
+            wi[k] = offset[k] / dist;
+            value[k] = q[3 + k] / (dist * dist);
+        }
+        *distance = dist;
+        return 0.0;
+    }
+    case LIGHT_DIRECTIONAL:
+        for (int k = 0; k < 3; ++k) {
+            wi[k] = q[k];
+            value[k] = q[3 + k];
+        }
+        *distance = INFINITY;
+        return 0.0;
+    case LIGHT_ENVIRONMENT: {
+        double z = 1.0 - 2.0 * u[0];
+        double r = sqrt(fmax(1.0 - z * z, 0.0)), phi = 2.0 * PI * u[1];
+        wi[0] = r * cos(phi);
+        wi[1] = r * sin(phi);
+        wi[2] = z;
+        double pdf = 1.0 / (4.0 * PI);
+        double mix = fmin(fmax(0.5 * (z + 1.0), 0.0), 1.0);
+        for (int k = 0; k < 3; ++k)
+            value[k] = (q[3 + k] + mix * (q[k] - q[3 + k])) / pdf;
+        *distance = INFINITY;
+        return pdf;
+    }
+    default: { /* LIGHT_AREA: a uniform point on the emitters, torch.searchsorted(right=True) */
+        int64_t lo = 0, hi = lights->n_area;
+        while (lo < hi) { /* the number of cdf entries <= u[0] */
+            int64_t mid = lo + (hi - lo) / 2;
+            if (lights->cdf[mid] <= u[0])
+                lo = mid + 1;
+            else
+                hi = mid;
+        }
+        int64_t face = lo < lights->n_area - 1 ? lo : lights->n_area - 1;
+        double su = sqrt(u[1]), b0 = 1.0 - su, b1 = u[2] * su, b2 = 1.0 - b0 - b1;
+        const double *tri = lights->triangles + 9 * face;
+        double offset[3];
+        for (int k = 0; k < 3; ++k)
+            offset[k] = (b0 * tri[k] + b1 * tri[3 + k] + b2 * tri[6 + k]) - p[k];
+        double dist = fmax(sqrt(dot3(offset, offset)), 1e-12);
+        for (int k = 0; k < 3; ++k)
+            wi[k] = offset[k] / dist;
+        double cos_l = fabs(dot3(lights->normals + 3 * face, wi));
+        double pdf = cos_l > 1e-12 ? dist * dist / (fmax(cos_l, 1e-12) * lights->total_area) : 0.0;
+        for (int k = 0; k < 3; ++k)
+            value[k] = pdf > 0.0 ? lights->emission[3 * face + k] / fmax(pdf, 1e-300) : 0.0;
+        *distance = dist;
+        return pdf;
+    }
+    }
+}
+
+/* n surface hits: rays (origin, direction) reaching distance t on a face with geometric normal
+ * normal, of surface surface[i]; albedo: per-hit reflectance (NULL: the materials' constants);
+ * u: 7 uniforms per hit; eps: the offset along the shading normal of both new rays.
+ *
+ * Outputs per hit: shadow_origin, shadow_direction (3), shadow_distance (inf for lights at
+ * infinity) and contribution (3): f cos value / p_select times the MIS weight, to be multiplied
+ * by the visibility and the throughput; next_origin, next_direction (3), next_weight (3) and
+ * next_pdf of the sampled continuation. */
+void nerf_surface_vertex(int64_t n, const double *origin, const double *direction,
+                         const double *t_hit, const double *normal, const int64_t *surface,
+                         const double *albedo, const double *u, double eps,
+                         const Materials *materials, const Lights *lights, double *shadow_origin,
+                         double *shadow_direction, double *shadow_distance, double *contribution,
+                         double *next_origin, double *next_direction, double *next_weight,
+                         double *next_pdf)
+{
+#pragma omp parallel for schedule(static) if (n > 8192)
+    for (int64_t i = 0; i < n; ++i) {
+        const double *d = direction + 3 * i, *ng = normal + 3 * i, *ui = u + 7 * i;
+        double p[3], wo[3], ns[3];
+        for (int k = 0; k < 3; ++k) {
+            p[k] = origin[3 * i + k] + t_hit[i] * d[k];
+            wo[k] = -d[k];
+        }
+        double side = dot3(ng, wo) >= 0.0 ? 1.0 : -1.0;
+        for (int k = 0; k < 3; ++k)
+            ns[k] = ng[k] * side;
+        const int64_t m = surface[i] < 0 ? 0 : surface[i];
+        const double *rho = albedo != NULL ? albedo + 3 * i : materials->albedo + 3 * m;
+        const double spec = materials->specular[m], alpha = materials->alpha[m];
+        double *c = contribution + 3 * i;
+        c[0] = c[1] = c[2] = 0.0;
+        shadow_distance[i] = 0.0;
+        for (int k = 0; k < 3; ++k) {
+            shadow_origin[3 * i + k] = p[k] + eps * ns[k];
+            shadow_direction[3 * i + k] = 0.0;
+        }
+        if (lights->n_groups > 0) {
+            int64_t g = (int64_t)(ui[0] * (double)lights->n_groups);
+            g = g < lights->n_groups - 1 ? g : lights->n_groups - 1;
+            const double p_select = 1.0 / (double)lights->n_groups;
+            double *wi = shadow_direction + 3 * i, value[3], f[3];
+            double pdf_light = sample_light(lights, g, p, ui + 1, wi, shadow_distance + i, value);
+            double pdf_f = lobes_eval(wo, wi, ns, rho, spec, alpha, f);
+            double cos_i = fmax(dot3(wi, ns), 0.0);
+            double mis = pdf_light > 0.0 ? power_heuristic(p_select * pdf_light, pdf_f) : 1.0;
+            for (int k = 0; k < 3; ++k)
+                c[k] = f[k] * cos_i * value[k] / p_select * mis;
+        }
+        next_pdf[i] = lobes_sample(wo, ns, ui + 4, rho, spec, alpha, next_direction + 3 * i,
+                                   next_weight + 3 * i);
+        for (int k = 0; k < 3; ++k)
+            next_origin[3 * i + k] = p[k] + eps * ns[k];
+    }
+}

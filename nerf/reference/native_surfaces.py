@@ -1,0 +1,146 @@
+"""The reference renderer's native surface vertices: the Python side of ``csrc/surface_kernels.c``.
+
+A surface vertex of the path tracer (the shading frame, one light sample with its BSDF value
+and MIS weight, one BSDF sample) costs PyTorch about two hundred small tensor operations on
+every live path, and on surface scenes that was most of a view's time once Embree had been
+asked for first faces only. :func:`surface_vertex` computes in one compiled pass what
+:func:`nerf.reference.vertices.surface_vertex` computes in PyTorch, from the same uniform
+numbers (``tests/test_reference_native_surfaces.py`` holds the two to each other). Occlusion
+(Embree) and the media's transmittance of the shadow rays stay with the caller.
+
+The library is built on first use like the volume kernels (:func:`nerf.reference.native.
+load_library`), switched off with them (``NERF_NATIVE_REFERENCE=0``,
+:func:`nerf.reference.native.disabled`).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import weakref
+from pathlib import Path
+
+import torch
+
+from . import native
+
+__all__ = ["SOURCE", "available", "surface_vertex"]
+
+SOURCE = Path(__file__).with_name("csrc") / "surface_kernels.c"
+_ABI = 1
+_KINDS = {"PointLight": 0, "DirectionalLight": 1, "EnvironmentLight": 2, "AreaLights": 3}
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+_D = ctypes.c_double
+_F64 = torch.float64
+_packs: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # scene -> its packed structs
+
+
+class _Lights(ctypes.Structure):
+    """The C ``Lights``: the light groups in ``Scene.light_groups()`` order."""
+
+    _fields_ = [
+        ("n_groups", _I),
+        ("kind", _P),
+        ("param", _P),
+        ("n_area", _I),
+        ("triangles", _P),
+        ("cdf", _P),
+        ("normals", _P),
+        ("emission", _P),
+        ("total_area", _D),
+    ]
+
+
+class _Materials(ctypes.Structure):
+    """The C ``Materials``: per-surface lobe parameters and constant albedos."""
+
+    _fields_ = [("specular", _P), ("alpha", _P), ("albedo", _P)]
+
+
+def _declare(library: ctypes.CDLL) -> None:
+    library.nerf_surface_abi.restype = _I
+    library.nerf_surface_abi.argtypes = []
+    if library.nerf_surface_abi() != _ABI:
+        raise native.build.BuildError(f"ABI {library.nerf_surface_abi()} in C but {_ABI} in Python")
+    library.nerf_surface_vertex.restype = None
+    library.nerf_surface_vertex.argtypes = [_I, *[_P] * 7, _D, _P, _P, *[_P] * 8]
+
+
+def _get() -> ctypes.CDLL | None:
+    return native.load_library(SOURCE, "surface_kernels", _declare)
+
+
+def available() -> bool:
+    """Whether the surface kernels are loaded (compiling them on the first call)."""
+    return _get() is not None
+
+
+def _f64(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().to(_F64).contiguous()
+
+
+def _packed(scene):
+    """``(lights, materials, tensors)`` of ``scene``, built once per scene and kept on it (the
+    tensors the structs point to live as long as the scene)."""
+    packed = _packs.get(scene)
+    if packed is not None:
+        return packed
+    groups = scene.light_groups()
+    kind = torch.tensor([_KINDS[type(g).__name__] for g in groups], dtype=torch.int64)
+    param = torch.zeros(max(len(groups), 1), 6, dtype=_F64)
+    for j, light in enumerate(groups):
+        name = type(light).__name__
+        if name == "PointLight":
+            param[j] = torch.cat([light.position, light.intensity])
+        elif name == "DirectionalLight":
+            param[j] = torch.cat([-light.direction, light.irradiance])
+        elif name == "EnvironmentLight":
+            param[j] = torch.cat([light.top, light.bottom])
+    area = scene.area_lights
+    empty = torch.zeros(1, dtype=_F64)
+    if area is not None:
+        area_tensors = [
+            _f64(area.triangles.reshape(-1, 9)), _f64(area.cdf), _f64(area.normals),
+            _f64(area.emission),
+        ]  # fmt: skip
+    else:
+        area_tensors = [empty] * 4
+    tables = [_f64(scene.surface_specular), _f64(scene.surface_alpha), _f64(scene.surface_albedo)]
+    if not tables[0].numel():  # a scene without surfaces has no hits either
+        tables = [empty, empty, torch.zeros(3, dtype=_F64)]
+    tensors = [kind, param, *area_tensors, *tables]
+    lights = _Lights(
+        len(groups), kind.data_ptr(), param.data_ptr(),
+        0 if area is None else int(area.triangles.shape[0]),
+        *(t.data_ptr() for t in area_tensors),
+        0.0 if area is None else float(area.total_area),
+    )  # fmt: skip
+    materials = _Materials(*(t.data_ptr() for t in tables))
+    packed = (lights, materials, tensors)
+    _packs[scene] = packed
+    return packed
+
+
+def surface_vertex(scene, origin, direction, t, normal, surface, albedo, u, eps: float):
+    """:func:`nerf.reference.vertices.surface_vertex` in compiled code (``normal`` may be the
+    geometric or the shading normal; ``albedo (n, 3)`` the hits' reflectance, or ``None`` for
+    the materials' constants): the fields of a :class:`~nerf.reference.vertices.SurfaceVertex`
+    in their order, or ``None`` where the kernels are not available."""
+    library = _get()
+    if library is None:
+        return None
+    lights, materials, _keep = _packed(scene)
+    n = origin.shape[0]
+    inputs = [_f64(origin), _f64(direction), _f64(t), _f64(normal)]
+    surface = surface.to(torch.int64).contiguous()
+    rho = None if albedo is None else _f64(albedo)
+    uniforms = _f64(u)
+    outputs = [torch.empty(n, k, dtype=_F64) for k in (3, 3, 1, 3, 3, 3, 3, 1)]
+    library.nerf_surface_vertex(
+        n, *(x.data_ptr() for x in inputs), surface.data_ptr(),
+        None if rho is None else rho.data_ptr(), uniforms.data_ptr(), float(eps),
+        ctypes.byref(materials), ctypes.byref(lights), *(x.data_ptr() for x in outputs),
+    )  # fmt: skip
+    shadow_o, shadow_d, shadow_t, contribution, next_o, next_d, weight, pdf = outputs
+    return shadow_o, shadow_d, shadow_t[:, 0], contribution, next_o, next_d, weight, pdf[:, 0]

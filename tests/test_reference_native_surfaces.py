@@ -1,0 +1,153 @@
+"""The native surface vertices (``csrc/surface_kernels.c``) against the PyTorch code they
+replace: from the same uniform numbers, the same light samples, MIS-weighted contributions,
+shadow rays and BSDF samples to rounding, for every light kind and material, on front and back
+faces; and a render that does not depend on which of the two ran beyond Monte Carlo error."""
+
+import math
+
+import pytest
+import torch
+import trimesh
+
+from nerf.cameras import Rays
+from nerf.reference import (
+    DirectionalLight,
+    EnvironmentLight,
+    Material,
+    PointLight,
+    Scene,
+    Surface,
+    native,
+    native_surfaces,
+    path_trace,
+)
+from nerf.reference.vertices import surface_vertex
+
+needs_kernels = pytest.mark.skipif(
+    not native_surfaces.available(), reason="no C compiler for the native surface kernels"
+)
+F64 = torch.float64
+FIELDS = (
+    "shadow_origin", "shadow_direction", "shadow_distance", "contribution",
+    "next_origin", "next_direction", "next_weight", "next_pdf",
+)  # fmt: skip
+
+
+def _checker(points, normals):
+    cell = torch.floor(4.0 * points).sum(-1).remainder(2.0)[:, None]
+    return 0.2 + 0.6 * cell * torch.tensor([1.0, 0.6, 0.3], dtype=F64) + 0.05 * normals.abs()
+
+
+def _scene(lights=True, environment=True):
+    """Diffuse, glossy (two roughnesses), textured and emissive meshes under a point light, a
+    sun and a gradient sky: every material and light group the kernel reads."""
+    ground = trimesh.creation.box(extents=(4.0, 4.0, 0.1))
+    ground.apply_translation((0.0, 0.0, -0.05))
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    ball.apply_translation((0.6, 0.0, 0.5))
+    cube = trimesh.creation.box(extents=(0.6, 0.6, 0.6))
+    cube.apply_translation((-0.6, 0.3, 0.3))
+    cone = trimesh.creation.cone(radius=0.3, height=0.7)
+    cone.apply_translation((0.0, -0.8, 0.0))
+    lamp = trimesh.creation.box(extents=(0.5, 0.5, 0.05))
+    lamp.apply_translation((0.0, 0.0, 2.0))
+    surfaces = [
+        Surface(ground, Material("diffuse", albedo=_checker)),
+        Surface(ball, Material("glossy", albedo=(0.8, 0.3, 0.2), specular=0.6, roughness=0.3)),
+        Surface(cube, Material("glossy", albedo=(0.2, 0.5, 0.9), specular=0.2, roughness=0.9)),
+        Surface(cone, Material("diffuse", albedo=(0.7, 0.7, 0.7))),
+        Surface(lamp, Material("diffuse", albedo=(0.5, 0.5, 0.5), emission=(4.0, 3.5, 3.0))),
+    ]
+    point = [PointLight((1.0, 1.5, 1.2), (2.0, 1.8, 1.5)), DirectionalLight((0.3, 0.2, -1.0), 2.0)]
+    sky = EnvironmentLight("gradient", top=(0.6, 0.7, 0.9), bottom=(0.1, 0.1, 0.05))
+    return Scene(
+        surfaces=surfaces if lights else surfaces[:4],
+        lights=point if lights else [],
+        environment=sky if environment else None,
+    )
+
+
+def _hits(scene, n, seed):
+    """Rays from random points around the scene towards random points of it, kept where they
+    hit: front faces and, from inside the closed meshes, back faces."""
+    g = torch.Generator().manual_seed(seed)
+    origin = (torch.rand(n, 3, generator=g, dtype=F64) - 0.5) * torch.tensor([5.0, 5.0, 4.0])
+    origin[:, 2] += 1.5
+    inside = torch.rand(n, generator=g) < 0.1  # some from inside the ball: back faces
+    origin[inside] = torch.tensor([0.6, 0.0, 0.5], dtype=F64)
+    target = (torch.rand(n, 3, generator=g, dtype=F64) - 0.5) * 2.0
+    direction = target - origin
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    hit = scene.intersect(origin, direction)
+    keep = hit.hit
+    u = torch.rand(int(keep.sum()), 7, generator=g, dtype=F64)
+    return (origin[keep], direction[keep], hit.t[keep], hit.normal[keep], hit.surface[keep], u)
+
+
+def _both(scene, rays):
+    with native.disabled():
+        reference = surface_vertex(scene, *rays, 1e-5)
+    return reference, surface_vertex(scene, *rays, 1e-5)
+
+
+@needs_kernels
+@pytest.mark.parametrize("lights,environment", [(True, True), (True, False), (False, True)])
+def test_the_kernel_computes_the_pytorch_vertex_from_the_same_uniforms(lights, environment):
+    scene = _scene(lights, environment)
+    rays = _hits(scene, 40000, seed=3)
+    reference, vertex = _both(scene, rays)
+    surface, u = rays[4], rays[5]
+    assert set(surface.tolist()) == set(range(len(scene.surfaces)))  # every material
+    n_groups = len(scene.light_groups())
+    group = (u[:, 0] * n_groups).long()
+    assert set(group.tolist()) == set(range(n_groups))  # every light group
+    back = (rays[3] * rays[1]).sum(-1) > 0
+    assert 0 < int(back.sum()) < back.numel()  # both sides of faces
+    for name in FIELDS:
+        a, b = getattr(reference, name), getattr(vertex, name)
+        assert a.shape == b.shape, name
+        finite = torch.isfinite(a)
+        assert torch.equal(finite, torch.isfinite(b)), name
+        assert torch.equal(a[~finite], b[~finite]), name
+        scale = a[finite].abs().clamp_min(1.0)
+        relative = (a[finite] - b[finite]).abs() / scale
+        err = float(relative.max()) if relative.numel() else 0.0
+        assert err < 1e-10, (name, err)
+    # The samples are not degenerate: light reaches most vertices, the BSDF weights are
+    # finite and the glossy lobe was taken on some rows.
+    assert float((reference.contribution > 0).any(-1).double().mean()) > 0.3
+    assert bool(torch.isfinite(vertex.next_weight).all())
+    assert float((vertex.next_pdf > 1.0).double().mean()) > 0.01
+
+
+@needs_kernels
+def test_without_lights_the_kernel_samples_only_the_bsdf():
+    scene = _scene(lights=False, environment=False)
+    rays = _hits(scene, 5000, seed=4)
+    reference, vertex = _both(scene, rays)
+    assert float(vertex.contribution.abs().max()) == 0.0
+    assert torch.allclose(vertex.next_direction, reference.next_direction, rtol=0, atol=1e-12)
+    assert torch.allclose(vertex.next_weight, reference.next_weight, rtol=1e-12, atol=1e-12)
+
+
+@needs_kernels
+def test_a_render_agrees_with_the_pytorch_vertices_within_monte_carlo_error():
+    scene = _scene()
+    h = w = 16
+    theta = torch.linspace(-0.35, 0.35, w, dtype=F64)
+    ty, tx = torch.meshgrid(theta, theta, indexing="ij")
+    direction = torch.stack([tx, torch.full_like(tx, 1.0), ty - 0.6], -1)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    origin = torch.tensor([0.0, -3.5, 2.0], dtype=F64).expand(h, w, 3)
+    rays = Rays(origin.contiguous(), direction.contiguous())
+    kwargs = dict(spp=256, max_depth=4, progress=False, num_threads=1)
+    fast = path_trace(scene, rays, seed=1, **kwargs)
+    with native.disabled():
+        slow = path_trace(scene, rays, seed=2, **kwargs)
+    z = (fast.rgb - slow.rgb) / (fast.rgb_error**2 + slow.rgb_error**2).clamp_min(1e-30).sqrt()
+    z = z[(fast.rgb_error > 0) & (slow.rgb_error > 0)]
+    assert z.numel() > 0.8 * 3 * h * w  # pixels that see a surface
+    image_z = float(z.sum() / math.sqrt(z.numel()))
+    assert abs(image_z) < 4.0, image_z
+    assert float((z.abs() > 3).double().mean()) < 0.02
+    assert 0.8 < float(z.std()) < 1.25, float(z.std())
