@@ -57,6 +57,12 @@ class Hit:
     normal: torch.Tensor
     surface: torch.Tensor
 
+    def take(self, rows: torch.Tensor) -> Hit:
+        """The hits of the rays ``rows`` (an index tensor)."""
+        return Hit(
+            self.t[rows], self.hit[rows], self.face[rows], self.normal[rows], self.surface[rows]
+        )
+
 
 class MeshIntersector:
     """All surfaces concatenated into one mesh, with one intersection backend."""

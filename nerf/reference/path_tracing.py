@@ -28,6 +28,7 @@ from .integrators import (
     media_interval,
     torch_threads,
 )
+from .intersect import Hit
 from .scene import Scene
 from .tracking import (
     ABSORPTION_MODES,
@@ -187,6 +188,8 @@ def _path_trace(
     rounds = [(0, n_paths)] if guiding is None else round_ranges(n_paths, guiding)
     bar = tqdm(total=n_paths, unit="path", unit_scale=True, disable=not progress, desc="path_trace")
     vertices, train_seconds = 0, 0.0
+    # Every sample of a ray starts with the same surface hit; so does the primary pass.
+    primary_hit = None if scene.intersector is None else scene.intersect(o_all, d_all)
     for r, (first, last) in enumerate(rounds):
         final = r == len(rounds) - 1
         keep = final or guiding.combine == "pool"
@@ -198,7 +201,10 @@ def _path_trace(
             ray_id = torch.arange(begin, end) % n_rays
             if walk is not None:
                 walk.begin_batch(end - begin, None if estimate is None else estimate[ray_id])
-            radiance, n_vertices = _trace_batch(scene, o_all[ray_id], d_all[ray_id], settings)
+            first_hit = None if primary_hit is None else primary_hit.take(ray_id)
+            radiance, n_vertices = _trace_batch(
+                scene, o_all[ray_id], d_all[ray_id], settings, first_hit
+            )
             vertices += n_vertices
             if not final:
                 ones = torch.ones(end - begin, dtype=_F64)
@@ -222,7 +228,7 @@ def _path_trace(
     var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
     var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
     stderr = (var / count[:, None]).sqrt()
-    alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol)
+    alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol, primary_hit)
     stats = {
         "seconds": time.perf_counter() - start_time,
         "trace_seconds": trace_seconds,
@@ -252,8 +258,11 @@ def _path_trace(
     )
 
 
-def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch.Tensor, int]:
-    """Trace one batch of paths: their radiance ``(B, 3)`` and the number of vertices."""
+def _trace_batch(
+    scene, origins, directions, settings: _Settings, first_hit=None
+) -> tuple[torch.Tensor, int]:
+    """Trace one batch of paths: their radiance ``(B, 3)`` and the number of vertices
+    (``first_hit``: the surface hits of the rays as given, when known)."""
     generator, max_depth = settings.generator, settings.max_depth
     b = origins.shape[0]
     radiance = torch.zeros(b, 3, dtype=_F64)
@@ -271,26 +280,16 @@ def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch
     for depth in range(max_depth + 1):
         if paths.index.numel() == 0:
             break
-        hit = scene.intersect(paths.origin, paths.direction)
-
-        def free_flight(rows=None, p=paths, t_hit=hit.t):
-            pick = (lambda x: x) if rows is None else (lambda x: None if x is None else x[rows])
-            return sample_flight(
-                scene, pick(p.origin), pick(p.direction), pick(t_hit),
-                throughput=pick(p.throughput), hero=pick(p.hero), mode=settings.tracking,
-                generator=generator, absorption=settings.absorption,
-            )  # fmt: skip
-
-        walk = settings.walk
-        if walk is not None and walk.options.distance and scene.majorant is not None:
-            flight = guided_flight(
-                walk, paths.origin, paths.direction, hit.t, free_flight, generator
-            )
+        if depth == 0 and first_hit is not None:
+            hit = first_hit
         else:
-            flight = free_flight()
-        radiance.index_add_(0, paths.index, paths.throughput * flight.emitted)
-        paths.throughput = paths.throughput * flight.weight
-        passed = flight.event == PASSED
+            hit = scene.intersect(paths.origin, paths.direction)
+        if scene.majorant is None:  # no media: every ray flies to its surface or escapes
+            passed = torch.ones(paths.index.numel(), dtype=torch.bool)
+            medium_rows = None
+        else:
+            flight, passed = _fly(scene, paths, hit, radiance, settings)
+            medium_rows = torch.nonzero(flight.event == SCATTERED).squeeze(1)
         on_surface = passed & hit.hit
         escaped = passed & ~hit.hit
         mis_ok = paths.prev_pdf > 0
@@ -311,23 +310,47 @@ def _trace_batch(scene, origins, directions, settings: _Settings) -> tuple[torch
             radiance.index_add_(0, paths.index[rows], paths.throughput[rows] * le * w[:, None])
         if depth == max_depth:
             break
-        medium_rows = torch.nonzero(flight.event == SCATTERED).squeeze(1)
         surface_rows = torch.nonzero(on_surface).squeeze(1)
-        vertices += medium_rows.numel() + surface_rows.numel()
+        vertices += surface_rows.numel() + (0 if medium_rows is None else medium_rows.numel())
         parts = []
-        if medium_rows.numel():
+        if medium_rows is not None and medium_rows.numel():
             parts.append(_scatter_in_medium(scene, paths, medium_rows, flight, radiance, settings))
         if surface_rows.numel():
             parts.append(_scatter_on_surface(scene, paths, surface_rows, hit, radiance, settings))
         if not parts:
             break
-        paths, radiance = _roulette(_Paths.cat(parts), radiance, depth, settings)
+        paths = parts[0] if len(parts) == 1 else _Paths.cat(parts)
+        paths, radiance = _roulette(paths, radiance, depth, settings)
         alive = (paths.throughput > 0).any(-1)
         if not bool(alive.all()):
             paths = paths.select(alive)
     if settings.walk is not None:
         radiance = settings.walk.finish(radiance)
     return radiance, vertices
+
+
+def _fly(scene, paths: _Paths, hit, radiance, settings: _Settings):
+    """The free flights of ``paths`` up to their surface hits (guided where the walk guides
+    distances): the emission collected on the way is added to ``radiance`` and the flights'
+    weights to the throughput; returns ``(flight, passed)``."""
+    generator = settings.generator
+
+    def free_flight(rows=None, p=paths, t_hit=hit.t):
+        pick = (lambda x: x) if rows is None else (lambda x: None if x is None else x[rows])
+        return sample_flight(
+            scene, pick(p.origin), pick(p.direction), pick(t_hit),
+            throughput=pick(p.throughput), hero=pick(p.hero), mode=settings.tracking,
+            generator=generator, absorption=settings.absorption,
+        )  # fmt: skip
+
+    walk = settings.walk
+    if walk is not None and walk.options.distance:
+        flight = guided_flight(walk, paths.origin, paths.direction, hit.t, free_flight, generator)
+    else:
+        flight = free_flight()
+    radiance.index_add_(0, paths.index, paths.throughput * flight.emitted)
+    paths.throughput = paths.throughput * flight.weight
+    return flight, flight.event == PASSED
 
 
 def _roulette(paths: _Paths, radiance, depth: int, settings: _Settings):
@@ -406,14 +429,17 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
     )  # fmt: skip
 
 
-def primary_pass(scene: Scene, o: torch.Tensor, d: torch.Tensor, tol: float = 1e-4):
+def primary_pass(
+    scene: Scene, o: torch.Tensor, d: torch.Tensor, tol: float = 1e-4, hit: Hit | None = None
+):
     """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
     ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
     distance of the first interaction (medium or surface), and the first surface's normal
     facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
-    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`)."""
+    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
+    surface hits (:meth:`Scene.intersect`) when the caller has them."""
     n = o.shape[0]
-    hit = scene.intersect(o, d)
+    hit = scene.intersect(o, d) if hit is None else hit
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
     t_surface = hit.t
     trans = torch.ones(n, 3, dtype=_F64)
