@@ -1,7 +1,7 @@
-"""The native surface vertices (``csrc/surface_kernels.c``) against the PyTorch code they
+"""The native surface kernels (``csrc/surface_kernels.c``) against the PyTorch code they
 replace: from the same uniform numbers, the same light samples, MIS-weighted contributions,
 shadow rays and BSDF samples to rounding, for every light kind and material, on front and back
-faces; and a render that does not depend on which of the two ran beyond Monte Carlo error."""
+faces; and renders by the compiled wavefront that agree with the PyTorch loop per pixel."""
 
 import math
 
@@ -131,19 +131,22 @@ def test_without_lights_the_kernel_samples_only_the_bsdf():
 
 
 @needs_kernels
-def test_a_render_agrees_with_the_pytorch_vertices_within_monte_carlo_error():
+def test_the_compiled_wavefront_agrees_with_the_pytorch_loop_within_monte_carlo_error():
+    """Every pixel of a render by the compiled wavefront (``surface_walk``) z-tested against
+    the general PyTorch loop: emission and environment MIS, textures, roulette, shadow rays."""
     scene = _scene()
-    h = w = 16
+    h = w = 24
     theta = torch.linspace(-0.35, 0.35, w, dtype=F64)
     ty, tx = torch.meshgrid(theta, theta, indexing="ij")
     direction = torch.stack([tx, torch.full_like(tx, 1.0), ty - 0.6], -1)
     direction = direction / direction.norm(dim=-1, keepdim=True)
     origin = torch.tensor([0.0, -3.5, 2.0], dtype=F64).expand(h, w, 3)
     rays = Rays(origin.contiguous(), direction.contiguous())
-    kwargs = dict(spp=256, max_depth=4, progress=False, num_threads=1)
+    kwargs = dict(spp=1024, max_depth=4, russian_roulette_depth=1, progress=False, num_threads=1)
     fast = path_trace(scene, rays, seed=1, **kwargs)
     with native.disabled():
         slow = path_trace(scene, rays, seed=2, **kwargs)
+    assert (fast.stats["wavefront"], slow.stats["wavefront"]) == ("native surfaces", "pytorch")
     z = (fast.rgb - slow.rgb) / (fast.rgb_error**2 + slow.rgb_error**2).clamp_min(1e-30).sqrt()
     z = z[(fast.rgb_error > 0) & (slow.rgb_error > 0)]
     assert z.numel() > 0.8 * 3 * h * w  # pixels that see a surface

@@ -133,12 +133,24 @@ class MeshIntersector:
         surface = torch.where(hit, self.face_surface[safe], -1)
         return Hit(t, hit, face, normal, surface)
 
+    @property
+    def has_embree_faces(self) -> bool:
+        """Whether :meth:`embree_faces` is available (the Embree backend)."""
+        return self._embree is not None
+
+    def embree_faces(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Embree's first face per ray ``(N,)`` int64 (-1 for a miss), nothing else: the
+        callers recompute the distance in float64 from the face's plane."""
+        o = origins.detach().to(_F64)
+        d = directions.detach().to(_F64)
+        return torch.from_numpy(np.asarray(self._embree.run(o.numpy(), d.numpy()), np.int64))
+
     def _first_faces(self, origins: torch.Tensor, directions: torch.Tensor):
         """Embree's first face per ray, the distance in float64 from the face's plane (as
         trimesh's own ``planes_lines``); ``(t, face)``, ``inf`` and -1 for a miss."""
         o = origins.detach().to(_F64)
         d = directions.detach().to(_F64)
-        face = torch.from_numpy(np.asarray(self._embree.run(o.numpy(), d.numpy()), np.int64))
+        face = self.embree_faces(o, d)
         t = torch.full(face.shape, float("inf"), dtype=_F64)
         rows = torch.nonzero(face >= 0).squeeze(1)
         f = face[rows]

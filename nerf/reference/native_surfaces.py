@@ -23,7 +23,7 @@ import torch
 
 from . import native
 
-__all__ = ["SOURCE", "available", "surface_vertex"]
+__all__ = ["SOURCE", "available", "hits", "scatter", "shadow_add", "surface_vertex"]
 
 SOURCE = Path(__file__).with_name("csrc") / "surface_kernels.c"
 _ABI = 1
@@ -58,6 +58,20 @@ class _Materials(ctypes.Structure):
     _fields_ = [("specular", _P), ("alpha", _P), ("albedo", _P)]
 
 
+class _Mesh(ctypes.Structure):
+    """The C ``Mesh``: the scene's faces (first vertex, normal, surface, emission) and sky."""
+
+    _fields_ = [
+        ("triangles", _P),
+        ("normals", _P),
+        ("surface", _P),
+        ("emission", _P),
+        ("has_env", _I),
+        ("env_top", _D * 3),
+        ("env_bottom", _D * 3),
+    ]
+
+
 def _declare(library: ctypes.CDLL) -> None:
     library.nerf_surface_abi.restype = _I
     library.nerf_surface_abi.argtypes = []
@@ -65,6 +79,12 @@ def _declare(library: ctypes.CDLL) -> None:
         raise native.build.BuildError(f"ABI {library.nerf_surface_abi()} in C but {_ABI} in Python")
     library.nerf_surface_vertex.restype = None
     library.nerf_surface_vertex.argtypes = [_I, *[_P] * 7, _D, _P, _P, *[_P] * 8]
+    library.nerf_surface_hits.restype = _I
+    library.nerf_surface_hits.argtypes = [_I, *[_P] * 11]
+    library.nerf_surface_scatter.restype = _I
+    library.nerf_surface_scatter.argtypes = [_I, *[_P] * 12, _D, _I, *[_P] * 11]
+    library.nerf_shadow_add.restype = None
+    library.nerf_shadow_add.argtypes = [_I, *[_P] * 8]
 
 
 def _get() -> ctypes.CDLL | None:
@@ -117,7 +137,21 @@ def _packed(scene):
         0.0 if area is None else float(area.total_area),
     )  # fmt: skip
     materials = _Materials(*(t.data_ptr() for t in tables))
-    packed = (lights, materials, tensors)
+    mesh = None
+    if scene.intersector is not None:
+        ix = scene.intersector
+        faces = [_f64(ix.triangles), _f64(ix.face_normals), ix.face_surface.to(torch.int64)]
+        faces[2] = faces[2].contiguous()
+        emission = None if area is None else _f64(area.face_emission)
+        tensors += faces + ([] if emission is None else [emission])
+        env = scene.environment
+        top = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.top)
+        bottom = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.bottom)
+        mesh = _Mesh(
+            *(t.data_ptr() for t in faces), None if emission is None else emission.data_ptr(),
+            int(env is not None), (_D * 3)(*top), (_D * 3)(*bottom),
+        )  # fmt: skip
+    packed = (lights, materials, mesh, tensors)
     _packs[scene] = packed
     return packed
 
@@ -130,7 +164,7 @@ def surface_vertex(scene, origin, direction, t, normal, surface, albedo, u, eps:
     library = _get()
     if library is None:
         return None
-    lights, materials, _keep = _packed(scene)
+    lights, materials, _mesh, _keep = _packed(scene)
     n = origin.shape[0]
     inputs = [_f64(origin), _f64(direction), _f64(t), _f64(normal)]
     surface = surface.to(torch.int64).contiguous()
@@ -144,3 +178,57 @@ def surface_vertex(scene, origin, direction, t, normal, surface, albedo, u, eps:
     )  # fmt: skip
     shadow_o, shadow_d, shadow_t, contribution, next_o, next_d, weight, pdf = outputs
     return shadow_o, shadow_d, shadow_t[:, 0], contribution, next_o, next_d, weight, pdf[:, 0]
+
+
+# -- the wavefront of a scene without media (nerf.reference.surface_walk) ----------------------
+
+
+def _ptr(t: torch.Tensor | None):
+    return None if t is None else t.data_ptr()
+
+
+def hits(scene, origin, direction, throughput, prev_pdf, index, face, radiance):
+    """``nerf_surface_hits``: adds the light the continuations found to ``radiance (B, 3)``
+    (float64, contiguous) and returns ``(t, face, rows)``: distances, faces (-1 on a miss) and
+    the rows that hit a surface. ``face``: Embree's first faces (int64, modified in place)."""
+    library = _get()
+    lights, _materials, mesh, _keep = _packed(scene)
+    n = origin.shape[0]
+    t = torch.empty(n, dtype=_F64)
+    rows = torch.empty(n, dtype=torch.int64)
+    count = library.nerf_surface_hits(
+        n, *map(_ptr, (origin, direction, throughput, prev_pdf, index, face)),
+        ctypes.byref(mesh), ctypes.byref(lights), _ptr(radiance), _ptr(t), _ptr(rows),
+    )  # fmt: skip
+    return t, face, rows[:count]
+
+
+def scatter(scene, rows, origin, direction, throughput, index, t, face, albedo, u, eps, roulette):
+    """``nerf_surface_scatter``: the vertices of the hit ``rows`` from ``u (m, 8)``; returns
+    ``(next, shadow)``: the continuing paths ``(origin, direction, throughput, prev_pdf,
+    index)`` and the shadow rays ``(origin, direction, t_max, contribution, index)``."""
+    library = _get()
+    lights, materials, mesh, _keep = _packed(scene)
+    m = rows.shape[0]
+    nxt = [torch.empty(m, k, dtype=_F64) for k in (3, 3, 3)] + [torch.empty(m, dtype=_F64)]
+    nxt.append(torch.empty(m, dtype=torch.int64))
+    shadow = [torch.empty(m, k, dtype=_F64) for k in (3, 3)] + [torch.empty(m, dtype=_F64)]
+    shadow += [torch.empty(m, 3, dtype=_F64), torch.empty(m, dtype=torch.int64)]
+    n_shadow = ctypes.c_int64(0)
+    kept = library.nerf_surface_scatter(
+        m, *map(_ptr, (rows, origin, direction, throughput, index, t, face)),
+        ctypes.byref(mesh), ctypes.byref(materials), ctypes.byref(lights), _ptr(albedo),
+        _ptr(u), float(eps), int(roulette), *map(_ptr, nxt), *map(_ptr, shadow),
+        ctypes.byref(n_shadow),
+    )  # fmt: skip
+    return [x[:kept] for x in nxt], [x[: n_shadow.value] for x in shadow]
+
+
+def shadow_add(scene, face, origin, direction, t_max, contribution, index, radiance) -> None:
+    """``nerf_shadow_add``: the unoccluded shadow rays' contributions added to ``radiance``."""
+    library = _get()
+    _lights, _materials, mesh, _keep = _packed(scene)
+    library.nerf_shadow_add(
+        face.shape[0], *map(_ptr, (face, origin, direction, t_max, contribution, index)),
+        ctypes.byref(mesh), _ptr(radiance),
+    )  # fmt: skip

@@ -16,6 +16,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..cameras import Rays
+from . import surface_walk
 from .guided import GuidedWalk
 from .guided_distance import guided_flight
 from .guiding import Guiding, round_ranges
@@ -190,6 +191,7 @@ def _path_trace(
     vertices, train_seconds = 0, 0.0
     # Every sample of a ray starts with the same surface hit; so does the primary pass.
     primary_hit = None if scene.intersector is None else scene.intersect(o_all, d_all)
+    compiled_walk = surface_walk.applies(scene, settings)
     for r, (first, last) in enumerate(rounds):
         final = r == len(rounds) - 1
         keep = final or guiding.combine == "pool"
@@ -201,10 +203,15 @@ def _path_trace(
             ray_id = torch.arange(begin, end) % n_rays
             if walk is not None:
                 walk.begin_batch(end - begin, None if estimate is None else estimate[ray_id])
-            first_hit = None if primary_hit is None else primary_hit.take(ray_id)
-            radiance, n_vertices = _trace_batch(
-                scene, o_all[ray_id], d_all[ray_id], settings, first_hit
-            )
+            if compiled_walk:
+                radiance, n_vertices = surface_walk.trace_batch(
+                    scene, o_all[ray_id], d_all[ray_id], settings, primary_hit.face[ray_id]
+                )
+            else:
+                first_hit = None if primary_hit is None else primary_hit.take(ray_id)
+                radiance, n_vertices = _trace_batch(
+                    scene, o_all[ray_id], d_all[ray_id], settings, first_hit
+                )
             vertices += n_vertices
             if not final:
                 ones = torch.ones(end - begin, dtype=_F64)
@@ -236,6 +243,7 @@ def _path_trace(
         "paths_per_second": n_paths / max(trace_seconds, 1e-9),
         "vertices": vertices,
         "intersector": None if scene.intersector is None else scene.intersector.backend,
+        "wavefront": "native surfaces" if compiled_walk else "pytorch",
     }
     if walk is not None:
         stats["guiding"] = {

@@ -230,6 +230,51 @@ static double sample_light(const Lights *lights, int64_t g, const double *p, con
     }
 }
 
+/* One surface vertex (the loop body of nerf_surface_vertex): the ray origin o, direction d
+ * reaching t on a face of geometric normal ng of material m, albedo rho (NULL: the material's
+ * constant), uniforms u (7). Writes the shadow ray (so, sd, *sdist) and its contribution c, the
+ * continuation (no, nd, nw) and returns its pdf. */
+static double vertex_one(const double *o, const double *d, double t, const double *ng, int64_t m,
+                         const double *rho, const double *u, double eps,
+                         const Materials *materials, const Lights *lights, double *so, double *sd,
+                         double *sdist, double *c, double *no, double *nd, double *nw)
+{
+    double p[3], wo[3], ns[3];
+    for (int k = 0; k < 3; ++k) {
+        p[k] = o[k] + t * d[k];
+        wo[k] = -d[k];
+    }
+    double side = dot3(ng, wo) >= 0.0 ? 1.0 : -1.0;
+    for (int k = 0; k < 3; ++k)
+        ns[k] = ng[k] * side;
+    m = m < 0 ? 0 : m;
+    if (rho == NULL)
+        rho = materials->albedo + 3 * m;
+    const double spec = materials->specular[m], alpha = materials->alpha[m];
+    c[0] = c[1] = c[2] = 0.0;
+    *sdist = 0.0;
+    for (int k = 0; k < 3; ++k) {
+        so[k] = p[k] + eps * ns[k];
+        sd[k] = 0.0;
+    }
+    if (lights->n_groups > 0) {
+        int64_t g = (int64_t)(u[0] * (double)lights->n_groups);
+        g = g < lights->n_groups - 1 ? g : lights->n_groups - 1;
+        const double p_select = 1.0 / (double)lights->n_groups;
+        double value[3], f[3];
+        double pdf_light = sample_light(lights, g, p, u + 1, sd, sdist, value);
+        double pdf_f = lobes_eval(wo, sd, ns, rho, spec, alpha, f);
+        double cos_i = fmax(dot3(sd, ns), 0.0);
+        double mis = pdf_light > 0.0 ? power_heuristic(p_select * pdf_light, pdf_f) : 1.0;
+        for (int k = 0; k < 3; ++k)
+            c[k] = f[k] * cos_i * value[k] / p_select * mis;
+    }
+    double pdf = lobes_sample(wo, ns, u + 4, rho, spec, alpha, nd, nw);
+    for (int k = 0; k < 3; ++k)
+        no[k] = p[k] + eps * ns[k];
+    return pdf;
+}
+
 /* n surface hits: rays (origin, direction) reaching distance t on a face with geometric normal
  * normal, of surface surface[i]; albedo: per-hit reflectance (NULL: the materials' constants);
  * u: 7 uniforms per hit; eps: the offset along the shading normal of both new rays.
@@ -247,41 +292,165 @@ void nerf_surface_vertex(int64_t n, const double *origin, const double *directio
                          double *next_pdf)
 {
 #pragma omp parallel for schedule(static) if (n > 8192)
+    for (int64_t i = 0; i < n; ++i)
+        next_pdf[i] = vertex_one(
+            origin + 3 * i, direction + 3 * i, t_hit[i], normal + 3 * i, surface[i],
+            albedo != NULL ? albedo + 3 * i : NULL, u + 7 * i, eps, materials, lights,
+            shadow_origin + 3 * i, shadow_direction + 3 * i, shadow_distance + i,
+            contribution + 3 * i, next_origin + 3 * i, next_direction + 3 * i,
+            next_weight + 3 * i);
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * The wavefront of a scene without media (nerf/reference/surface_walk.py): between two Embree
+ * calls, everything a bounce does to its paths. Embree's first face per ray comes in; the
+ * distance is recomputed in float64 from the face's plane (as MeshIntersector._first_faces).
+ * Paths are rows of (origin, direction, throughput, prev_pdf, index); index is the row of the
+ * batch's radiance buffer, unique among live paths (no splitting without guiding).
+ * ------------------------------------------------------------------------------------------- */
+
+/* The scene's concatenated mesh: per face its first vertex, unit normal, surface index and
+ * emitted radiance (emission NULL: no area lights); env_top/env_bottom the environment's
+ * radiance (has_env 0: none). */
+typedef struct {
+    const double *triangles; /* (F, 3, 3) */
+    const double *normals;   /* (F, 3) */
+    const int64_t *surface;  /* (F,) */
+    const double *emission;  /* (F, 3) or NULL */
+    int64_t has_env;
+    double env_top[3], env_bottom[3];
+} Mesh;
+
+/* The float64 distance to face f along (o, d); INFINITY where the ray grazes its plane. */
+static inline double face_distance(const Mesh *mesh, int64_t f, const double *o, const double *d)
+{
+    const double *n = mesh->normals + 3 * f, *v0 = mesh->triangles + 9 * f;
+    double cos = dot3(d, n);
+    if (!(fabs(cos) > 1e-12))
+        return INFINITY;
+    double rel[3] = {v0[0] - o[0], v0[1] - o[1], v0[2] - o[2]};
+    return dot3(rel, n) / cos;
+}
+
+/* Light found by the sampled continuations of n paths: the environment where a ray escapes and
+ * area lights where it hits one, weighted against light sampling by the power heuristic (no
+ * MIS for camera rays, prev_pdf 0), added to radiance. Writes t (INFINITY on a miss) and face
+ * (-1 on a miss, grazing rays included) and lists the rows that hit a surface in rows; returns
+ * their number. */
+int64_t nerf_surface_hits(int64_t n, const double *origin, const double *direction,
+                          const double *throughput, const double *prev_pdf, const int64_t *index,
+                          int64_t *face, const Mesh *mesh, const Lights *lights, double *radiance,
+                          double *t, int64_t *rows)
+{
+    const double p_select = lights->n_groups > 0 ? 1.0 / (double)lights->n_groups : 0.0;
+    int64_t count = 0;
     for (int64_t i = 0; i < n; ++i) {
-        const double *d = direction + 3 * i, *ng = normal + 3 * i, *ui = u + 7 * i;
-        double p[3], wo[3], ns[3];
-        for (int k = 0; k < 3; ++k) {
-            p[k] = origin[3 * i + k] + t_hit[i] * d[k];
-            wo[k] = -d[k];
+        const double *o = origin + 3 * i, *d = direction + 3 * i, *beta = throughput + 3 * i;
+        double *out = radiance + 3 * index[i];
+        t[i] = face[i] >= 0 ? face_distance(mesh, face[i], o, d) : INFINITY;
+        if (!(t[i] < INFINITY))
+            face[i] = -1;
+        if (face[i] < 0) {
+            if (mesh->has_env) {
+                double p_light = p_select * (1.0 / (4.0 * PI));
+                double w = prev_pdf[i] > 0.0 ? power_heuristic(prev_pdf[i], p_light) : 1.0;
+                double mix = fmin(fmax(0.5 * (d[2] + 1.0), 0.0), 1.0);
+                for (int k = 0; k < 3; ++k) {
+                    double le = mesh->env_bottom[k] + mix * (mesh->env_top[k] - mesh->env_bottom[k]);
+                    out[k] += beta[k] * le * w;
+                }
+            }
+            continue;
         }
-        double side = dot3(ng, wo) >= 0.0 ? 1.0 : -1.0;
-        for (int k = 0; k < 3; ++k)
-            ns[k] = ng[k] * side;
-        const int64_t m = surface[i] < 0 ? 0 : surface[i];
-        const double *rho = albedo != NULL ? albedo + 3 * i : materials->albedo + 3 * m;
-        const double spec = materials->specular[m], alpha = materials->alpha[m];
-        double *c = contribution + 3 * i;
-        c[0] = c[1] = c[2] = 0.0;
-        shadow_distance[i] = 0.0;
-        for (int k = 0; k < 3; ++k) {
-            shadow_origin[3 * i + k] = p[k] + eps * ns[k];
-            shadow_direction[3 * i + k] = 0.0;
+        if (mesh->emission != NULL) {
+            const double *le = mesh->emission + 3 * face[i];
+            if (le[0] > 0.0 || le[1] > 0.0 || le[2] > 0.0) {
+                double cos_l = fabs(dot3(mesh->normals + 3 * face[i], d));
+                double pdf = cos_l > 1e-12
+                                 ? t[i] * t[i] / (fmax(cos_l, 1e-12) * lights->total_area)
+                                 : 0.0;
+                double p_light = p_select * pdf;
+                double w = prev_pdf[i] > 0.0 ? power_heuristic(prev_pdf[i], p_light) : 1.0;
+                for (int k = 0; k < 3; ++k)
+                    out[k] += beta[k] * le[k] * w;
+            }
         }
-        if (lights->n_groups > 0) {
-            int64_t g = (int64_t)(ui[0] * (double)lights->n_groups);
-            g = g < lights->n_groups - 1 ? g : lights->n_groups - 1;
-            const double p_select = 1.0 / (double)lights->n_groups;
-            double *wi = shadow_direction + 3 * i, value[3], f[3];
-            double pdf_light = sample_light(lights, g, p, ui + 1, wi, shadow_distance + i, value);
-            double pdf_f = lobes_eval(wo, wi, ns, rho, spec, alpha, f);
-            double cos_i = fmax(dot3(wi, ns), 0.0);
-            double mis = pdf_light > 0.0 ? power_heuristic(p_select * pdf_light, pdf_f) : 1.0;
+        rows[count++] = i;
+    }
+    return count;
+}
+
+/* The vertices of the m hit rows (rows into the path arrays; t and face from
+ * nerf_surface_hits), from 8 uniforms each (u[0..6] as nerf_surface_vertex, u[7] Russian
+ * roulette when roulette is set: survival min(1, max_c throughput), the survivors' throughput
+ * divided by it). The continuing paths are written compacted to next_* (returns their number),
+ * the shadow rays with a positive contribution (times the throughput) compacted to shadow_*
+ * (their number in *n_shadow); shadow_t_max is the distance to the light shortened as
+ * vertices.shadow_rays does. albedo: per hit row (m, 3) or NULL. */
+int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origin,
+                             const double *direction, const double *throughput,
+                             const int64_t *index, const double *t, const int64_t *face,
+                             const Mesh *mesh, const Materials *materials, const Lights *lights,
+                             const double *albedo, const double *u, double eps, int64_t roulette,
+                             double *next_origin, double *next_direction,
+                             double *next_throughput, double *next_pdf, int64_t *next_index,
+                             double *shadow_origin, double *shadow_direction,
+                             double *shadow_t_max, double *shadow_contribution,
+                             int64_t *shadow_index, int64_t *n_shadow)
+{
+    int64_t kept = 0, shadows = 0;
+    for (int64_t j = 0; j < m; ++j) {
+        const int64_t i = rows[j], f = face[i];
+        const double *beta = throughput + 3 * i, *uj = u + 8 * j;
+        double so[3], sd[3], sdist, c[3], no[3], nd[3], nw[3];
+        double pdf = vertex_one(origin + 3 * i, direction + 3 * i, t[i], mesh->normals + 3 * f,
+                                mesh->surface[f], albedo != NULL ? albedo + 3 * j : NULL, uj,
+                                eps, materials, lights, so, sd, &sdist, c, no, nd, nw);
+        if (c[0] > 0.0 || c[1] > 0.0 || c[2] > 0.0) {
+            for (int k = 0; k < 3; ++k) {
+                shadow_origin[3 * shadows + k] = so[k];
+                shadow_direction[3 * shadows + k] = sd[k];
+                shadow_contribution[3 * shadows + k] = beta[k] * c[k];
+            }
+            shadow_t_max[shadows] = isfinite(sdist) ? sdist * (1.0 - 1e-6) - 2.0 * eps : sdist;
+            shadow_index[shadows++] = index[i];
+        }
+        double b[3] = {beta[0] * nw[0], beta[1] * nw[1], beta[2] * nw[2]};
+        if (roulette) {
+            double q = fmin(fmax(fmax(b[0], fmax(b[1], b[2])), 0.0), 1.0);
+            if (!(uj[7] < q))
+                continue;
             for (int k = 0; k < 3; ++k)
-                c[k] = f[k] * cos_i * value[k] / p_select * mis;
+                b[k] = b[k] / fmax(q, 1e-300);
         }
-        next_pdf[i] = lobes_sample(wo, ns, ui + 4, rho, spec, alpha, next_direction + 3 * i,
-                                   next_weight + 3 * i);
+        if (!(b[0] > 0.0 || b[1] > 0.0 || b[2] > 0.0))
+            continue;
+        for (int k = 0; k < 3; ++k) {
+            next_origin[3 * kept + k] = no[k];
+            next_direction[3 * kept + k] = nd[k];
+            next_throughput[3 * kept + k] = b[k];
+        }
+        next_pdf[kept] = pdf;
+        next_index[kept++] = index[i];
+    }
+    *n_shadow = shadows;
+    return kept;
+}
+
+/* The s shadow rays with Embree's first face each: where no surface lies before t_max (as
+ * MeshIntersector.occluded: a hit at a distance below t_max occludes), their contribution is
+ * added to radiance. */
+void nerf_shadow_add(int64_t s, const int64_t *face, const double *origin,
+                     const double *direction, const double *t_max, const double *contribution,
+                     const int64_t *index, const Mesh *mesh, double *radiance)
+{
+    for (int64_t j = 0; j < s; ++j) {
+        if (face[j] >= 0) {
+            double t = face_distance(mesh, face[j], origin + 3 * j, direction + 3 * j);
+            if (t < INFINITY && t < t_max[j])
+                continue;
+        }
         for (int k = 0; k < 3; ++k)
-            next_origin[3 * i + k] = p[k] + eps * ns[k];
+            radiance[3 * index[j] + k] += contribution[3 * j + k];
     }
 }

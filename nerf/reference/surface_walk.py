@@ -1,0 +1,93 @@
+"""The path tracer's wavefront for scenes without media, in compiled code between Embree calls.
+
+Where a scene has surfaces only (no media, no guiding) and both the native surface kernels
+(:mod:`nerf.reference.native_surfaces`) and Embree are available, :func:`trace_batch` replaces
+the general loop of :mod:`nerf.reference.path_tracing` for a batch of paths. Each bounce is
+
+1. Embree's first faces of the live rays;
+2. ``nerf_surface_hits``: the distances (float64, from the faces' planes), the environment and
+   area lights found by the continuations with their MIS weights, the rows that hit;
+3. the textures of the textured surfaces hit (PyTorch callables, once per vertex);
+4. ``nerf_surface_scatter``: next-event estimation, BSDF sampling and Russian roulette of every
+   hit, the continuing paths and the shadow rays written compacted;
+5. Embree's first faces of the shadow rays and ``nerf_shadow_add``: the unoccluded ones' light.
+
+It is the general loop's estimator, step for step (the same MIS weights, offsets, shadow-ray
+distances and roulette), with the random numbers drawn as one ``(m, 8)`` block per bounce;
+``tests/test_reference_native_surfaces.py`` z-tests the two per pixel.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import native_surfaces
+from .vectors import dot
+from .vertices import surface_albedo
+
+__all__ = ["applies", "trace_batch"]
+
+_F64 = torch.float64
+
+
+def applies(scene, settings) -> bool:
+    """Whether :func:`trace_batch` can trace ``scene`` with these settings."""
+    return (
+        scene.majorant is None
+        and settings.walk is None
+        and scene.intersector is not None
+        and scene.intersector.has_embree_faces
+        and native_surfaces.available()
+    )
+
+
+def trace_batch(scene, origins, directions, settings, first_face=None) -> tuple[torch.Tensor, int]:
+    """One batch of paths from the rays ``origins, directions (B, 3)``: their radiance
+    ``(B, 3)`` and the number of scattering vertices (``first_face``: Embree's first faces of
+    these rays, when known)."""
+    b = origins.shape[0]
+    radiance = torch.zeros(b, 3, dtype=_F64)
+    origin = origins.to(_F64).contiguous()
+    direction = directions.to(_F64).contiguous()
+    throughput = torch.ones(b, 3, dtype=_F64)
+    prev_pdf = torch.zeros(b, dtype=_F64)
+    index = torch.arange(b)
+    intersector, generator = scene.intersector, settings.generator
+    vertices = 0
+    for depth in range(settings.max_depth + 1):
+        if index.numel() == 0:
+            break
+        if depth == 0 and first_face is not None:
+            face = first_face.to(torch.int64).clone()
+        else:
+            face = intersector.embree_faces(origin, direction)
+        t, face, rows = native_surfaces.hits(
+            scene, origin, direction, throughput, prev_pdf, index, face, radiance
+        )
+        if depth == settings.max_depth or rows.numel() == 0:
+            break
+        vertices += rows.numel()
+        albedo = None
+        if scene.textured_surfaces:
+            albedo = _albedo(scene, origin[rows], direction[rows], t[rows], face[rows])
+        u = torch.rand(rows.numel(), 8, dtype=_F64, generator=generator)
+        roulette = depth + 1 >= settings.rr_depth
+        (origin, direction, throughput, prev_pdf, index), shadow = native_surfaces.scatter(
+            scene, rows, origin, direction, throughput, index, t, face, albedo, u,
+            settings.eps, roulette,
+        )  # fmt: skip
+        if shadow[0].shape[0]:
+            shadow_face = intersector.embree_faces(shadow[0], shadow[1])
+            native_surfaces.shadow_add(scene, shadow_face, *shadow, radiance)
+    return radiance, vertices
+
+
+def _albedo(scene, origin, direction, t, face) -> torch.Tensor:
+    """Reflectance ``(m, 3)`` of the hits (textures evaluated at the points with the shading
+    normals, as the general loop's :func:`~nerf.reference.vertices.surface_albedo`)."""
+    intersector = scene.intersector
+    points = origin + t[:, None] * direction
+    normal = intersector.face_normals[face]
+    normal = normal * torch.where(dot(normal, -direction) >= 0, 1.0, -1.0)[:, None]
+    surface = intersector.face_surface[face]
+    return surface_albedo(scene, surface, points, normal).to(_F64).contiguous()
