@@ -154,3 +154,37 @@ def test_the_compiled_wavefront_agrees_with_the_pytorch_loop_within_monte_carlo_
     assert abs(image_z) < 4.0, image_z
     assert float((z.abs() > 3).double().mean()) < 0.02
     assert 0.8 < float(z.std()) < 1.25, float(z.std())
+
+
+@needs_kernels
+def test_the_kernels_checker_is_the_checker_texture():
+    """A scene of :class:`CheckerTexture` albedos (cell boundaries through the meshes, negative
+    coordinates): the compiled wavefront's own checker gives the vertices the same values as
+    the texture's PyTorch code passed in as per-hit albedos, from the same seed."""
+    from nerf.reference import surface_walk
+    from nerf.scene.procedural import CheckerTexture
+
+    scene = _scene()
+    for k, scale in ((0, 2.5), (3, 5.0)):
+        texture = CheckerTexture((0.85, 0.8, 0.7), (0.1, 0.2, 0.45), scale)
+        scene.surfaces[k].material.albedo = texture
+    scene = Scene(surfaces=scene.surfaces, lights=scene.lights, environment=scene.environment)
+    assert native_surfaces.python_textures(scene) == []
+    origin, direction, t, normal, surface, _u = _hits(scene, 20000, seed=5)
+    face = scene.intersector.embree_faces(origin, direction)
+    n = origin.shape[0]
+    throughput = torch.rand(n, 3, dtype=F64, generator=torch.Generator().manual_seed(6))
+    index, radiance = torch.arange(n), torch.zeros(n, 3, dtype=F64)
+    t, face, rows = native_surfaces.hits(
+        scene, origin, direction, throughput, torch.zeros(n, dtype=F64), index, face, radiance
+    )
+    albedo = surface_walk._albedo(scene, origin[rows], direction[rows], t[rows], face[rows])
+    assert {tuple(a) for a in albedo[surface[rows] == 0].tolist()} == {
+        (0.85, 0.8, 0.7), (0.1, 0.2, 0.45),
+    }  # fmt: skip
+    args = (scene, rows, origin, direction, throughput, index, t, face)
+    own = native_surfaces.scatter(*args, None, 7, 1e-5, True)
+    given = native_surfaces.scatter(*args, albedo, 7, 1e-5, True)
+    for a, b in zip(own[0] + own[1], given[0] + given[1], strict=True):
+        assert torch.equal(a, b)
+    assert own[0][0].shape[0] > 0.3 * rows.numel() and own[1][0].shape[0] > 0.3 * rows.numel()

@@ -23,7 +23,15 @@ import torch
 
 from . import native
 
-__all__ = ["SOURCE", "available", "hits", "scatter", "shadow_add", "surface_vertex"]
+__all__ = [
+    "SOURCE",
+    "available",
+    "hits",
+    "python_textures",
+    "scatter",
+    "shadow_add",
+    "surface_vertex",
+]
 
 SOURCE = Path(__file__).with_name("csrc") / "surface_kernels.c"
 _ABI = 1
@@ -53,9 +61,9 @@ class _Lights(ctypes.Structure):
 
 
 class _Materials(ctypes.Structure):
-    """The C ``Materials``: per-surface lobe parameters and constant albedos."""
+    """The C ``Materials``: per-surface lobe parameters, constant albedos and checkers."""
 
-    _fields_ = [("specular", _P), ("alpha", _P), ("albedo", _P)]
+    _fields_ = [("specular", _P), ("alpha", _P), ("albedo", _P), ("checker", _P)]
 
 
 class _Mesh(ctypes.Structure):
@@ -82,7 +90,8 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_surface_hits.restype = _I
     library.nerf_surface_hits.argtypes = [_I, *[_P] * 11]
     library.nerf_surface_scatter.restype = _I
-    library.nerf_surface_scatter.argtypes = [_I, *[_P] * 12, _D, _I, *[_P] * 11]
+    library.nerf_surface_scatter.argtypes = [_I, *[_P] * 12, ctypes.c_uint64, _D, _I]
+    library.nerf_surface_scatter.argtypes += [_P] * 11
     library.nerf_shadow_add.restype = None
     library.nerf_shadow_add.argtypes = [_I, *[_P] * 8]
 
@@ -127,8 +136,15 @@ def _packed(scene):
     else:
         area_tensors = [empty] * 4
     tables = [_f64(scene.surface_specular), _f64(scene.surface_alpha), _f64(scene.surface_albedo)]
+    checker = torch.zeros(max(len(scene.surfaces), 1), 7, dtype=_F64)
+    for k, surface in enumerate(scene.surfaces):
+        spec = getattr(surface.material.albedo, "native_checker", None)
+        if spec is not None:
+            scale, color_a, color_b = spec
+            checker[k] = torch.tensor([scale, *color_a, *color_b], dtype=_F64)
     if not tables[0].numel():  # a scene without surfaces has no hits either
         tables = [empty, empty, torch.zeros(3, dtype=_F64)]
+    tables.append(checker)
     tensors = [kind, param, *area_tensors, *tables]
     lights = _Lights(
         len(groups), kind.data_ptr(), param.data_ptr(),
@@ -203,8 +219,20 @@ def hits(scene, origin, direction, throughput, prev_pdf, index, face, radiance):
     return t, face, rows[:count]
 
 
-def scatter(scene, rows, origin, direction, throughput, index, t, face, albedo, u, eps, roulette):
-    """``nerf_surface_scatter``: the vertices of the hit ``rows`` from ``u (m, 8)``; returns
+def python_textures(scene) -> list[int]:
+    """The textured surfaces whose albedo the kernels do not evaluate themselves (all but the
+    checkers: a texture exposing ``native_checker = (scale, color_a, color_b)``)."""
+    return [
+        k for k in scene.textured_surfaces
+        if getattr(scene.surfaces[k].material.albedo, "native_checker", None) is None
+    ]  # fmt: skip
+
+
+def scatter(
+    scene, rows, origin, direction, throughput, index, t, face, albedo, seed, eps, roulette
+):
+    """``nerf_surface_scatter``: the vertices of the hit ``rows``, the uniform numbers from a
+    stream per path (from ``seed`` and the path's index); returns
     ``(next, shadow)``: the continuing paths ``(origin, direction, throughput, prev_pdf,
     index)`` and the shadow rays ``(origin, direction, t_max, contribution, index)``."""
     library = _get()
@@ -218,7 +246,7 @@ def scatter(scene, rows, origin, direction, throughput, index, t, face, albedo, 
     kept = library.nerf_surface_scatter(
         m, *map(_ptr, (rows, origin, direction, throughput, index, t, face)),
         ctypes.byref(mesh), ctypes.byref(materials), ctypes.byref(lights), _ptr(albedo),
-        _ptr(u), float(eps), int(roulette), *map(_ptr, nxt), *map(_ptr, shadow),
+        None, int(seed), float(eps), int(roulette), *map(_ptr, nxt), *map(_ptr, shadow),
         ctypes.byref(n_shadow),
     )  # fmt: skip
     return [x[:kept] for x in nxt], [x[: n_shadow.value] for x in shadow]

@@ -7,14 +7,15 @@ the general loop of :mod:`nerf.reference.path_tracing` for a batch of paths. Eac
 1. Embree's first faces of the live rays;
 2. ``nerf_surface_hits``: the distances (float64, from the faces' planes), the environment and
    area lights found by the continuations with their MIS weights, the rows that hit;
-3. the textures of the textured surfaces hit (PyTorch callables, once per vertex);
+3. the textures of the textured surfaces hit (PyTorch callables, once per vertex), unless
+   every texture is a solid checker (``native_checker``), which the kernel evaluates itself;
 4. ``nerf_surface_scatter``: next-event estimation, BSDF sampling and Russian roulette of every
-   hit, the continuing paths and the shadow rays written compacted;
+   hit, the continuing paths and the shadow rays written compacted; its uniform numbers come
+   from a splitmix64 stream per path, seeded per bounce from the render's generator;
 5. Embree's first faces of the shadow rays and ``nerf_shadow_add``: the unoccluded ones' light.
 
 It is the general loop's estimator, step for step (the same MIS weights, offsets, shadow-ray
-distances and roulette), with the random numbers drawn as one ``(m, 8)`` block per bounce;
-``tests/test_reference_native_surfaces.py`` z-tests the two per pixel.
+distances and roulette); ``tests/test_reference_native_surfaces.py`` z-tests the two per pixel.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ def trace_batch(scene, origins, directions, settings, first_face=None) -> tuple[
     prev_pdf = torch.zeros(b, dtype=_F64)
     index = torch.arange(b)
     intersector, generator = scene.intersector, settings.generator
+    textured = bool(native_surfaces.python_textures(scene))  # checkers are evaluated in C
     vertices = 0
     for depth in range(settings.max_depth + 1):
         if index.numel() == 0:
@@ -68,12 +70,12 @@ def trace_batch(scene, origins, directions, settings, first_face=None) -> tuple[
             break
         vertices += rows.numel()
         albedo = None
-        if scene.textured_surfaces:
+        if textured:
             albedo = _albedo(scene, origin[rows], direction[rows], t[rows], face[rows])
-        u = torch.rand(rows.numel(), 8, dtype=_F64, generator=generator)
+        seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         roulette = depth + 1 >= settings.rr_depth
         (origin, direction, throughput, prev_pdf, index), shadow = native_surfaces.scatter(
-            scene, rows, origin, direction, throughput, index, t, face, albedo, u,
+            scene, rows, origin, direction, throughput, index, t, face, albedo, seed,
             settings.eps, roulette,
         )  # fmt: skip
         if shadow[0].shape[0]:

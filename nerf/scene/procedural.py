@@ -320,6 +320,12 @@ class CheckerTexture:
     color_b: tuple[float, float, float] = (0.1, 0.1, 0.1)
     scale: float = 4.0
 
+    @property
+    def native_checker(self) -> tuple[float, tuple, tuple]:
+        """``(scale, color_a, color_b)``: what the reference renderer's compiled surface
+        kernels need to evaluate this texture themselves (the same values as ``__call__``)."""
+        return float(self.scale), tuple(self.color_a), tuple(self.color_b)
+
     def __call__(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
         """Args: ``points (N, 3)`` world positions, ``normals (N, 3)`` (unused). Returns ``(N, 3)``."""
         # A tiny shift keeps faces that lie exactly on cell boundaries (box faces at +-0.5 with an

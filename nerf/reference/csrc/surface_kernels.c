@@ -27,6 +27,21 @@ enum { LIGHT_POINT = 0, LIGHT_DIRECTIONAL = 1, LIGHT_ENVIRONMENT = 2, LIGHT_AREA
 
 int64_t nerf_surface_abi(void) { return NERF_SURFACE_ABI; }
 
+/* splitmix64 (as volume_kernels.c): a stream per row from (seed, row), a uniform double in
+ * [0, 1) per call. */
+static inline uint64_t mix64(uint64_t z)
+{
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+
+static inline double uniform(uint64_t *state)
+{
+    *state += 0x9e3779b97f4a7c15ULL;
+    return (double)(mix64(*state) >> 11) * 0x1.0p-53;
+}
+
 /* The light groups of a scene, in Scene.light_groups() order (native_surfaces.py's _Lights
  * mirrors it). Group g has kind[g] and six parameters param[6g..6g+5]: a point light's position
  * and intensity, a directional light's direction towards the light and irradiance, the
@@ -50,7 +65,19 @@ typedef struct {
     const double *specular;
     const double *alpha;
     const double *albedo;
+    const double *checker; /* per surface: scale (0: none), color_a (3), color_b (3) */
 } Materials;
+
+/* The solid checker of nerf.scene.procedural.CheckerTexture: color_a where
+ * sum_k floor(scale p_k + 1e-4) is even, else color_b. */
+static inline const double *checker_albedo(const double *c, const double *p)
+{
+    double cells = floor(p[0] * c[0] + 1e-4) + floor(p[1] * c[0] + 1e-4);
+    cells = cells + floor(p[2] * c[0] + 1e-4);
+    double r = fmod(cells, 2.0);
+    r = r < 0.0 ? r + 2.0 : r; /* torch.remainder: the sign of the divisor */
+    return r < 0.5 ? c + 1 : c + 4;
+}
 
 static inline double dot3(const double *a, const double *b)
 {
@@ -249,7 +276,8 @@ static double vertex_one(const double *o, const double *d, double t, const doubl
         ns[k] = ng[k] * side;
     m = m < 0 ? 0 : m;
     if (rho == NULL)
-        rho = materials->albedo + 3 * m;
+        rho = materials->checker[7 * m] > 0.0 ? checker_albedo(materials->checker + 7 * m, p)
+                                               : materials->albedo + 3 * m;
     const double spec = materials->specular[m], alpha = materials->alpha[m];
     c[0] = c[1] = c[2] = 0.0;
     *sdist = 0.0;
@@ -386,12 +414,14 @@ int64_t nerf_surface_hits(int64_t n, const double *origin, const double *directi
  * divided by it). The continuing paths are written compacted to next_* (returns their number),
  * the shadow rays with a positive contribution (times the throughput) compacted to shadow_*
  * (their number in *n_shadow); shadow_t_max is the distance to the light shortened as
- * vertices.shadow_rays does. albedo: per hit row (m, 3) or NULL. */
+ * vertices.shadow_rays does. albedo: per hit row (m, 3) or NULL. u: the uniforms, or NULL to
+ * draw them from a stream per path, from (seed, index). */
 int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origin,
                              const double *direction, const double *throughput,
                              const int64_t *index, const double *t, const int64_t *face,
                              const Mesh *mesh, const Materials *materials, const Lights *lights,
-                             const double *albedo, const double *u, double eps, int64_t roulette,
+                             const double *albedo, const double *u, uint64_t seed, double eps,
+                             int64_t roulette,
                              double *next_origin, double *next_direction,
                              double *next_throughput, double *next_pdf, int64_t *next_index,
                              double *shadow_origin, double *shadow_direction,
@@ -402,6 +432,13 @@ int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origi
     for (int64_t j = 0; j < m; ++j) {
         const int64_t i = rows[j], f = face[i];
         const double *beta = throughput + 3 * i, *uj = u + 8 * j;
+        double drawn[8];
+        if (u == NULL) { /* the row's own stream */
+            uint64_t state = mix64(seed ^ mix64((uint64_t)index[i] + 0x632be59bd9b4e019ULL));
+            for (int k = 0; k < 8; ++k)
+                drawn[k] = uniform(&state);
+            uj = drawn;
+        }
         double so[3], sd[3], sdist, c[3], no[3], nd[3], nw[3];
         double pdf = vertex_one(origin + 3 * i, direction + 3 * i, t[i], mesh->normals + 3 * f,
                                 mesh->surface[f], albedo != NULL ? albedo + 3 * j : NULL, uj,
