@@ -101,8 +101,10 @@ def test_diffuse_sphere_furnace_with_russian_roulette():
     scene = Scene(surfaces=[Surface(sphere, material)])
     o = torch.zeros(64, 3, dtype=F64) + torch.tensor([0.2, -0.3, 0.1], dtype=F64)
     d = torch.nn.functional.normalize(torch.randn(64, 3, generator=_gen(4), dtype=F64), dim=-1)
+    # 256 paths per ray: at 64 the per-ray mean of the roulette estimator is still skewed
+    # (a heavy upper tail), and the per-ray z-scores below are not yet close to normal.
     out = path_trace(
-        scene, Rays(o, d), spp=64, max_depth=100, russian_roulette_depth=2, seed=5, progress=False
+        scene, Rays(o, d), spp=256, max_depth=100, russian_roulette_depth=2, seed=5, progress=False
     )
     expected = le / (1 - rho)
     pooled = (out.rgb.mean(0) - expected) / (out.rgb_error.square().sum(0).sqrt() / 64)

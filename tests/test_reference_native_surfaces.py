@@ -170,7 +170,7 @@ def test_the_kernels_checker_is_the_checker_texture():
         scene.surfaces[k].material.albedo = texture
     scene = Scene(surfaces=scene.surfaces, lights=scene.lights, environment=scene.environment)
     assert native_surfaces.python_textures(scene) == []
-    origin, direction, t, normal, surface, _u = _hits(scene, 20000, seed=5)
+    origin, direction, t, _normal, surface, _u = _hits(scene, 20000, seed=5)
     face = scene.intersector.embree_faces(origin, direction)
     n = origin.shape[0]
     throughput = torch.rand(n, 3, dtype=F64, generator=torch.Generator().manual_seed(6))
