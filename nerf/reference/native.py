@@ -25,6 +25,7 @@ PyTorch code, which computes the same values (``tests/test_reference_native.py``
 from __future__ import annotations
 
 import ctypes
+import itertools
 import os
 import threading
 import warnings
@@ -33,6 +34,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from nerf.fields.kernels import build
@@ -50,7 +52,7 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "volume_kernels.c"
-_ABI = 1
+_ABI = 2
 
 _lock = threading.Lock()
 _libraries: dict[str, ctypes.CDLL | None] = {}  # by stem: loaded, or None after a failure
@@ -69,7 +71,7 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_march.restype = _I
     library.nerf_march.argtypes = [_I, *[_P] * 10]
     library.nerf_grid_primary.restype = _I
-    library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 4]
+    library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 5]
     library.nerf_flights.restype = _I
     library.nerf_flights.argtypes = [_I, *[_P] * 5, _I, _I, ctypes.c_uint64, *[_P] * 5, _I]
     library.nerf_flights.argtypes += [_P] * 5
@@ -329,6 +331,26 @@ def gradient_noise(points: torch.Tensor, permutation: torch.Tensor) -> torch.Ten
     return out.reshape(points.shape[:-1])
 
 
+_occupancies: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _occupancy(medium, nodes: torch.Tensor) -> torch.Tensor:
+    """One bit per cell of the grid ``nodes (nx, ny, nz, channels)``, set where any of the
+    cell's 8 corners is non-zero in any channel (x-major cells, little-endian bits); kept per
+    medium."""
+    kept = _occupancies.get(medium)
+    if kept is not None and kept[0] is nodes:
+        return kept[1]
+    nonzero = (nodes != 0).any(-1)
+    cx, cy, cz = (s - 1 for s in nonzero.shape)
+    cell = torch.zeros(cx, cy, cz, dtype=torch.bool)
+    for dx, dy, dz in itertools.product((0, 1), repeat=3):
+        cell |= nonzero[dx : dx + cx, dy : dy + cy, dz : dz + cz]
+    bits = torch.from_numpy(np.packbits(cell.reshape(-1).numpy(), bitorder="little"))
+    _occupancies[medium] = (nodes, bits)
+    return bits
+
+
 def grid_primary(medium, origins, directions, t0, t1):
     """``(transmittance (N, 3), depth_num (N,))`` of :func:`exact_primary` for a scene whose one
     medium is the grid ``medium``; ``None`` where the kernels are not available."""
@@ -336,6 +358,7 @@ def grid_primary(medium, origins, directions, t0, t1):
     if library is None:
         return None
     nodes = medium.extinction_nodes()
+    occupied = _occupancy(medium, nodes)
     o, d, a, b = _f64(origins), _f64(directions), _f64(t0), _f64(t1)
     shape = torch.tensor(nodes.shape[:3], dtype=torch.int64)
     lo, hi = _f64(medium.bbox_min), _f64(medium.bbox_max)
@@ -346,7 +369,7 @@ def grid_primary(medium, origins, directions, t0, t1):
         n,
         *map(_ptr, (o, d, a, b, nodes, shape)),
         nodes.shape[3],
-        *map(_ptr, (lo, hi, trans, depth)),
+        *map(_ptr, (lo, hi, occupied, trans, depth)),
     )
     if failed:
         raise RuntimeError(f"the grid walk did not finish for {failed} primary rays")

@@ -16,7 +16,7 @@
 #include <math.h>
 #include <stdint.h>
 
-#define NERF_VOLUME_ABI 1
+#define NERF_VOLUME_ABI 2
 
 int64_t nerf_volume_abi(void) { return NERF_VOLUME_ABI; }
 
@@ -140,26 +140,39 @@ static inline double cubic_integral(const double *f, double s)
     return s * (f[0] + s * (f[1] / 2.0 + s * (f[2] / 3.0 + s * f[3] / 4.0)));
 }
 
+/* The same integral from the quartic's coefficients q = (f0, f1 / 2, f2 / 3, f3 / 4), computed
+ * once per cell (bit for bit cubic_integral's value). */
+static inline double quartic(const double *q, double s)
+{
+    return s * (q[0] + s * (q[1] + s * (q[2] + s * q[3])));
+}
+
 /*
  * For each ray: T_c(t1) and int_{t0}^{t1} t T sigma_t dt (channel mean) through one grid of
  * nodes (nx, ny, nz, channels) over [bbox_min, bbox_max], sigma_t trilinear between the nodes and
  * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells); in a cell sigma_t is a
  * cubic of the distance, whose coefficients come from the cell's 8 corners, so the optical depth
  * is a quartic integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by
- * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/16 (an
- * error below 1e-9 relative). A ray stops once every channel's T is below 1e-18.
+ * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4 (an
+ * error below 1e-8 relative, under the resolution of the float32 depth EXRs; 1/16 gave 1e-9
+ * at a quarter more time). A ray stops once every channel's T is below 1e-18. occupied: one
+ * bit per cell (x-major, little-endian bit order), set where any corner of the cell is non-zero.
  * channels is 1 (gray: one channel for all three) or 3. Returns the rays that did not finish.
  */
 int64_t nerf_grid_primary(int64_t n, const double *origins, const double *directions,
                           const double *t0, const double *t1, const double *nodes,
                           const int64_t *node_shape, int64_t channels, const double *bbox_min,
-                          const double *bbox_max, double *transmittance, double *depth_num)
+                          const double *bbox_max, const uint8_t *occupied, double *transmittance,
+                          double *depth_num)
 {
     const int64_t nx = node_shape[0], ny = node_shape[1], nz = node_shape[2];
     const int64_t shape[3] = {nx, ny, nz};
     double spacing[3];
-    for (int k = 0; k < 3; ++k)
+    double inv_spacing[3];
+    for (int k = 0; k < 3; ++k) {
         spacing[k] = (bbox_max[k] - bbox_min[k]) / (double)(shape[k] - 1);
+        inv_spacing[k] = 1.0 / spacing[k];
+    }
     const int64_t max_steps = 4 * (nx + ny + nz) + 16;
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 256)
@@ -174,6 +187,8 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
             finished = 0;
             int64_t cell[3];
             int move[3];
+            double rate[3]; /* local coordinates per unit distance along the ray */
+            double inv_d[3];
             for (int k = 0; k < 3; ++k) {
                 double rel = (o[k] + start * d[k] - bbox_min[k]) / spacing[k];
                 int64_t c = (int64_t)floor(rel);
@@ -182,6 +197,8 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                     c -= 1;
                 cell[k] = c < 0 ? 0 : (c > shape[k] - 2 ? shape[k] - 2 : c);
                 move[k] = fabs(d[k]) < 1e-300 ? 0 : (d[k] > 0 ? 1 : -1);
+                rate[k] = d[k] / spacing[k];
+                inv_d[k] = move[k] ? 1.0 / d[k] : 0.0;
             }
             double t = start;
             for (int64_t step = 0; step < max_steps; ++step) {
@@ -192,7 +209,7 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                     if (!move[k])
                         continue;
                     double plane = bbox_min[k] + (double)(cell[k] + (move[k] > 0)) * spacing[k];
-                    double tk = (plane - o[k]) / d[k];
+                    double tk = (plane - o[k]) * inv_d[k];
                     if (tk < t_next) {
                         t_next = tk;
                         axis = k;
@@ -205,10 +222,10 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                 const int64_t sx = ny * nz * channels, sy = nz * channels, sz = channels;
                 const int64_t offsets[8] = {0,       sz,      sy,           sy + sz,
                                             sx,      sx + sz, sx + sy,      sx + sy + sz};
-                int empty = 1;
-                for (int q = 0; q < 8 && empty; ++q)
-                    for (int64_t ch = 0; ch < channels; ++ch)
-                        empty &= nodes[base + offsets[q] + ch] == 0.0;
+                /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from
+                 * the occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
+                const int64_t flat = (cell[0] * (ny - 1) + cell[1]) * (nz - 1) + cell[2];
+                int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
                 if (length > 0 && empty) {
                     for (int64_t ch = 0; ch < channels; ++ch)
                         integral[ch] += trans[ch] * length; /* no medium in this cell */
@@ -216,9 +233,10 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                     /* Local coordinates at the piece's start and their rates along the ray. */
                     double u[3], v[3];
                     for (int k = 0; k < 3; ++k) {
-                        double rel = (o[k] + t * d[k] - bbox_min[k]) / spacing[k] - (double)cell[k];
+                        double rel = (o[k] + t * d[k] - bbox_min[k]) * inv_spacing[k];
+                        rel -= (double)cell[k];
                         u[k] = rel < 0 ? 0 : (rel > 1 ? 1 : rel);
-                        v[k] = d[k] / spacing[k];
+                        v[k] = rate[k];
                     }
                     /* The 8 corner weights as cubics of s: yz products, then x. */
                     double yz[4][3], corner[8][4];
@@ -236,7 +254,7 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                             double x0 = a ? u[0] : 1 - u[0], x1 = a ? v[0] : -v[0];
                             times_linear(yz[bc], 2, x0, x1, corner[4 * a + bc]);
                         }
-                    double f[3][4];
+                    double f[3][4], q[3][4];
                     double tau_piece[3], tau_max = 0.0;
                     for (int64_t ch = 0; ch < channels; ++ch) {
                         for (int k = 0; k < 4; ++k)
@@ -246,13 +264,17 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                             for (int k = 0; k < 4; ++k)
                                 f[ch][k] += value * corner[q][k];
                         }
-                        tau_piece[ch] = cubic_integral(f[ch], length);
+                        q[ch][0] = f[ch][0];
+                        q[ch][1] = f[ch][1] / 2.0;
+                        q[ch][2] = f[ch][2] / 3.0;
+                        q[ch][3] = f[ch][3] / 4.0;
+                        tau_piece[ch] = quartic(q[ch], length);
                         if (tau_piece[ch] < 0)
                             tau_piece[ch] = 0; /* rounding of a vanishing density */
                         tau_max = fmax(tau_max, tau_piece[ch]);
                     }
-                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/16. */
-                    int64_t parts = (int64_t)ceil(16.0 * tau_max);
+                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/4. */
+                    int64_t parts = (int64_t)ceil(4.0 * tau_max);
                     parts = parts < 1 ? 1 : (parts > 4096 ? 4096 : parts);
                     const double h = length / (double)parts;
                     for (int64_t ch = 0; ch < channels; ++ch) {
@@ -260,7 +282,7 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                         for (int64_t p = 0; p < parts; ++p)
                             for (int g = 0; g < 4; ++g) {
                                 double s = h * ((double)p + GL4_X[g]);
-                                double tau_s = cubic_integral(f[ch], s);
+                                double tau_s = quartic(q[ch], s);
                                 sum += GL4_W[g] * exp(-(tau_s > 0 ? tau_s : 0));
                             }
                         integral[ch] += trans[ch] * h * sum;
