@@ -138,6 +138,26 @@ class MeshIntersector:
         """Whether :meth:`embree_faces` is available (the Embree backend)."""
         return self._embree is not None
 
+    @property
+    def embree_frame(self) -> tuple[tuple[float, float, float], float] | None:
+        """``(origin, scale)`` of the frame trimesh builds the Embree scene in (its vertices
+        ``(v - origin) * scale`` in float32), where its wrapper exposes it; ``None`` otherwise.
+        Rays already in that frame go to :meth:`embree_faces_in_frame`."""
+        origin = getattr(self._embree, "origin", None)
+        scale = getattr(self._embree, "scale", None)
+        scene = getattr(self._embree, "scene", None)
+        if origin is None or scale is None or not callable(getattr(scene, "run", None)):
+            return None
+        return tuple(float(x) for x in np.asarray(origin, np.float64)), float(scale)
+
+    def embree_faces_in_frame(self, rays: torch.Tensor) -> torch.Tensor:
+        """Embree's first faces ``(N,)`` int64 of ``rays (N, 6)`` float32 (origin, direction)
+        already in :attr:`embree_frame`: what :meth:`embree_faces` returns for them, without
+        trimesh's per-call conversions."""
+        array = rays.numpy()
+        faces = self._embree.scene.run(array[:, :3], array[:, 3:])
+        return torch.from_numpy(np.asarray(faces, np.int64))
+
     def embree_faces(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Embree's first face per ray ``(N,)`` int64 (-1 for a miss), nothing else: the
         callers recompute the distance in float64 from the face's plane."""

@@ -77,6 +77,8 @@ class _Mesh(ctypes.Structure):
         ("has_env", _I),
         ("env_top", _D * 3),
         ("env_bottom", _D * 3),
+        ("frame_origin", _D * 3),
+        ("frame_scale", _D),
     ]
 
 
@@ -91,7 +93,7 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_surface_hits.argtypes = [_I, *[_P] * 11]
     library.nerf_surface_scatter.restype = _I
     library.nerf_surface_scatter.argtypes = [_I, *[_P] * 12, ctypes.c_uint64, _D, _I]
-    library.nerf_surface_scatter.argtypes += [_P] * 11
+    library.nerf_surface_scatter.argtypes += [_P] * 13
     library.nerf_shadow_add.restype = None
     library.nerf_shadow_add.argtypes = [_I, *[_P] * 8]
 
@@ -163,9 +165,11 @@ def _packed(scene):
         env = scene.environment
         top = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.top)
         bottom = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.bottom)
+        frame_origin, frame_scale = ix.embree_frame or ((0.0, 0.0, 0.0), 1.0)
         mesh = _Mesh(
             *(t.data_ptr() for t in faces), None if emission is None else emission.data_ptr(),
             int(env is not None), (_D * 3)(*top), (_D * 3)(*bottom),
+            (_D * 3)(*frame_origin), frame_scale,
         )  # fmt: skip
     packed = (lights, materials, mesh, tensors)
     _packs[scene] = packed
@@ -232,16 +236,18 @@ def scatter(
     scene, rows, origin, direction, throughput, index, t, face, albedo, seed, eps, roulette
 ):
     """``nerf_surface_scatter``: the vertices of the hit ``rows``, the uniform numbers from a
-    stream per path (from ``seed`` and the path's index); returns
-    ``(next, shadow)``: the continuing paths ``(origin, direction, throughput, prev_pdf,
-    index)`` and the shadow rays ``(origin, direction, t_max, contribution, index)``."""
+    stream per path (from ``seed`` and the path's index); returns ``(next, shadow)``: the
+    continuing paths ``(origin, direction, throughput, prev_pdf, index, embree)`` and the
+    shadow rays ``(origin, direction, t_max, contribution, index, embree)``, ``embree (k, 6)``
+    the rays in Embree's frame (:meth:`MeshIntersector.embree_frame`)."""
     library = _get()
     lights, materials, mesh, _keep = _packed(scene)
     m = rows.shape[0]
     nxt = [torch.empty(m, k, dtype=_F64) for k in (3, 3, 3)] + [torch.empty(m, dtype=_F64)]
-    nxt.append(torch.empty(m, dtype=torch.int64))
+    nxt += [torch.empty(m, dtype=torch.int64), torch.empty(m, 6, dtype=torch.float32)]
     shadow = [torch.empty(m, k, dtype=_F64) for k in (3, 3)] + [torch.empty(m, dtype=_F64)]
     shadow += [torch.empty(m, 3, dtype=_F64), torch.empty(m, dtype=torch.int64)]
+    shadow.append(torch.empty(m, 6, dtype=torch.float32))
     n_shadow = ctypes.c_int64(0)
     kept = library.nerf_surface_scatter(
         m, *map(_ptr, (rows, origin, direction, throughput, index, t, face)),

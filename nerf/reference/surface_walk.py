@@ -4,7 +4,8 @@ Where a scene has surfaces only (no media, no guiding) and both the native surfa
 (:mod:`nerf.reference.native_surfaces`) and Embree are available, :func:`trace_batch` replaces
 the general loop of :mod:`nerf.reference.path_tracing` for a batch of paths. Each bounce is
 
-1. Embree's first faces of the live rays;
+1. Embree's first faces of the live rays (written by the previous bounce's kernel in Embree's
+   float32 frame, so trimesh's per-call conversions are skipped);
 2. ``nerf_surface_hits``: the distances (float64, from the faces' planes), the environment and
    area lights found by the continuations with their MIS weights, the rows that hit;
 3. the textures of the textured surfaces hit (PyTorch callables, once per vertex), unless
@@ -55,12 +56,17 @@ def trace_batch(scene, origins, directions, settings, first_face=None) -> tuple[
     index = torch.arange(b)
     intersector, generator = scene.intersector, settings.generator
     textured = bool(native_surfaces.python_textures(scene))  # checkers are evaluated in C
+    # The kernels write the next rays in Embree's own frame too: no per-call conversions.
+    in_frame = intersector.embree_frame is not None
+    embree_rays = None
     vertices = 0
     for depth in range(settings.max_depth + 1):
         if index.numel() == 0:
             break
         if depth == 0 and first_face is not None:
             face = first_face.to(torch.int64).clone()
+        elif depth > 0 and in_frame:
+            face = intersector.embree_faces_in_frame(embree_rays)
         else:
             face = intersector.embree_faces(origin, direction)
         t, face, rows = native_surfaces.hits(
@@ -74,13 +80,17 @@ def trace_batch(scene, origins, directions, settings, first_face=None) -> tuple[
             albedo = _albedo(scene, origin[rows], direction[rows], t[rows], face[rows])
         seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         roulette = depth + 1 >= settings.rr_depth
-        (origin, direction, throughput, prev_pdf, index), shadow = native_surfaces.scatter(
+        paths, shadow = native_surfaces.scatter(
             scene, rows, origin, direction, throughput, index, t, face, albedo, seed,
             settings.eps, roulette,
         )  # fmt: skip
+        origin, direction, throughput, prev_pdf, index, embree_rays = paths
         if shadow[0].shape[0]:
-            shadow_face = intersector.embree_faces(shadow[0], shadow[1])
-            native_surfaces.shadow_add(scene, shadow_face, *shadow, radiance)
+            if in_frame:
+                shadow_face = intersector.embree_faces_in_frame(shadow[5])
+            else:
+                shadow_face = intersector.embree_faces(shadow[0], shadow[1])
+            native_surfaces.shadow_add(scene, shadow_face, *shadow[:5], radiance)
     return radiance, vertices
 
 

@@ -347,7 +347,19 @@ typedef struct {
     const double *emission;  /* (F, 3) or NULL */
     int64_t has_env;
     double env_top[3], env_bottom[3];
+    double frame_origin[3], frame_scale; /* Embree's frame: float32 (x - origin) * scale */
 } Mesh;
+
+/* A ray in Embree's frame, as trimesh's wrapper converts it: float32 of (o - origin) * scale
+ * (in double) and of the direction. */
+static inline void embree_ray(const Mesh *mesh, const double *o, const double *d, float *o32,
+                              float *d32)
+{
+    for (int k = 0; k < 3; ++k) {
+        o32[k] = (float)((o[k] - mesh->frame_origin[k]) * mesh->frame_scale);
+        d32[k] = (float)d[k];
+    }
+}
 
 /* The float64 distance to face f along (o, d); INFINITY where the ray grazes its plane. */
 static inline double face_distance(const Mesh *mesh, int64_t f, const double *o, const double *d)
@@ -415,7 +427,8 @@ int64_t nerf_surface_hits(int64_t n, const double *origin, const double *directi
  * the shadow rays with a positive contribution (times the throughput) compacted to shadow_*
  * (their number in *n_shadow); shadow_t_max is the distance to the light shortened as
  * vertices.shadow_rays does. albedo: per hit row (m, 3) or NULL. u: the uniforms, or NULL to
- * draw them from a stream per path, from (seed, index). */
+ * draw them from a stream per path, from (seed, index). next_embree and shadow_embree (6
+ * floats per ray: origin, direction) are the rays in Embree's frame, for its next call. */
 int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origin,
                              const double *direction, const double *throughput,
                              const int64_t *index, const double *t, const int64_t *face,
@@ -424,9 +437,10 @@ int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origi
                              int64_t roulette,
                              double *next_origin, double *next_direction,
                              double *next_throughput, double *next_pdf, int64_t *next_index,
-                             double *shadow_origin, double *shadow_direction,
-                             double *shadow_t_max, double *shadow_contribution,
-                             int64_t *shadow_index, int64_t *n_shadow)
+                             float *next_embree, double *shadow_origin,
+                             double *shadow_direction, double *shadow_t_max,
+                             double *shadow_contribution, int64_t *shadow_index,
+                             float *shadow_embree, int64_t *n_shadow)
 {
     int64_t kept = 0, shadows = 0;
     for (int64_t j = 0; j < m; ++j) {
@@ -450,6 +464,7 @@ int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origi
                 shadow_contribution[3 * shadows + k] = beta[k] * c[k];
             }
             shadow_t_max[shadows] = isfinite(sdist) ? sdist * (1.0 - 1e-6) - 2.0 * eps : sdist;
+            embree_ray(mesh, so, sd, shadow_embree + 6 * shadows, shadow_embree + 6 * shadows + 3);
             shadow_index[shadows++] = index[i];
         }
         double b[3] = {beta[0] * nw[0], beta[1] * nw[1], beta[2] * nw[2]};
@@ -468,6 +483,7 @@ int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origi
             next_throughput[3 * kept + k] = b[k];
         }
         next_pdf[kept] = pdf;
+        embree_ray(mesh, no, nd, next_embree + 6 * kept, next_embree + 6 * kept + 3);
         next_index[kept++] = index[i];
     }
     *n_shadow = shadows;
