@@ -163,7 +163,13 @@ class MeshIntersector:
         callers recompute the distance in float64 from the face's plane."""
         o = origins.detach().to(_F64)
         d = directions.detach().to(_F64)
-        return torch.from_numpy(np.asarray(self._embree.run(o.numpy(), d.numpy()), np.int64))
+        frame = self.embree_frame
+        if frame is None:
+            return torch.from_numpy(np.asarray(self._embree.run(o.numpy(), d.numpy()), np.int64))
+        # trimesh's conversion, in fewer copies: float32 of (o - origin) * scale and of d.
+        origin, scale = frame
+        rays = torch.cat([(o - torch.tensor(origin, dtype=_F64)) * scale, d], 1).to(torch.float32)
+        return self.embree_faces_in_frame(rays)
 
     def _first_faces(self, origins: torch.Tensor, directions: torch.Tensor):
         """Embree's first face per ray, the distance in float64 from the face's plane (as
