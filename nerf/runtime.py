@@ -8,7 +8,9 @@ activation buffers every step. glibc serves blocks that large with ``mmap`` and 
 the kernel on ``free``, so every step page-faults its activations in afresh (zeroed pages, one
 fault per 4 KiB). Telling glibc to keep freed memory in its heap (``M_MMAP_MAX = 0``, no
 trimming) lets later steps reuse warm pages (``tests/test_runtime.py`` counts the page faults).
-The process's resident memory stays at its peak instead of shrinking between steps.
+The process's resident memory stays at its peak instead of shrinking between steps. The
+reference renderer's workers retain too: a path-tracing bounce allocates and frees tensors of a
+few MB, and the page faults cost a fifth of a surface view (``nerf.scene.workers``).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ __all__ = [
     "native_bf16",
     "package_version",
     "peak_rss_bytes",
+    "retaining_memory",
     "set_memory_retention",
 ]
 
@@ -161,6 +164,11 @@ def set_memory_retention(retain: bool) -> bool:
     ok = all(libc.mallopt(option, value) == 1 for option, value in settings.items())
     _retaining = retain if ok else _retaining
     return ok
+
+
+def retaining_memory() -> bool:
+    """Whether :func:`set_memory_retention` is in effect in this process."""
+    return _retaining
 
 
 def available_memory_bytes() -> int | None:

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from nerf.runtime import set_memory_retention
+
 from .crosscheck import (
     EYE,
     FOV_DEG,
@@ -186,6 +188,7 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
     """The renderer section of ``bench.json`` (one thread; see the module docstring)."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
+    set_memory_retention(True)  # as the dataset writer's render workers
     try:
         sphere = sphere_benchmark(12 if quick else 48, 16 if quick else 256)
         crosschecks = crosscheck_benchmark(12 if quick else 48, 16 if quick else 256)

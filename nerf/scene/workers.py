@@ -8,6 +8,12 @@ process and 15 s with two threads while another job shared the cores. So views a
 parallelism: each worker renders whole views with ``torch.set_num_threads(1)``, and the parent
 writes them as they come back.
 
+A bounce of the path tracer allocates and frees tensors of a few MB; glibc serves blocks that
+large from fresh ``mmap`` pages and returns them on ``free``, so every bounce page-faults its
+buffers in afresh. Render workers keep freed memory in the heap
+(:func:`nerf.runtime.set_memory_retention`): a ``glossy`` view took 0.32-0.33 s without and
+0.25-0.27 s with it (one process, one thread, the mean of 10 views; two runs each).
+
 Every view is seeded by ``(render seed, split, index)`` alone and every render runs with one
 thread, so the images do not depend on the number of workers (tested bit for bit).
 
@@ -35,6 +41,7 @@ import torch
 
 from nerf import distributed
 from nerf.errors import RunAborted
+from nerf.runtime import retaining_memory, set_memory_retention
 
 __all__ = [
     "available_workers",
@@ -91,6 +98,7 @@ def _to_torch(value: Any) -> Any:
 def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
+    set_memory_retention(True)  # the module docstring: page faults
 
 
 def _run_task(task: Task) -> tuple[str, Any]:
@@ -118,13 +126,15 @@ def map_views(
     tasks = list(tasks)
     workers = min(int(workers), len(tasks))
     if workers <= 1 or not fork_available():
-        before = torch.get_num_threads()
+        before, retained = torch.get_num_threads(), retaining_memory()
         torch.set_num_threads(1)
+        set_memory_retention(True)
         try:
             for task in tasks:
                 yield task, fn(task)
         finally:
             torch.set_num_threads(before)
+            set_memory_retention(retained)
         return
     _TASK_FN = fn
     context = multiprocessing.get_context("fork")
