@@ -13,6 +13,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from nerf.bench import CONFIGS, BenchConfig, linear_flops, main, matmul_rates, training_matmuls
 from nerf.fields import NeRFField, NeRFFieldOptions
+from nerf.reference import embree_available, native_surfaces
 
 needs_kernel_option = pytest.mark.skipif(
     not hasattr(NeRFFieldOptions(), "kernel"),
@@ -337,6 +338,10 @@ def test_renderer_section_reports_the_sphere_and_the_presets(tmp_path, capsys):
         per_path = row["seconds"] / row["paths"]
         assert row["efficiency"] == pytest.approx(1 / (row["variance_per_sample"] * per_path), 1e-2)
     assert [v["preset"] for v in renderer["presets"]] == ["solids"]
+    expected = (
+        "native surfaces" if native_surfaces.available() and embree_available() else "pytorch"
+    )
+    assert renderer["presets"][0]["walks"] == expected  # surfaces only: the wavefront used
     assert "## Reference renderer" in (tmp_path / "bench.md").read_text()
     out = tmp_path / "bad"
     assert main(["--renderer", "--renderer-presets", "nope", "--out", str(out)]) == 2

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from nerf.runtime import set_memory_retention
+from nerf.runtime import retaining_memory, set_memory_retention
 
 from .crosscheck import (
     EYE,
@@ -173,9 +173,7 @@ def preset_view(
     return {
         "preset": preset,
         "tracking": settings.tracking if built.media else None,
-        "walks": ("native" if native and native_walks.available() else "pytorch")
-        if built.media
-        else "-",
+        "walks": _walks(built, native),
         "resolution": views.intrinsics.width,
         "spp": spp,
         "seconds_per_view": round(seconds, 3),
@@ -184,9 +182,22 @@ def preset_view(
     }
 
 
+def _walks(built, native: bool) -> str:
+    """Which walks rendered a preset: the volume walks (native or PyTorch) where it has media,
+    else the compiled surface wavefront or the PyTorch loop."""
+    from nerf.reference import native as native_walks
+    from nerf.reference import native_surfaces
+
+    if built.media:
+        return "native" if native and native_walks.available() else "pytorch"
+    intersector = built.scene.intersector
+    compiled = native and native_surfaces.available() and intersector is not None
+    return "native surfaces" if compiled and intersector.has_embree_faces else "pytorch"
+
+
 def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
     """The renderer section of ``bench.json`` (one thread; see the module docstring)."""
-    before = torch.get_num_threads()
+    before, retained = torch.get_num_threads(), retaining_memory()
     torch.set_num_threads(1)
     set_memory_retention(True)  # as the dataset writer's render workers
     try:
@@ -202,6 +213,9 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
                         views.append(preset_view(preset, None, mode))
                 if first["walks"] == "native":  # side by side: the walks in PyTorch
                     views.append(preset_view(preset, None, None, native=False))
+            elif first["walks"] == "native surfaces" and not quick:  # and the PyTorch loop
+                views.append(preset_view(preset, None, None, native=False))
     finally:
         torch.set_num_threads(before)
+        set_memory_retention(retained)
     return {"threads": 1, "sphere": sphere, "crosschecks": crosschecks, "presets": views}

@@ -377,7 +377,7 @@ def _renderer_lines(renderer: dict[str, Any]) -> list[str]:
                 )
     lines += [
         "",
-        "| preset | tracking | volume walks | px | spp | s per view | paths/s | mean stderr |",
+        "| preset | tracking | walks | px | spp | s per view | paths/s | mean stderr |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for view in renderer["presets"]:

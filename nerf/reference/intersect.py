@@ -58,7 +58,7 @@ class Hit:
     surface: torch.Tensor
 
     def take(self, rows: torch.Tensor) -> Hit:
-        """The hits of the rays ``rows`` (an index tensor)."""
+        """The hits of the rays ``rows`` (an index tensor or a slice)."""
         return Hit(
             self.t[rows], self.hit[rows], self.face[rows], self.normal[rows], self.surface[rows]
         )

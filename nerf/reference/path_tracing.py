@@ -201,6 +201,9 @@ def _path_trace(
         for begin in range(first, last, batch_size):
             end = min(begin + batch_size, last)
             ray_id = torch.arange(begin, end) % n_rays
+            start = begin % n_rays
+            if walk is None and start + (end - begin) <= n_rays:
+                ray_id = slice(start, start + (end - begin))  # consecutive rays: views
             if walk is not None:
                 walk.begin_batch(end - begin, None if estimate is None else estimate[ray_id])
             if compiled_walk:
@@ -216,7 +219,11 @@ def _path_trace(
             if not final:
                 ones = torch.ones(end - begin, dtype=_F64)
                 seen.index_add_(0, ray_id, torch.stack([channel_mean(radiance), ones], -1))
-            if keep:
+            if keep and isinstance(ray_id, slice):
+                total[ray_id] += radiance
+                total_sq[ray_id] += radiance * radiance
+                count[ray_id] += 1.0
+            elif keep:
                 total.index_add_(0, ray_id, radiance)
                 total_sq.index_add_(0, ray_id, radiance * radiance)
                 count.index_add_(0, ray_id, torch.ones(end - begin, dtype=_F64))
