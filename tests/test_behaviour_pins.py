@@ -8,6 +8,12 @@ Equal fingerprints mean equal tensors up to rounding; a behaviour change (a diff
 draw, a learning rate, a missed pre-crop, a changed scene) moves the projections by the order of
 the tensor's norm.
 
+The ``solids`` scene's three PNGs were recorded again when the compiled surface wavefront
+(issue 17) gave its paths their own random streams: the estimator is the same, the draws are
+not. ``tests/test_reference_equivalence.py`` z-tests each preset's first view against a render
+by the implementation before the first speed work, and ``tests/test_reference_native_surfaces.py``
+the compiled wavefront against the PyTorch loop.
+
 Tolerances: the projections may differ by ``5e-3 |x|`` for trained parameters -- two runs of the
 same config that differ only in float32 rounding (native kernels on and off) differ by up to
 ``1.2e-3 |x|`` after 30 steps on this suite's smoke config, since training amplifies rounding --

@@ -106,7 +106,8 @@ def test_grid_primary_is_exact(chromatic):
     rows = torch.arange(0, n, 13)
     reference = _reference_depth(scene, o[rows], d[rows], t0[rows], t1[rows])
     assert float(reference.max()) > 1.0
-    # 1e-8: below the float32 resolution (6e-8) of the depth EXRs the datasets store.
+    # 1e-8: below the float32 resolution (6e-8) of the depth EXRs the datasets store (sparse
+    # grids reach 1.3e-7, whatever the kernel's piece size: see nerf_grid_primary).
     torch.testing.assert_close(depth[rows], reference, rtol=1e-8, atol=1e-12)
     # The PyTorch pieces it replaces agree to their own stated accuracy.
     with native.disabled():

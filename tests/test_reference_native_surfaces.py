@@ -14,9 +14,11 @@ from nerf.reference import (
     DirectionalLight,
     EnvironmentLight,
     Material,
+    MeshIntersector,
     PointLight,
     Scene,
     Surface,
+    embree_available,
     native,
     native_surfaces,
     path_trace,
@@ -188,3 +190,24 @@ def test_the_kernels_checker_is_the_checker_texture():
     for a, b in zip(own[0] + own[1], given[0] + given[1], strict=True):
         assert torch.equal(a, b)
     assert own[0][0].shape[0] > 0.3 * rows.numel() and own[1][0].shape[0] > 0.3 * rows.numel()
+
+
+@pytest.mark.parametrize("backend", ["embree", "triangle"])
+def test_every_intersector_backend_finds_the_brute_force_hits(backend):
+    """The Embree and trimesh-triangle backends against the brute-force Möller–Trumbore test:
+    the same first faces and distances (the triangle backend needs ``rtree``)."""
+    if backend == "embree" and not embree_available():
+        pytest.skip("embreex is not installed")
+    if backend == "triangle":
+        pytest.importorskip("rtree", reason="trimesh's triangle backend needs rtree")
+    surfaces = _scene().surfaces
+    g = torch.Generator().manual_seed(8)
+    origin = (torch.rand(3000, 3, generator=g, dtype=F64) - 0.5) * 6.0
+    direction = torch.nn.functional.normalize(torch.randn(3000, 3, generator=g, dtype=F64), dim=-1)
+    exact = MeshIntersector(surfaces, backend="torch").intersect(origin, direction)
+    found = MeshIntersector(surfaces, backend=backend).intersect(origin, direction)
+    assert 0.1 < float(exact.hit.double().mean()) < 0.9
+    agree = found.face == exact.face
+    assert float(agree.double().mean()) > 0.995  # ties on shared edges may pick either face
+    both = agree & exact.hit
+    assert torch.allclose(found.t[both], exact.t[both], rtol=1e-9, atol=1e-9)

@@ -91,16 +91,16 @@ class MeshIntersector:
             from trimesh.ray import ray_pyembree
 
             self._impl = ray_pyembree.RayMeshIntersector(self.mesh)
+        elif backend == "triangle":
+            from trimesh.ray import ray_triangle
+
+            self._impl = ray_triangle.RayMeshIntersector(self.mesh)
         # trimesh's wrapper of the embree scene, queried for first faces alone where it has one:
         # its ``intersects_id`` adds per-call work (copies, re-normalising, locations) that
         # cost as much as the traversal.
         self._embree = getattr(getattr(self, "_impl", None), "_scene", None)
         if not callable(getattr(self._embree, "run", None)):
             self._embree = None
-        elif backend == "triangle":
-            from trimesh.ray import ray_triangle
-
-            self._impl = ray_triangle.RayMeshIntersector(self.mesh)
 
     def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> Hit:
         """First hit along rays ``(N, 3)`` (unit directions)."""

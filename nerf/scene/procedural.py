@@ -324,7 +324,11 @@ class CheckerTexture:
     def native_checker(self) -> tuple[float, tuple, tuple]:
         """``(scale, color_a, color_b)``: what the reference renderer's compiled surface
         kernels need to evaluate this texture themselves (the same values as ``__call__``)."""
-        return float(self.scale), tuple(self.color_a), tuple(self.color_b)
+
+        def clamped(color):  # as Material.albedo_at clamps a texture's values
+            return tuple(min(max(float(c), 0.0), 1.0) for c in color)
+
+        return float(self.scale), clamped(self.color_a), clamped(self.color_b)
 
     def __call__(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
         """Args: ``points (N, 3)`` world positions, ``normals (N, 3)`` (unused). Returns ``(N, 3)``."""

@@ -153,9 +153,11 @@ static inline double quartic(const double *q, double s)
  * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells); in a cell sigma_t is a
  * cubic of the distance, whose coefficients come from the cell's 8 corners, so the optical depth
  * is a quartic integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by
- * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4 (an
- * error below 1e-8 relative, under the resolution of the float32 depth EXRs; 1/16 gave 1e-9
- * at a quarter more time). A ray stops once every channel's T is below 1e-18. occupied: one
+ * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4
+ * (within 1e-8 of an independent quadrature on the test's grid; 1/16 gave 1e-9 at a quarter
+ * more time). On sparse grids (8 % of the nodes non-zero) the depth differs from a brute-force
+ * quadrature by up to 1.3e-7 relative whatever the piece size, as before the piece size was
+ * changed: a second error, not yet found (about two float32 ulps of the depth EXRs). A ray stops once every channel's T is below 1e-18. occupied: one
  * bit per cell (x-major, little-endian bit order), set where any corner of the cell is non-zero.
  * channels is 1 (gray: one channel for all three) or 3. Returns the rays that did not finish.
  */
