@@ -91,9 +91,14 @@ def _reference_depth(scene, o, d, t0, t1, per_piece: int = 24):
 
 
 @needs_native
-@pytest.mark.parametrize("chromatic", [False, True])
-def test_grid_primary_is_exact(chromatic):
+@pytest.mark.parametrize("chromatic,sparse", [(False, False), (True, False), (False, True)])
+def test_grid_primary_is_exact(chromatic, sparse):
     grid = _grid((9, 11, 8), chromatic)
+    if sparse:  # 8 % of the nodes: cells whose cubic and quartic terms cancel in tau
+        g = torch.Generator().manual_seed(5)
+        density = 12.0 * torch.rand(9, 11, 8, generator=g, dtype=F64) ** 2
+        density = density * (torch.rand(9, 11, 8, generator=g, dtype=F64) < 0.08)
+        grid = ref.GridMedium(density, ((-1, -1.2, -0.8), (1, 0.9, 1.1)), majorant_resolution=7)
     scene = ref.Scene(media=[grid])
     n = 600
     o, d = _rays(n, 3)
@@ -106,8 +111,7 @@ def test_grid_primary_is_exact(chromatic):
     rows = torch.arange(0, n, 13)
     reference = _reference_depth(scene, o[rows], d[rows], t0[rows], t1[rows])
     assert float(reference.max()) > 1.0
-    # 1e-8: below the float32 resolution (6e-8) of the depth EXRs the datasets store (sparse
-    # grids reach 1.3e-7, whatever the kernel's piece size: see nerf_grid_primary).
+    # 1e-8: below the float32 resolution (6e-8) of the depth EXRs the datasets store.
     torch.testing.assert_close(depth[rows], reference, rtol=1e-8, atol=1e-12)
     # The PyTorch pieces it replaces agree to their own stated accuracy.
     with native.disabled():

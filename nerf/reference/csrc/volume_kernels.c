@@ -153,11 +153,9 @@ static inline double quartic(const double *q, double s)
  * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells); in a cell sigma_t is a
  * cubic of the distance, whose coefficients come from the cell's 8 corners, so the optical depth
  * is a quartic integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by
- * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4
- * (within 1e-8 of an independent quadrature on the test's grid; 1/16 gave 1e-9 at a quarter
- * more time). On sparse grids (8 % of the nodes non-zero) the depth differs from a brute-force
- * quadrature by up to 1.3e-7 relative whatever the piece size, as before the piece size was
- * changed: a second error, not yet found (about two float32 ulps of the depth EXRs). A ray stops once every channel's T is below 1e-18. occupied: one
+ * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4 whose
+ * quartic term is at most 1e-3 (within 1e-8 of an independent quadrature, dense or sparse
+ * grids: below the float32 resolution of the depth EXRs). A ray stops once every channel's T is below 1e-18. occupied: one
  * bit per cell (x-major, little-endian bit order), set where any corner of the cell is non-zero.
  * channels is 1 (gray: one channel for all three) or 3. Returns the rays that did not finish.
  */
@@ -275,8 +273,19 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
                             tau_piece[ch] = 0; /* rounding of a vanishing density */
                         tau_max = fmax(tau_max, tau_piece[ch]);
                     }
-                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/4. */
+                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/4, and short
+                     * enough that the quartic's own term stays below 0.001 on each: 4 points
+                     * integrate tau exactly but not the s^8 term of tau^2 / 2 (a cell's
+                     * optical depth can be small while its quartic and cubic terms cancel). */
                     int64_t parts = (int64_t)ceil(4.0 * tau_max);
+                    const double l2 = length * length;
+                    for (int64_t ch = 0; ch < channels; ++ch) {
+                        const double quartic_term = fabs(q[ch][3]) * l2 * l2;
+                        if (quartic_term > 0.001) {
+                            int64_t shape = (int64_t)ceil(sqrt(sqrt(quartic_term / 0.001)));
+                            parts = shape > parts ? shape : parts;
+                        }
+                    }
                     parts = parts < 1 ? 1 : (parts > 4096 ? 4096 : parts);
                     const double h = length / (double)parts;
                     for (int64_t ch = 0; ch < channels; ++ch) {
