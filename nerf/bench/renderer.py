@@ -190,8 +190,9 @@ def _walks(built, native: bool) -> str:
 
     if built.media:
         return "native" if native and native_walks.available() else "pytorch"
-    intersector = built.scene.intersector
+    render, intersector = built.description.render, built.scene.intersector
     compiled = native and native_surfaces.available() and intersector is not None
+    compiled = compiled and render.integrator == "path" and render.guiding is None
     return "native surfaces" if compiled and intersector.has_embree_faces else "pytorch"
 
 
