@@ -52,6 +52,8 @@ def test_wheel_carries_every_preset_the_c_source_and_every_module(wheel):
     assert "nerf/fields/kernels/csrc/mlp_kernels.c" in names
     assert "nerf/bench/csrc/peaks.c" in names  # the benchmark's ceiling kernels
     assert "nerf/reference/csrc/volume_kernels.c" in names  # the renderer's volume walks
+    assert "nerf/reference/csrc/surface_kernels.c" in names  # and its surface paths
+    assert "nerf/reference/csrc/splitmix.h" in names  # their shared random numbers
     modules = {str(p.relative_to(REPO)) for p in (REPO / "nerf").rglob("*.py")}
     assert modules <= names, sorted(modules - names)
 

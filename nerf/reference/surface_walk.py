@@ -24,8 +24,7 @@ from __future__ import annotations
 import torch
 
 from . import native_surfaces
-from .vectors import dot
-from .vertices import surface_albedo
+from .vertices import shading_point, surface_albedo
 
 __all__ = ["applies", "trace_batch"]
 
@@ -98,8 +97,6 @@ def _albedo(scene, origin, direction, t, face) -> torch.Tensor:
     """Reflectance ``(m, 3)`` of the hits (textures evaluated at the points with the shading
     normals, as the general loop's :func:`~nerf.reference.vertices.surface_albedo`)."""
     intersector = scene.intersector
-    points = origin + t[:, None] * direction
-    normal = intersector.face_normals[face]
-    normal = normal * torch.where(dot(normal, -direction) >= 0, 1.0, -1.0)[:, None]
+    points, normal = shading_point(origin, direction, t, intersector.face_normals[face])
     surface = intersector.face_surface[face]
     return surface_albedo(scene, surface, points, normal).to(_F64).contiguous()

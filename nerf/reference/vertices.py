@@ -23,6 +23,7 @@ __all__ = [
     "direct_light",
     "light_samples",
     "power_heuristic",
+    "shading_point",
     "shadow_rays",
     "surface_albedo",
     "surface_vertex",
@@ -141,6 +142,14 @@ class SurfaceVertex:
     next_pdf: torch.Tensor
 
 
+def shading_point(origin, direction, t, normal) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(points, shading normals)`` of rays ``origin, direction (n, 3)`` hitting at ``t (n,)``
+    a face of geometric normal ``normal (n, 3)``: the normal flipped to the side of the viewer
+    (surfaces are two-sided)."""
+    points = origin + t[:, None] * direction
+    return points, normal * torch.where(dot(normal, -direction) >= 0, 1.0, -1.0)[:, None]
+
+
 def surface_vertex(scene: Scene, origin, direction, t, normal, surface, u, eps) -> SurfaceVertex:
     """The surface vertices of rays ``origin, direction (n, 3)`` hitting at ``t (n,)`` a face
     of geometric normal ``normal (n, 3)`` of surface index ``surface (n,)``, from the uniform
@@ -150,16 +159,17 @@ def surface_vertex(scene: Scene, origin, direction, t, normal, surface, u, eps) 
     from . import native_surfaces
 
     albedo = None
-    points = origin + t[:, None] * direction
-    wo = -direction
-    normal = normal * torch.where(dot(normal, wo) >= 0, 1.0, -1.0)[:, None]
     if scene.textured_surfaces:
-        albedo = surface_albedo(scene, surface, points, normal)
+        points, shading = shading_point(origin, direction, t, normal)
+        albedo = surface_albedo(scene, surface, points, shading)
+    # The kernel finds the point and flips the normal itself.
     vertex = native_surfaces.surface_vertex(
         scene, origin, direction, t, normal, surface, albedo, u, eps
     )
     if vertex is not None:
         return SurfaceVertex(*vertex)
+    points, normal = shading_point(origin, direction, t, normal)
+    wo = -direction
     if albedo is None:
         albedo = scene.surface_albedo[surface.clamp_min(0)]
     specular, alpha = scene.surface_specular[surface], scene.surface_alpha[surface]

@@ -128,7 +128,8 @@ def _cache_key(
 ) -> str:
     flags = " ".join(sorted(cpu_flags())) or platform.processor()
     build = [*_compile_flags(clang), *_link_flags(clang), *defines]
-    parts = [source.read_text(), *compiler, version, *build, flags]
+    headers = [h.read_text() for h in sorted(source.parent.glob("*.h"))]  # its includes
+    parts = [source.read_text(), *headers, *compiler, version, *build, flags]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
 
 

@@ -20,27 +20,14 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "splitmix.h"
+
 #define NERF_SURFACE_ABI 1
 #define PI 3.14159265358979323846
 
 enum { LIGHT_POINT = 0, LIGHT_DIRECTIONAL = 1, LIGHT_ENVIRONMENT = 2, LIGHT_AREA = 3 };
 
 int64_t nerf_surface_abi(void) { return NERF_SURFACE_ABI; }
-
-/* splitmix64 (as volume_kernels.c): a stream per row from (seed, row), a uniform double in
- * [0, 1) per call. */
-static inline uint64_t mix64(uint64_t z)
-{
-    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
-    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
-    return z ^ (z >> 31);
-}
-
-static inline double uniform(uint64_t *state)
-{
-    *state += 0x9e3779b97f4a7c15ULL;
-    return (double)(mix64(*state) >> 11) * 0x1.0p-53;
-}
 
 /* The light groups of a scene, in Scene.light_groups() order (native_surfaces.py's _Lights
  * mirrors it). Group g has kind[g] and six parameters param[6g..6g+5]: a point light's position
@@ -448,7 +435,7 @@ int64_t nerf_surface_scatter(int64_t m, const int64_t *rows, const double *origi
         const double *beta = throughput + 3 * i, *uj = u + 8 * j;
         double drawn[8];
         if (u == NULL) { /* the row's own stream */
-            uint64_t state = mix64(seed ^ mix64((uint64_t)index[i] + 0x632be59bd9b4e019ULL));
+            uint64_t state = stream(seed, index[i]);
             for (int k = 0; k < 8; ++k)
                 drawn[k] = uniform(&state);
             uj = drawn;

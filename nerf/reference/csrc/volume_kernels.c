@@ -16,6 +16,8 @@
 #include <math.h>
 #include <stdint.h>
 
+#include "splitmix.h"
+
 #define NERF_VOLUME_ABI 2
 
 int64_t nerf_volume_abi(void) { return NERF_VOLUME_ABI; }
@@ -442,25 +444,6 @@ static inline void scene_at(const Medium *media, int64_t count, const double *x,
     total = total > 1e-300 ? total : 1e-300;
     for (int64_t k = 0; k < count; ++k)
         phase_weights[k] /= total;
-}
-
-/* splitmix64: a stream per ray from (seed, ray), a uniform double in [0, 1) per call. */
-static inline uint64_t mix64(uint64_t z)
-{
-    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
-    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
-    return z ^ (z >> 31);
-}
-
-static inline double uniform(uint64_t *state)
-{
-    *state += 0x9e3779b97f4a7c15ULL;
-    return (double)(mix64(*state) >> 11) * 0x1.0p-53;
-}
-
-static inline uint64_t stream(uint64_t seed, int64_t ray)
-{
-    return mix64(seed ^ mix64((uint64_t)ray + 0x632be59bd9b4e019ULL));
 }
 
 /* The absorb / scatter / null choice at a tentative collision of delta or decomposition
