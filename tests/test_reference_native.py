@@ -17,6 +17,7 @@ import torch
 from scipy import stats
 
 import nerf.reference as ref
+from nerf.cameras import Rays
 from nerf.reference import native
 from nerf.reference.integrators import exact_primary, media_interval
 
@@ -118,6 +119,34 @@ def test_grid_primary_is_exact(chromatic, sparse):
         trans_torch, depth_torch = exact_primary(scene, o, d, t0, t1)
     torch.testing.assert_close(trans_torch, trans, rtol=0, atol=1e-12)
     torch.testing.assert_close(depth_torch, depth, rtol=1e-3, atol=1e-10)
+    # The transmittance alone (rays whose depth is not wanted): the same closed form, and the
+    # wanted rays' depths bit for bit those of the full walk.
+    wanted = torch.arange(n) % 3 == 1
+    trans_some, depth_some = exact_primary(scene, o, d, t0, t1, depth=wanted)
+    torch.testing.assert_close(trans_some, exact, rtol=0, atol=1e-13)
+    torch.testing.assert_close(trans_some, trans, rtol=1e-14, atol=1e-15)
+    assert torch.equal(depth_some[wanted], depth[wanted])
+    assert depth_some[~wanted].isnan().all()
+
+
+@needs_native
+def test_path_trace_skips_only_the_depths_it_is_told_to():
+    """``path_trace(depth=mask)``: the radiance (same seed, same paths) and alpha of every ray
+    are those of the full render; the depth of the wanted rays too, NaN for the others that
+    cross the medium, inf where nothing is in the way."""
+    scene = ref.Scene(media=[_grid((9, 11, 8), chromatic=False)])
+    o, d = _rays(300, 6)
+    rays = Rays(o, d)
+    wanted = torch.arange(300) % 2 == 0
+    full = ref.path_trace(scene, rays, spp=2, max_depth=2, seed=3, progress=False)
+    some = ref.path_trace(scene, rays, spp=2, max_depth=2, seed=3, progress=False, depth=wanted)
+    assert torch.equal(some.rgb, full.rgb)
+    torch.testing.assert_close(some.alpha, full.alpha, rtol=0, atol=1e-14)
+    assert torch.equal(some.depth_distance[wanted], full.depth_distance[wanted])
+    crossing = full.alpha > 1e-12
+    assert int((crossing & ~wanted).sum()) > 50 and int((~crossing & ~wanted).sum()) > 5
+    assert some.depth_distance[crossing & ~wanted].isnan().all()
+    assert torch.isinf(some.depth_distance[~crossing & ~wanted]).all()
 
 
 @pytest.mark.parametrize("which", ["both", "box", "ball"])
@@ -148,6 +177,7 @@ def test_without_a_compiler_the_renderer_warns_once_and_uses_pytorch(tmp_path):
         """
         import warnings, torch
         import nerf.reference as ref
+from nerf.cameras import Rays
         from nerf.reference import native
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -220,3 +220,41 @@ def test_pixel_samples_give_the_box_filtered_pixel_and_its_standard_error():
     assert torch.allclose(area.distance[:, 9:], torch.tensor(2.0))
     again = render_view(edge, intrinsics, c2w, seed=0, pixel_samples=samples)
     assert torch.equal(again.alpha, area.alpha)
+
+
+def test_depth_samples_average_the_first_passes_distances_and_nothing_else():
+    """With ``depth_samples`` D of S passes, the renderer is told which rays' distances are
+    wanted (those of passes 0..D-1, whatever the grouping of passes into calls); the pixel's
+    distance is their mean, while alpha and colour still average every pass."""
+    from nerf.scene.dataset import render_view
+
+    intrinsics = Intrinsics(fx=8.0, fy=8.0, cx=4.0, cy=4.0, width=8, height=8)
+    c2w = torch.eye(4)
+    n, samples, wanted_passes = 64, 10, 4
+    masks = []
+
+    def ramp(rays: Rays, seed: int, depth: torch.Tensor | None = None) -> RayRender:
+        """Distance = 1 + x-offset of the ray (varies over the pixel); NaN where not wanted."""
+        k = len(rays)
+        distance = 1.0 + rays.directions[:, 0].double()
+        if depth is not None:
+            masks.append(depth.clone())
+            distance = torch.where(depth, distance, math.nan)
+        alpha = torch.full((k,), 0.5, dtype=torch.float64)
+        return RayRender(alpha[:, None].expand(k, 3), alpha, distance)
+
+    # Chunks of 3 passes' rays: the mask crosses the calls' boundaries.
+    some = render_view(ramp, intrinsics, c2w, 0, 3 * n, samples, depth_samples=wanted_passes)
+    expected = (torch.arange(samples) < wanted_passes).repeat_interleave(n)
+    assert torch.equal(torch.cat(masks), expected[3 * n :])  # the first call needs every depth
+    first = render_view(ramp, intrinsics, c2w, 0, 3 * n, wanted_passes)
+    torch.testing.assert_close(some.distance, first.distance, rtol=1e-6, atol=0)
+    every = render_view(ramp, intrinsics, c2w, 0, 3 * n, samples)
+    assert float((every.distance - some.distance).abs().max()) > 1e-3  # other points, other mean
+    assert torch.equal(some.alpha, every.alpha) and torch.equal(some.rgb, every.rgb)
+    # A renderer without the keyword is never given it when every depth is wanted.
+    masks.clear()
+    render_view(ramp, intrinsics, c2w, 0, 3 * n, samples, depth_samples=samples)
+    assert masks == []
+    with pytest.raises(ValueError, match="depth_samples"):
+        render_view(ramp, intrinsics, c2w, 0, 3 * n, samples, depth_samples=0)

@@ -166,8 +166,9 @@ def preset_view(
     with contextlib.nullcontext() if native else native_walks.disabled():
         start = time.perf_counter()
         image = render_view(
-            render_fn, views.intrinsics, views.poses[0], 0, settings.chunk_rays, spp
-        )
+            render_fn, views.intrinsics, views.poses[0], 0, settings.chunk_rays, spp,
+            settings.depth_samples,
+        )  # fmt: skip
         seconds = time.perf_counter() - start
     pixels = views.intrinsics.width * views.intrinsics.height
     return {

@@ -52,7 +52,7 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "volume_kernels.c"
-_ABI = 2
+_ABI = 3
 
 _lock = threading.Lock()
 _libraries: dict[str, ctypes.CDLL | None] = {}  # by stem: loaded, or None after a failure
@@ -351,9 +351,11 @@ def _occupancy(medium, nodes: torch.Tensor) -> torch.Tensor:
     return bits
 
 
-def grid_primary(medium, origins, directions, t0, t1):
+def grid_primary(medium, origins, directions, t0, t1, depth: bool = True):
     """``(transmittance (N, 3), depth_num (N,))`` of :func:`exact_primary` for a scene whose one
-    medium is the grid ``medium``; ``None`` where the kernels are not available."""
+    medium is the grid ``medium`` (``depth_num`` ``None`` with ``depth=False``: the
+    transmittance alone, in about a third of the time); ``None`` where the kernels are not
+    available."""
     library = _get()
     if library is None:
         return None
@@ -364,13 +366,14 @@ def grid_primary(medium, origins, directions, t0, t1):
     lo, hi = _f64(medium.bbox_min), _f64(medium.bbox_max)
     n = o.shape[0]
     trans = torch.empty(n, 3, dtype=torch.float64)
-    depth = torch.empty(n, dtype=torch.float64)
+    depth_num = torch.empty(n, dtype=torch.float64) if depth else None
     failed = library.nerf_grid_primary(
         n,
         *map(_ptr, (o, d, a, b, nodes, shape)),
         nodes.shape[3],
-        *map(_ptr, (lo, hi, occupied, trans, depth)),
+        *map(_ptr, (lo, hi, occupied, trans)),
+        None if depth_num is None else depth_num.data_ptr(),
     )
     if failed:
         raise RuntimeError(f"the grid walk did not finish for {failed} primary rays")
-    return trans, depth
+    return trans, depth_num

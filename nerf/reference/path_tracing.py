@@ -9,6 +9,7 @@ by event, rows dropping out as their paths end.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -109,6 +110,7 @@ def path_trace(
     primary_tol: float = 1e-4,
     num_threads: int | None = None,
     guiding: Guiding | None = None,
+    depth: torch.Tensor | None = None,
 ) -> RenderResult:
     """Unbiased Monte Carlo solution of the radiative transfer equation with surfaces.
 
@@ -144,6 +146,9 @@ def path_trace(
         guiding: volume path guiding (:class:`~nerf.reference.guiding.Guiding`): the paths are
             traced in rounds that train a radiance cache, which then guides directions at
             medium vertices and Russian roulette / splitting. ``None`` (default): unguided.
+        depth: ``(...)`` bool, the rays whose ``depth_distance`` is wanted (``None``: all). In a
+            scene with media the others get NaN wherever they cross a medium (and only their
+            transmittance is integrated); alpha, normals and radiance are unaffected.
 
     Returns:
         :class:`RenderResult`; ``rgb_error`` is the standard error of each ray's mean.
@@ -151,13 +156,13 @@ def path_trace(
     with torch_threads(num_threads):
         return _path_trace(
             scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption,
-            batch_size, progress, primary_tol, guiding,
+            batch_size, progress, primary_tol, guiding, depth,
         )  # fmt: skip
 
 
 def _path_trace(
     scene, rays, spp, max_depth, seed, tracking, russian_roulette_depth, absorption, batch_size,
-    progress, primary_tol, guiding,
+    progress, primary_tol, guiding, depth,
 ) -> RenderResult:  # fmt: skip
     if tracking not in TRACKING_MODES:
         raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
@@ -242,7 +247,8 @@ def _path_trace(
     var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
     var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
     stderr = (var / count[:, None]).sqrt()
-    alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol, primary_hit)
+    wanted = None if depth is None else torch.as_tensor(depth, dtype=torch.bool).reshape(-1)
+    alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol, primary_hit, wanted)
     stats = {
         "seconds": time.perf_counter() - start_time,
         "trace_seconds": trace_seconds,
@@ -445,14 +451,21 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
 
 
 def primary_pass(
-    scene: Scene, o: torch.Tensor, d: torch.Tensor, tol: float = 1e-4, hit: Hit | None = None
+    scene: Scene,
+    o: torch.Tensor,
+    d: torch.Tensor,
+    tol: float = 1e-4,
+    hit: Hit | None = None,
+    depth: torch.Tensor | None = None,
 ):
     """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
     ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
     distance of the first interaction (medium or surface), and the first surface's normal
     facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
     geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
-    surface hits (:meth:`Scene.intersect`) when the caller has them."""
+    surface hits (:meth:`Scene.intersect`) when the caller has them. ``depth``: ``(N,)`` bool,
+    the rays whose depth is wanted (``None``: all); in a scene with media the others' depth is
+    NaN unless nothing is in their way (``inf``), and only their transmittance is integrated."""
     n = o.shape[0]
     hit = scene.intersect(o, d) if hit is None else hit
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
@@ -462,9 +475,11 @@ def primary_pass(
     if scene.majorant is not None:
         t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
         if has_exact_primary(scene):
-            trans, depth_num = exact_primary(scene, o, d, t0, t1)
+            trans, depth_num = exact_primary(scene, o, d, t0, t1, depth=depth)
         else:
             _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
+            if depth is not None:  # as exact_primary: NaN where not wanted
+                depth_num = torch.where(depth, depth_num, math.nan)
     t_mean = channel_mean(trans)
     alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
     surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)

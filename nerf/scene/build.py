@@ -339,12 +339,13 @@ def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays,
 
     ``rgb`` is the integrator's radiance minus the environment seen directly through the scene,
     ``(1 - alpha) L_env(d)``; what remains is the scene's own radiance premultiplied by alpha.
+    ``depth``: the rays whose distance is wanted (:data:`~nerf.scene.dataset.RenderFn`).
     """
     settings = built.description.render
     has_surfaces = bool(built.meshes)
     environment = built.scene.environment
 
-    def render(rays: Rays, seed: int) -> RayRender:
+    def render(rays: Rays, seed: int, depth: torch.Tensor | None = None) -> RayRender:
         if settings.integrator == "path":
             result = ref.path_trace(
                 built.scene,
@@ -356,6 +357,7 @@ def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays,
                 guiding=settings.guiding,
                 progress=False,
                 primary_tol=settings.tolerance,
+                depth=depth,
             )
         else:
             result = ref.render_emission_absorption(built.scene, rays, tol=settings.tolerance)

@@ -89,8 +89,12 @@ class RayRender:
     rgb_error: torch.Tensor | None = None
 
 
-RenderFn = Callable[[Rays, int], RayRender]
-"""``render_fn(rays (N,), seed) -> RayRender``: renders a flat batch of rays with a seed."""
+RenderFn = Callable[..., RayRender]
+"""``render_fn(rays (N,), seed) -> RayRender``: renders a flat batch of rays with a seed. Where
+:func:`render_view` is given ``depth_samples``, it is also called as ``render_fn(rays, seed,
+depth=mask)``, ``mask (N,)`` bool marking the rays whose ``distance`` is wanted; the others'
+may be NaN (a renderer that can skip work for them does: the path tracer integrates only the
+transmittance through media there)."""
 
 
 @dataclass
@@ -119,13 +123,20 @@ class ViewImages:
         return torch.where(alpha > ALPHA_EPSILON, self.rgb / alpha.clamp_min(ALPHA_EPSILON), 0.0)
 
 
-def _render_rays(render_fn: RenderFn, rays: Rays, seed: int, chunk_rays: int) -> RayRender:
+def _render_rays(
+    render_fn: RenderFn, rays: Rays, seed: int, chunk_rays: int, depth: torch.Tensor | None = None
+) -> RayRender:
     """All rays of a flat batch through ``render_fn`` in chunks (chunk ``i`` gets seed
-    ``derive_seed(seed, "chunk", i)``), concatenated in float32."""
+    ``derive_seed(seed, "chunk", i)``), concatenated in float32; ``depth``: the rays whose
+    distance is wanted (``None``: all, and ``render_fn`` is called without the keyword)."""
 
     def render_chunk(index: int) -> RayRender:
-        chunk = rays[index * chunk_rays : (index + 1) * chunk_rays]
-        out = render_fn(chunk, derive_seed(seed, "chunk", index))
+        rows = slice(index * chunk_rays, (index + 1) * chunk_rays)
+        chunk, chunk_seed = rays[rows], derive_seed(seed, "chunk", index)
+        if depth is None:
+            out = render_fn(chunk, chunk_seed)
+        else:
+            out = render_fn(chunk, chunk_seed, depth=depth[rows])
         n = len(chunk)
         if out.rgb.shape != (n, 3) or out.alpha.shape != (n,) or out.distance.shape != (n,):
             raise ValueError(
@@ -152,6 +163,7 @@ def render_view(
     seed: int,
     chunk_rays: int = 8192,
     pixel_samples: int = 1,
+    depth_samples: int | None = None,
 ) -> ViewImages:
     """Renders one camera through ``render_fn`` in chunks of rays.
 
@@ -161,7 +173,9 @@ def render_view(
     averaged: the box-filtered pixel, the area average of the radiance that a camera pixel (and
     Blender's renderer) records, rather than a point sample that aliases edges and textures.
     Colour, alpha (so edges get fractional coverage) and normals are averaged over the passes;
-    distance and z-depth over the passes that hit something. The standard error then comes from
+    distance and z-depth over the passes that hit something, among the first ``depth_samples``
+    (all when ``None``) and any later ones whose distance ``render_fn`` computed anyway (see
+    :data:`RenderFn`; a pixel that none of those passes hit has no depth, whatever its alpha). The standard error then comes from
     the spread of the ``S`` passes (it includes the variation over the pixel); with one pass it
     is the integrator's own.
 
@@ -173,6 +187,8 @@ def render_view(
     """
     if pixel_samples < 1:
         raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
+    if depth_samples is not None and depth_samples < 1:
+        raise ValueError(f"depth_samples must be >= 1 or None, got {depth_samples}")
     height, width = intrinsics.height, intrinsics.width
     forward = -torch.as_tensor(c2w, dtype=torch.float32)[:3, 2]
     n = height * width
@@ -203,15 +219,19 @@ def render_view(
                 torch.cat([r.origins for r in ray_sets]),
                 torch.cat([r.directions for r in ray_sets]),
             )
-            out = _render_rays(render_fn, rays, derive_seed(seed, "passes", first), chunk_rays)
             k = len(ray_sets)
+            wanted = None  # the rays whose distance is wanted, where not all are
+            if depth_samples is not None and first + k > depth_samples:
+                wanted = (torch.arange(first, first + k) < depth_samples).repeat_interleave(n)
+            pass_seed = derive_seed(seed, "passes", first)
+            out = _render_rays(render_fn, rays, pass_seed, chunk_rays, wanted)
             value = out.rgb.double().reshape(k, n, 3)
             rgb_sum += value.sum(0)
             rgb_sq += value.square().sum(0)
             alpha_k = out.alpha.double().reshape(k, n)
             sums["alpha"] += alpha_k.sum(0)
             dist = out.distance.double().reshape(k, n)
-            hit = torch.isfinite(dist) & (alpha_k > ALPHA_EPSILON)
+            hit = torch.isfinite(dist) & (alpha_k > ALPHA_EPSILON)  # NaN: not computed
             cos_axis = (rays.directions.to(torch.float64) @ forward.double()).reshape(k, n)
             sums["hits"] += hit.sum(0)
             sums["d"] += torch.where(hit, dist, 0.0).sum(0)
@@ -344,6 +364,7 @@ def write_dataset(
     overwrite: bool = False,
     progress: bool = True,
     pixel_samples: int | Mapping[str, int] = 1,
+    depth_samples: int | None = None,
     layout: str = "blender",
     workers: int = 1,
 ) -> Path:
@@ -363,6 +384,8 @@ def write_dataset(
         progress: show a tqdm bar over views on stderr.
         pixel_samples: rays per pixel through random points of it (see :func:`render_view`),
             or one count per split.
+        depth_samples: at most this many of them give a pixel's distance and z-depth
+            (:func:`render_view`); ``None``: all.
         layout: ``blender`` (``transforms_{split}.json``) or ``nerfstudio`` (one
             ``transforms.json`` listing the splits; :func:`_layout_files`).
         workers: processes rendering views in parallel, one intra-op thread each
@@ -412,6 +435,7 @@ def write_dataset(
             derive_seed(seed, split, index),
             chunk_rays,
             samples,
+            depth_samples,
         )
         return images, time.perf_counter() - view_start
 

@@ -144,6 +144,13 @@ class RenderConfig:
     through its own point of the pixel, so the pixel's area is sampled as finely as its light),
     1 (the pixel centre) for ``emission_absorption`` (each extra ray costs a whole
     quadrature)."""
+    depth_samples: int | None = 16
+    """Of a pixel's rays, the first this many give its distance and z-depth (the mean over
+    those that hit something); ``null``: all of them. Alpha, colour and normals use every ray.
+    Beyond a few dozen rays the mean depth hardly changes, while in a scene with media each
+    ray's depth costs a second integral along it: the others integrate the transmittance alone
+    (a third of the work through a density grid). Scenes without media compute every depth
+    anyway, at no cost."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"
@@ -168,6 +175,8 @@ class RenderConfig:
             raise ValueError("spp, max_depth and chunk_rays must be >= 1")
         if self.pixel_samples is not None and self.pixel_samples < 1:
             raise ValueError(f"pixel_samples must be >= 1 or null, got {self.pixel_samples}")
+        if self.depth_samples is not None and self.depth_samples < 1:
+            raise ValueError(f"depth_samples must be >= 1 or null, got {self.depth_samples}")
         if self.eval_spp is not None and self.eval_spp < 1:
             raise ValueError(f"eval_spp must be >= 1 or null, got {self.eval_spp}")
         if self.tolerance <= 0:

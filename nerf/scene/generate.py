@@ -215,6 +215,7 @@ def make_dataset(
         overwrite=overwrite,
         progress=progress,
         pixel_samples=samples if render_fn is None else max(pixel_samples, 1),
+        depth_samples=settings_render.depth_samples if render_fn is None else None,
         layout=layout,
         workers=available_workers() if workers is None else workers,
     )

@@ -461,26 +461,35 @@ class MitsubaViews:
         variance = (weights * (stack - mean) ** 2).sum(0) / (len(counts) - 1)
         return mean, (variance / self.spp).sqrt()
 
-    def _geometry(self, rays: Rays, seed: int) -> RayRender:
-        """The primary pass of ``rays``: alpha, depth, normals, and (as ``rgb``) the
-        environment seen through the scene, ``(1 - alpha) L_env(d)``."""
+    def _geometry(self, rays: Rays, seed: int, depth: torch.Tensor | None = None) -> RayRender:
+        """The primary pass of ``rays``: alpha, depth (of the ``depth`` rays: the dataset
+        writer's ``RenderFn``), normals, and (as ``rgb``) the environment seen through the
+        scene, ``(1 - alpha) L_env(d)``."""
         o = rays.origins.reshape(-1, 3).to(torch.float64)
         d = torch.nn.functional.normalize(rays.directions.reshape(-1, 3).to(torch.float64), dim=-1)
-        alpha, depth, normals = ref.primary_pass(self.scene, o, d, self.tolerance)
+        alpha, distance, normals = ref.primary_pass(self.scene, o, d, self.tolerance, depth=depth)
         alpha = alpha.clamp(0.0, 1.0)
         background = self.scene.environment_radiance(d)
         has_surfaces = bool(self.scene.surfaces)
         return RayRender(
-            (1.0 - alpha)[:, None] * background, alpha, depth, normals if has_surfaces else None
+            (1.0 - alpha)[:, None] * background, alpha, distance, normals if has_surfaces else None
         )
 
     def render_view(
-        self, intrinsics: Intrinsics, c2w, seed: int, chunk_rays: int, pixel_samples: int
+        self,
+        intrinsics: Intrinsics,
+        c2w,
+        seed: int,
+        chunk_rays: int,
+        pixel_samples: int,
+        depth_samples: int | None = None,
     ) -> ViewImages:
         """A view as :func:`nerf.scene.dataset.render_view` makes it (same fields, same
         meaning): the geometry from the primary pass over ``pixel_samples`` area samples, the
         colour from Mitsuba's ``spp`` paths minus the environment seen directly."""
-        geometry = render_view(self._geometry, intrinsics, c2w, seed, chunk_rays, pixel_samples)
+        geometry = render_view(
+            self._geometry, intrinsics, c2w, seed, chunk_rays, pixel_samples, depth_samples
+        )
         radiance, error = self.radiance(intrinsics, c2w, seed)
         empty = (geometry.alpha <= ALPHA_EPSILON)[..., None]
         rgb = (radiance - geometry.rgb.to(torch.float64)).clamp_min(0.0)

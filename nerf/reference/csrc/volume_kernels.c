@@ -6,7 +6,8 @@
  *   nerf_march         MajorantGrid.march: the 3D DDA through a piecewise-constant rate grid,
  *                      stopping where the optical depth reaches tau (free-flight sampling);
  *   nerf_grid_primary  integrators.exact_primary for one trilinear grid medium: the exact
- *                      transmittance through the grid and int t T sigma_t dt, cell by cell.
+ *                      transmittance through the grid and int t T sigma_t dt, cell by cell
+ *                      (or the transmittance alone, for rays whose depth is not wanted).
  *
  * PyTorch's version of each advances every unfinished ray by one cell per loop iteration, a
  * few dozen small tensor operations per cell; here a ray walks its cells in a loop of scalar
@@ -14,11 +15,12 @@
  * workers). Compiled without -ffast-math: infinities and NaNs mean what IEEE says.
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #include "splitmix.h"
 
-#define NERF_VOLUME_ABI 2
+#define NERF_VOLUME_ABI 3
 
 int64_t nerf_volume_abi(void) { return NERF_VOLUME_ABI; }
 
@@ -49,35 +51,55 @@ typedef struct {
     int64_t max_steps;
 } Rates;
 
-/* March one ray from t_start to t_end until the optical depth of the rates reaches target, as
- * MajorantGrid.march. Returns 1 on a hit (t_hit, cell set), 0 when the interval ends first, -1
- * when the walk did not finish within max_steps cells. *depth gets the optical depth walked. */
-static inline int march_one(const Rates *g, const double *o, const double *d, double t_start,
-                            double t_end, double target, double *t_hit, int64_t *cell_hit,
-                            double *depth)
-{
+/* A ray's reciprocal direction and its interval in a grid's box (ray_box's values), computed
+ * once per ray for all its marches. */
+typedef struct {
+    double inv_d[3];
     double t_in, t_out;
-    ray_box(o, d, g->bbox_min, g->bbox_max, &t_in, &t_out);
-    double t = fmax(t_start, t_in), end = fmin(t_end, t_out);
+} RayBox;
+
+static inline RayBox ray_in_box(const Rates *g, const double *o, const double *d)
+{
+    RayBox r;
+    for (int k = 0; k < 3; ++k)
+        r.inv_d[k] = 1.0 / safe_direction(d[k]);
+    ray_box(o, d, g->bbox_min, g->bbox_max, &r.t_in, &r.t_out);
+    return r;
+}
+
+/* March one ray from t_start to t_end until the optical depth of the rates reaches target, as
+ * MajorantGrid.march (with reciprocals where it divides: the same cells, t within an ulp).
+ * Returns 1 on a hit (t_hit, cell set), 0 when the interval ends first, -1 when the walk did
+ * not finish within max_steps cells. *depth gets the optical depth walked. */
+static inline int march_one(const Rates *g, const RayBox *box, const double *o, const double *d,
+                            double t_start, double t_end, double target, double *t_hit,
+                            int64_t *cell_hit, double *depth)
+{
+    double t = t_start > box->t_in ? t_start : box->t_in;
+    const double end = t_end < box->t_out ? t_end : box->t_out;
     *depth = 0.0;
     if (!(t < end))
         return 0;
     const int64_t res[3] = {g->r0, g->r1, g->r2};
+    const double inv_cell[3] = {1.0 / g->cell_size[0], 1.0 / g->cell_size[1],
+                                1.0 / g->cell_size[2]};
     double accumulated = 0.0;
     for (int64_t step = 0; step < g->max_steps; ++step) {
         int64_t ijk[3];
         double t_exit = INFINITY;
         for (int k = 0; k < 3; ++k) {
-            double rel = (o[k] + (t + g->eps) * d[k] - g->bbox_min[k]) / g->cell_size[k];
+            double rel = (o[k] + (t + g->eps) * d[k] - g->bbox_min[k]) * inv_cell[k];
             int64_t c = (int64_t)floor(rel);
             c = c < 0 ? 0 : (c > res[k] - 1 ? res[k] - 1 : c);
             ijk[k] = c;
             if (fabs(d[k]) < 1e-300)
                 continue; /* never crosses the faces of an axis it does not move along */
             double boundary = (double)(c + (d[k] > 0)) * g->cell_size[k] + g->bbox_min[k];
-            t_exit = fmin(t_exit, (boundary - o[k]) / safe_direction(d[k]));
+            double t_axis = (boundary - o[k]) * box->inv_d[k];
+            t_exit = t_axis < t_exit ? t_axis : t_exit;
         }
-        t_exit = fmin(fmax(t_exit, t + g->eps), end);
+        t_exit = t_exit > t + g->eps ? t_exit : t + g->eps;
+        t_exit = t_exit < end ? t_exit : end;
         const int64_t flat = (ijk[0] * g->r1 + ijk[1]) * g->r2 + ijk[2];
         const double m = g->rate[flat];
         const double segment = m * (t_exit - t);
@@ -111,8 +133,10 @@ int64_t nerf_march(int64_t n, const double *origins, const double *directions,
     for (int64_t i = 0; i < n; ++i) {
         t_hit[i] = INFINITY;
         cell_hit[i] = 0;
-        int found = march_one(rates, origins + 3 * i, directions + 3 * i, t_start[i], t_end[i],
-                              tau[i], &t_hit[i], &cell_hit[i], &depth[i]);
+        const double *o = origins + 3 * i, *d = directions + 3 * i;
+        const RayBox box = ray_in_box(rates, o, d);
+        int found = march_one(rates, &box, o, d, t_start[i], t_end[i], tau[i], &t_hit[i],
+                              &cell_hit[i], &depth[i]);
         hit[i] = found == 1;
         failed += found < 0;
     }
@@ -127,40 +151,198 @@ static const double GL4_X[4] = {0.0694318442029737, 0.3300094782075719, 0.669990
 static const double GL4_W[4] = {0.1739274225687269, 0.3260725774312731, 0.3260725774312731,
                                 0.1739274225687269};
 
-/* (a0 + a1 s)(b0 + b1 s...) helpers: multiply a polynomial of degree `deg` by a linear one. */
-static inline void times_linear(const double *p, int deg, double c0, double c1, double *out)
-{
-    out[0] = p[0] * c0;
-    for (int k = 1; k <= deg; ++k)
-        out[k] = p[k] * c0 + p[k - 1] * c1;
-    out[deg + 1] = p[deg] * c1;
-}
-
-/* int_0^s of the cubic with coefficients f[0..3] (in the distance s from a piece's start). */
-static inline double cubic_integral(const double *f, double s)
-{
-    return s * (f[0] + s * (f[1] / 2.0 + s * (f[2] / 3.0 + s * f[3] / 4.0)));
-}
-
-/* The same integral from the quartic's coefficients q = (f0, f1 / 2, f2 / 3, f3 / 4), computed
- * once per cell (bit for bit cubic_integral's value). */
+/* int_0^s of the cubic f[0] + f[1] s + f[2] s^2 + f[3] s^3 (s: the distance from a piece's
+ * start) from the quartic's coefficients q = (f0, f1 / 2, f2 / 3, f3 / 4), computed once per
+ * cell. */
 static inline double quartic(const double *q, double s)
 {
     return s * (q[0] + s * (q[1] + s * (q[2] + s * q[3])));
 }
 
+/* The cubic sigma_t(s) = f[0] + f[1] s + f[2] s^2 + f[3] s^3 of each channel along a piece of a
+ * ray in one cell: u = the piece's start in the cell's local coordinates, v = their rates per
+ * unit distance, corner (a, b, c) at nodes + base + offsets[4a + 2b + c] + channel. The
+ * trilinear interpolation's lerps, z then y then x, each on polynomials of s. */
+static inline void cell_cubic(const double *u, const double *v, const double *nodes,
+                              int64_t base, const int64_t *offsets, int64_t channels,
+                              double f[3][4])
+{
+    for (int64_t ch = 0; ch < channels; ++ch) {
+        const double *c = nodes + base + ch;
+        double g[2][3];
+        for (int a = 0; a < 2; ++a) {
+            double e[2][2]; /* along z: e[b] = e[b][0] + e[b][1] s */
+            for (int b = 0; b < 2; ++b) {
+                const double c0 = c[offsets[4 * a + 2 * b]], c1 = c[offsets[4 * a + 2 * b + 1]];
+                const double dz = c1 - c0;
+                e[b][0] = c0 + u[2] * dz;
+                e[b][1] = v[2] * dz;
+            }
+            const double p0 = e[1][0] - e[0][0], p1 = e[1][1] - e[0][1]; /* along y */
+            g[a][0] = e[0][0] + p0 * u[1];
+            g[a][1] = e[0][1] + (p0 * v[1] + p1 * u[1]);
+            g[a][2] = p1 * v[1];
+        }
+        const double h0 = g[1][0] - g[0][0], h1 = g[1][1] - g[0][1], h2 = g[1][2] - g[0][2];
+        f[ch][0] = g[0][0] + h0 * u[0]; /* along x */
+        f[ch][1] = g[0][1] + (h1 * u[0] + h0 * v[0]);
+        f[ch][2] = g[0][2] + (h2 * u[0] + h1 * v[0]);
+        f[ch][3] = h2 * v[0];
+    }
+}
+
+/* int_0^L exp(-tau(s)) ds of one channel in one cell, tau(s) = quartic(q, s) >= 0 the optical
+ * depth from the piece's start, on `parts` sub-pieces of 4-point Gauss-Legendre. exp(-tau) at a
+ * node is exp(-tau(mid)) exp(tau(mid) - tau(s)), the second factor by its Taylor series where
+ * |tau(mid) - tau(s)| <= 1/8 (always, on sub-pieces of optical depth <= 1/4). */
+static inline double cell_transmittance_integral(const double *q, double length, int64_t parts)
+{
+    const double h = length / (double)parts;
+    double sum = 0.0;
+    for (int64_t p = 0; p < parts; ++p)
+        for (int g = 0; g < 4; ++g) {
+            double s = h * ((double)p + GL4_X[g]);
+            double tau_s = quartic(q, s);
+            sum += GL4_W[g] * exp(-(tau_s > 0 ? tau_s : 0));
+        }
+    return h * sum;
+}
+
 /*
  * For each ray: T_c(t1) and int_{t0}^{t1} t T sigma_t dt (channel mean) through one grid of
  * nodes (nx, ny, nz, channels) over [bbox_min, bbox_max], sigma_t trilinear between the nodes and
- * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells); in a cell sigma_t is a
- * cubic of the distance, whose coefficients come from the cell's 8 corners, so the optical depth
- * is a quartic integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by
- * parts), with int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4 whose
- * quartic term is at most 1e-3 (within 1e-8 of an independent quadrature, dense or sparse
- * grids: below the float32 resolution of the depth EXRs). A ray stops once every channel's T is below 1e-18. occupied: one
- * bit per cell (x-major, little-endian bit order), set where any corner of the cell is non-zero.
- * channels is 1 (gray: one channel for all three) or 3. Returns the rays that did not finish.
+ * 0 outside. The ray is cut at the node planes (a 3D DDA over the cells, branch-free: the next
+ * crossing of each axis advances by spacing / |d|); in a cell sigma_t is a cubic of the
+ * distance, whose coefficients come from the cell's 8 corners, so the optical depth is a quartic
+ * integrated in closed form (T exact). The depth is t0 - t1 T(t1) + int T dt (by parts), with
+ * int T by 4-point Gauss-Legendre on sub-pieces of optical depth at most 1/4 whose quartic term
+ * is at most 1e-3 (within 1e-8 of an independent quadrature, dense or sparse grids: below the
+ * float32 resolution of the depth EXRs). with_depth = 0 skips that integral: T alone, as
+ * exp(-sum of the cells' optical depths). A ray stops once every channel's T is below 1e-18.
+ * occupied: one bit per cell (x-major, little-endian bit order), set where any corner of the
+ * cell is non-zero; an empty cell costs the DDA step alone. channels is 1 (gray: one channel for
+ * all three) or 3. Returns 0 where the walk did not finish.
  */
+static inline int grid_primary_one(const double *o, const double *d, double start, double stop,
+                                   const double *nodes, const int64_t *shape, int64_t channels,
+                                   const double *bbox_min, const double *spacing,
+                                   const double *inv_spacing, const uint8_t *occupied,
+                                   int64_t max_steps, int with_depth, double *trans,
+                                   double *integral)
+{
+    double tau_sum[3] = {0.0, 0.0, 0.0}; /* with_depth = 0: the optical depth so far */
+    const int64_t ny = shape[1], nz = shape[2];
+    const int64_t sx = ny * nz * channels, sy = nz * channels, sz = channels;
+    const int64_t offsets[8] = {0, sz, sy, sy + sz, sx, sx + sz, sx + sy, sx + sy + sz};
+    const int64_t cell_stride[3] = {(ny - 1) * (nz - 1), nz - 1, 1};
+    int64_t cell[3], left[3], flat_step[3], node_step[3], cell_step[3];
+    double rate[3], t_plane[3], t_delta[3];
+    for (int k = 0; k < 3; ++k) {
+        double rel = (o[k] + start * d[k] - bbox_min[k]) / spacing[k];
+        int64_t c = (int64_t)floor(rel);
+        /* Moving down from a node plane: the cell below it. */
+        if (d[k] < 0 && rel == floor(rel))
+            c -= 1;
+        cell[k] = c < 0 ? 0 : (c > shape[k] - 2 ? shape[k] - 2 : c);
+        const int move = fabs(d[k]) < 1e-300 ? 0 : (d[k] > 0 ? 1 : -1);
+        rate[k] = d[k] / spacing[k];
+        const double plane = bbox_min[k] + (double)(cell[k] + (move > 0)) * spacing[k];
+        t_plane[k] = move ? (plane - o[k]) / d[k] : INFINITY;
+        t_delta[k] = move ? spacing[k] / fabs(d[k]) : 0.0;
+        left[k] = move > 0 ? shape[k] - 2 - cell[k] : (move < 0 ? cell[k] : INT64_MAX);
+        cell_step[k] = move;
+        flat_step[k] = move * cell_stride[k];
+        node_step[k] = move * (k == 0 ? sx : (k == 1 ? sy : sz));
+    }
+    int64_t base = ((cell[0] * ny + cell[1]) * nz + cell[2]) * channels;
+    int64_t flat = (cell[0] * (ny - 1) + cell[1]) * (nz - 1) + cell[2];
+    double tx = t_plane[0], ty = t_plane[1], tz = t_plane[2];
+    double t = start;
+    int finished = 0;
+    for (int64_t step = 0; step < max_steps; ++step) {
+        const int ax = tx <= ty && tx <= tz, ay = !ax && ty <= tz, az = !ax && !ay;
+        double t_next = ax ? tx : (ay ? ty : tz);
+        const int last = !(t_next < stop);
+        t_next = last ? stop : t_next;
+        t_next = t_next < t ? t : t_next;
+        const double length = t_next - t;
+        /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from the
+         * occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
+        const int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
+        if (length > 0 && empty && with_depth) {
+            for (int64_t ch = 0; ch < channels; ++ch)
+                integral[ch] += trans[ch] * length; /* no medium in this cell */
+        } else if (length > 0 && !empty) {
+            /* Local coordinates at the piece's start and their rates along the ray. */
+            double u[3];
+            for (int k = 0; k < 3; ++k) {
+                double rel = (o[k] + t * d[k] - bbox_min[k]) * inv_spacing[k];
+                rel -= (double)cell[k];
+                u[k] = rel < 0 ? 0 : (rel > 1 ? 1 : rel);
+            }
+            double f[3][4], q[3][4], tau_piece[3], tau_max = 0.0;
+            cell_cubic(u, rate, nodes, base, offsets, channels, f);
+            for (int64_t ch = 0; ch < channels; ++ch) {
+                q[ch][0] = f[ch][0];
+                q[ch][1] = f[ch][1] / 2.0;
+                q[ch][2] = f[ch][2] / 3.0;
+                q[ch][3] = f[ch][3] / 4.0;
+                tau_piece[ch] = quartic(q[ch], length);
+                if (tau_piece[ch] < 0)
+                    tau_piece[ch] = 0; /* rounding of a vanishing density */
+                tau_max = tau_piece[ch] > tau_max ? tau_piece[ch] : tau_max;
+            }
+            if (with_depth) {
+                /* Sub-pieces of optical depth <= 1/4, and short enough that the quartic's own
+                 * term stays below 0.001 on each: 4 points integrate tau exactly but not the
+                 * s^8 term of tau^2 / 2 (a cell's optical depth can be small while its quartic
+                 * and cubic terms cancel). */
+                int64_t parts = (int64_t)ceil(4.0 * tau_max);
+                const double l2 = length * length;
+                for (int64_t ch = 0; ch < channels; ++ch) {
+                    const double quartic_term = fabs(q[ch][3]) * l2 * l2;
+                    if (quartic_term > 0.001) {
+                        int64_t by_shape = (int64_t)ceil(sqrt(sqrt(quartic_term / 0.001)));
+                        parts = by_shape > parts ? by_shape : parts;
+                    }
+                }
+                parts = parts < 1 ? 1 : (parts > 4096 ? 4096 : parts);
+                for (int64_t ch = 0; ch < channels; ++ch) {
+                    integral[ch] += trans[ch] * cell_transmittance_integral(q[ch], length, parts);
+                    trans[ch] *= exp(-tau_piece[ch]);
+                }
+            } else {
+                for (int64_t ch = 0; ch < channels; ++ch)
+                    tau_sum[ch] += tau_piece[ch];
+            }
+        }
+        t = t_next;
+        int dark = 1; /* every channel's T below 1e-18 */
+        for (int64_t ch = 0; ch < channels; ++ch)
+            dark &= with_depth ? trans[ch] < 1e-18 : tau_sum[ch] > 41.44653167389282;
+        const int64_t remaining = ax ? left[0] : (ay ? left[1] : left[2]);
+        if (last || dark || remaining == 0) { /* remaining == 0: it leaves the grid */
+            finished = 1;
+            break;
+        }
+        left[0] -= ax, left[1] -= ay, left[2] -= az;
+        tx += ax ? t_delta[0] : 0.0;
+        ty += ay ? t_delta[1] : 0.0;
+        tz += az ? t_delta[2] : 0.0;
+        cell[0] += ax ? cell_step[0] : 0;
+        cell[1] += ay ? cell_step[1] : 0;
+        cell[2] += az ? cell_step[2] : 0;
+        flat += ax ? flat_step[0] : (ay ? flat_step[1] : flat_step[2]);
+        base += ax ? node_step[0] : (ay ? node_step[1] : node_step[2]);
+    }
+    if (!with_depth)
+        for (int64_t ch = 0; ch < channels; ++ch)
+            trans[ch] = exp(-tau_sum[ch]);
+    return finished;
+}
+
+/* grid_primary_one for each of n rays over its interval [t0, t1] within the grid's box;
+ * depth_num NULL: the transmittance alone. Returns the rays that did not finish. */
 int64_t nerf_grid_primary(int64_t n, const double *origins, const double *directions,
                           const double *t0, const double *t1, const double *nodes,
                           const int64_t *node_shape, int64_t channels, const double *bbox_min,
@@ -176,6 +358,7 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
         inv_spacing[k] = 1.0 / spacing[k];
     }
     const int64_t max_steps = 4 * (nx + ny + nz) + 16;
+    const int with_depth = depth_num != NULL;
     int64_t failed = 0;
 #pragma omp parallel for schedule(dynamic, 64) reduction(+ : failed) if (n > 256)
     for (int64_t i = 0; i < n; ++i) {
@@ -184,148 +367,33 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
         double t_in, t_out;
         ray_box(o, d, bbox_min, bbox_max, &t_in, &t_out);
         const double start = fmax(t0[i], t_in), stop = fmin(t1[i], t_out);
+        const int inside = t1[i] > t0[i] && start < stop;
         int finished = 1;
-        if (t1[i] > t0[i] && start < stop) {
-            finished = 0;
-            int64_t cell[3];
-            int move[3];
-            double rate[3]; /* local coordinates per unit distance along the ray */
-            double inv_d[3];
-            for (int k = 0; k < 3; ++k) {
-                double rel = (o[k] + start * d[k] - bbox_min[k]) / spacing[k];
-                int64_t c = (int64_t)floor(rel);
-                /* Moving down from a node plane: the cell below it. */
-                if (d[k] < 0 && rel == floor(rel))
-                    c -= 1;
-                cell[k] = c < 0 ? 0 : (c > shape[k] - 2 ? shape[k] - 2 : c);
-                move[k] = fabs(d[k]) < 1e-300 ? 0 : (d[k] > 0 ? 1 : -1);
-                rate[k] = d[k] / spacing[k];
-                inv_d[k] = move[k] ? 1.0 / d[k] : 0.0;
-            }
-            double t = start;
-            for (int64_t step = 0; step < max_steps; ++step) {
-                /* The next node plane along each axis the ray moves along. */
-                double t_next = stop;
-                int axis = -1;
-                for (int k = 0; k < 3; ++k) {
-                    if (!move[k])
-                        continue;
-                    double plane = bbox_min[k] + (double)(cell[k] + (move[k] > 0)) * spacing[k];
-                    double tk = (plane - o[k]) * inv_d[k];
-                    if (tk < t_next) {
-                        t_next = tk;
-                        axis = k;
-                    }
-                }
-                if (t_next < t)
-                    t_next = t;
-                const double length = t_next - t;
-                const int64_t base = ((cell[0] * ny + cell[1]) * nz + cell[2]) * channels;
-                const int64_t sx = ny * nz * channels, sy = nz * channels, sz = channels;
-                const int64_t offsets[8] = {0,       sz,      sy,           sy + sz,
-                                            sx,      sx + sz, sx + sy,      sx + sy + sz};
-                /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from
-                 * the occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
-                const int64_t flat = (cell[0] * (ny - 1) + cell[1]) * (nz - 1) + cell[2];
-                int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
-                if (length > 0 && empty) {
-                    for (int64_t ch = 0; ch < channels; ++ch)
-                        integral[ch] += trans[ch] * length; /* no medium in this cell */
-                } else if (length > 0) {
-                    /* Local coordinates at the piece's start and their rates along the ray. */
-                    double u[3], v[3];
-                    for (int k = 0; k < 3; ++k) {
-                        double rel = (o[k] + t * d[k] - bbox_min[k]) * inv_spacing[k];
-                        rel -= (double)cell[k];
-                        u[k] = rel < 0 ? 0 : (rel > 1 ? 1 : rel);
-                        v[k] = rate[k];
-                    }
-                    /* The 8 corner weights as cubics of s: yz products, then x. */
-                    double yz[4][3], corner[8][4];
-                    for (int b = 0; b < 2; ++b)
-                        for (int c = 0; c < 2; ++c) {
-                            double y0 = b ? u[1] : 1 - u[1], y1 = b ? v[1] : -v[1];
-                            double z0 = c ? u[2] : 1 - u[2], z1 = c ? v[2] : -v[2];
-                            double *q = yz[2 * b + c];
-                            q[0] = y0 * z0;
-                            q[1] = y0 * z1 + y1 * z0;
-                            q[2] = y1 * z1;
-                        }
-                    for (int a = 0; a < 2; ++a)
-                        for (int bc = 0; bc < 4; ++bc) {
-                            double x0 = a ? u[0] : 1 - u[0], x1 = a ? v[0] : -v[0];
-                            times_linear(yz[bc], 2, x0, x1, corner[4 * a + bc]);
-                        }
-                    double f[3][4], q[3][4];
-                    double tau_piece[3], tau_max = 0.0;
-                    for (int64_t ch = 0; ch < channels; ++ch) {
-                        for (int k = 0; k < 4; ++k)
-                            f[ch][k] = 0.0;
-                        for (int q = 0; q < 8; ++q) {
-                            double value = nodes[base + offsets[q] + ch];
-                            for (int k = 0; k < 4; ++k)
-                                f[ch][k] += value * corner[q][k];
-                        }
-                        q[ch][0] = f[ch][0];
-                        q[ch][1] = f[ch][1] / 2.0;
-                        q[ch][2] = f[ch][2] / 3.0;
-                        q[ch][3] = f[ch][3] / 4.0;
-                        tau_piece[ch] = quartic(q[ch], length);
-                        if (tau_piece[ch] < 0)
-                            tau_piece[ch] = 0; /* rounding of a vanishing density */
-                        tau_max = fmax(tau_max, tau_piece[ch]);
-                    }
-                    /* int_0^L exp(-tau(s)) ds on sub-pieces of optical depth <= 1/4, and short
-                     * enough that the quartic's own term stays below 0.001 on each: 4 points
-                     * integrate tau exactly but not the s^8 term of tau^2 / 2 (a cell's
-                     * optical depth can be small while its quartic and cubic terms cancel). */
-                    int64_t parts = (int64_t)ceil(4.0 * tau_max);
-                    const double l2 = length * length;
-                    for (int64_t ch = 0; ch < channels; ++ch) {
-                        const double quartic_term = fabs(q[ch][3]) * l2 * l2;
-                        if (quartic_term > 0.001) {
-                            int64_t shape = (int64_t)ceil(sqrt(sqrt(quartic_term / 0.001)));
-                            parts = shape > parts ? shape : parts;
-                        }
-                    }
-                    parts = parts < 1 ? 1 : (parts > 4096 ? 4096 : parts);
-                    const double h = length / (double)parts;
-                    for (int64_t ch = 0; ch < channels; ++ch) {
-                        double sum = 0.0;
-                        for (int64_t p = 0; p < parts; ++p)
-                            for (int g = 0; g < 4; ++g) {
-                                double s = h * ((double)p + GL4_X[g]);
-                                double tau_s = quartic(q[ch], s);
-                                sum += GL4_W[g] * exp(-(tau_s > 0 ? tau_s : 0));
-                            }
-                        integral[ch] += trans[ch] * h * sum;
-                        trans[ch] *= exp(-tau_piece[ch]);
-                    }
-                }
-                t = t_next;
-                double brightest = trans[0];
-                for (int64_t ch = 1; ch < channels; ++ch)
-                    brightest = fmax(brightest, trans[ch]);
-                if (axis < 0 || t >= stop || brightest < 1e-18) {
-                    finished = 1;
-                    break;
-                }
-                cell[axis] += move[axis];
-                if (cell[axis] < 0 || cell[axis] > shape[axis] - 2) {
-                    finished = 1;
-                    break;
-                }
-            }
+        if (inside) {
+            /* Constant channel counts and modes, so that each walk is compiled for its own. */
+            if (channels == 1 && with_depth)
+                finished = grid_primary_one(o, d, start, stop, nodes, shape, 1, bbox_min,
+                                            spacing, inv_spacing, occupied, max_steps, 1, trans,
+                                            integral);
+            else if (channels == 1)
+                finished = grid_primary_one(o, d, start, stop, nodes, shape, 1, bbox_min,
+                                            spacing, inv_spacing, occupied, max_steps, 0, trans,
+                                            integral);
+            else
+                finished = grid_primary_one(o, d, start, stop, nodes, shape, 3, bbox_min,
+                                            spacing, inv_spacing, occupied, max_steps,
+                                            with_depth, trans, integral);
             if (channels == 1)
                 trans[1] = trans[2] = trans[0], integral[1] = integral[2] = integral[0];
         }
         double mean = 0.0;
         for (int c = 0; c < 3; ++c) {
             transmittance[3 * i + c] = trans[c];
-            if (start < stop && t1[i] > t0[i])
+            if (inside)
                 mean += start - stop * trans[c] + integral[c];
         }
-        depth_num[i] = mean / 3.0;
+        if (with_depth)
+            depth_num[i] = mean / 3.0;
         failed += !finished;
     }
     return failed;
@@ -538,8 +606,9 @@ int64_t nerf_flights(int64_t n, const double *origins, const double *directions,
         int64_t cell_control = 0;
         if (mode == 2) { /* the control component's collision, analytically (no lookups) */
             double depth, u = uniform(&state);
-            int found = march_one(control, o, d, 0.0, t_max[i], -log1p(-u), &t_control,
-                                  &cell_control, &depth);
+            const RayBox control_box = ray_in_box(control, o, d);
+            int found = march_one(control, &control_box, o, d, 0.0, t_max[i], -log1p(-u),
+                                  &t_control, &cell_control, &depth);
             if (found < 0)
                 failed += 1;
             if (found != 1)
@@ -547,10 +616,12 @@ int64_t nerf_flights(int64_t n, const double *origins, const double *directions,
             t_limit = fmin(t_max[i], t_control);
         }
         double mixture[64]; /* Python passes at most 64 media */
+        const RayBox box = ray_in_box(rates, o, d);
         for (;;) {
             double u = uniform(&state), t_hit, depth;
             int64_t cell;
-            int found = march_one(rates, o, d, t, t_limit, -log1p(-u), &t_hit, &cell, &depth);
+            int found = march_one(rates, &box, o, d, t, t_limit, -log1p(-u), &t_hit, &cell,
+                                  &depth);
             if (found < 0) {
                 failed += 1;
                 break;
@@ -613,10 +684,12 @@ int64_t nerf_ratio_tracking(int64_t n, const double *origins, const double *dire
         double *tr = transmittance + 3 * i;
         uint64_t state = stream(seed, i);
         double t = 0.0;
+        const RayBox box = ray_in_box(rates, o, d);
         while (tr[0] > 0 || tr[1] > 0 || tr[2] > 0) {
             double u = uniform(&state), t_hit, depth;
             int64_t cell;
-            int found = march_one(rates, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell, &depth);
+            int found = march_one(rates, &box, o, d, t, t_max[i], -log1p(-u), &t_hit, &cell,
+                                  &depth);
             if (found < 0)
                 failed += 1;
             if (found != 1)
