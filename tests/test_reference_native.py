@@ -91,15 +91,35 @@ def _reference_depth(scene, o, d, t0, t1, per_piece: int = 24):
     return out
 
 
+def _clumps(shape=(30, 33, 27), bbox=((-1, -1.2, -0.8), (1, 0.9, 1.1))):
+    """Two dense balls in an otherwise empty grid: most of its 4^3-cell blocks are empty, so
+    the walk crosses them in one step each."""
+    g = torch.Generator().manual_seed(7)
+    lo, hi = torch.tensor(bbox[0], dtype=F64), torch.tensor(bbox[1], dtype=F64)
+    axes = [torch.linspace(float(lo[k]), float(hi[k]), shape[k], dtype=F64) for k in range(3)]
+    x = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+    inside = (x - torch.tensor([0.3, 0.2, 0.1], dtype=F64)).norm(dim=-1) < 0.25
+    inside |= (x - torch.tensor([-0.6, -0.7, 0.6], dtype=F64)).norm(dim=-1) < 0.2
+    density = 30.0 * torch.rand(*shape, generator=g, dtype=F64) ** 2 * inside
+    return ref.GridMedium(density, bbox, majorant_resolution=7)
+
+
 @needs_native
-@pytest.mark.parametrize("chromatic,sparse", [(False, False), (True, False), (False, True)])
-def test_grid_primary_is_exact(chromatic, sparse):
+@pytest.mark.parametrize(
+    "chromatic,layout", [(False, "dense"), (True, "dense"), (False, "sparse"), (False, "clumps")]
+)
+def test_grid_primary_is_exact(chromatic, layout):
     grid = _grid((9, 11, 8), chromatic)
-    if sparse:  # 8 % of the nodes: cells whose cubic and quartic terms cancel in tau
+    if layout == "sparse":  # 8 % of the nodes: cells whose cubic and quartic terms cancel in tau
         g = torch.Generator().manual_seed(5)
         density = 12.0 * torch.rand(9, 11, 8, generator=g, dtype=F64) ** 2
         density = density * (torch.rand(9, 11, 8, generator=g, dtype=F64) < 0.08)
         grid = ref.GridMedium(density, ((-1, -1.2, -0.8), (1, 0.9, 1.1)), majorant_resolution=7)
+    if layout == "clumps":
+        grid = _clumps()
+        _, blocks = native._occupancy(grid, grid.extinction_nodes())
+        empty = 1.0 - float(np.unpackbits(blocks.numpy(), bitorder="little")[: 8 * 9 * 7].mean())
+        assert empty > 0.7  # of the 8 x 9 x 7 blocks
     scene = ref.Scene(media=[grid])
     n = 600
     o, d = _rays(n, 3)
@@ -127,6 +147,10 @@ def test_grid_primary_is_exact(chromatic, sparse):
     torch.testing.assert_close(trans_some, trans, rtol=1e-14, atol=1e-15)
     assert torch.equal(depth_some[wanted], depth[wanted])
     assert depth_some[~wanted].isnan().all()
+    # Crossing empty blocks in one step changes nothing but rounding.
+    cell_by_cell = native.grid_primary(grid, o, d, t0, t1, skip_blocks=False)
+    torch.testing.assert_close(cell_by_cell[0], trans, rtol=0, atol=1e-14)
+    torch.testing.assert_close(cell_by_cell[1], depth, rtol=1e-13, atol=1e-13)
 
 
 @needs_native
@@ -177,7 +201,6 @@ def test_without_a_compiler_the_renderer_warns_once_and_uses_pytorch(tmp_path):
         """
         import warnings, torch
         import nerf.reference as ref
-from nerf.cameras import Rays
         from nerf.reference import native
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -52,7 +52,7 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "volume_kernels.c"
-_ABI = 3
+_ABI = 4
 
 _lock = threading.Lock()
 _libraries: dict[str, ctypes.CDLL | None] = {}  # by stem: loaded, or None after a failure
@@ -71,7 +71,7 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_march.restype = _I
     library.nerf_march.argtypes = [_I, *[_P] * 10]
     library.nerf_grid_primary.restype = _I
-    library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 5]
+    library.nerf_grid_primary.argtypes = [_I, *[_P] * 6, _I, *[_P] * 6]
     library.nerf_flights.restype = _I
     library.nerf_flights.argtypes = [_I, *[_P] * 5, _I, _I, ctypes.c_uint64, *[_P] * 5, _I]
     library.nerf_flights.argtypes += [_P] * 5
@@ -334,10 +334,15 @@ def gradient_noise(points: torch.Tensor, permutation: torch.Tensor) -> torch.Ten
 _occupancies: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _occupancy(medium, nodes: torch.Tensor) -> torch.Tensor:
-    """One bit per cell of the grid ``nodes (nx, ny, nz, channels)``, set where any of the
-    cell's 8 corners is non-zero in any channel (x-major cells, little-endian bits); kept per
-    medium."""
+_BLOCK = 4
+"""Cells per axis of the kernel's empty-space blocks (``BLOCK`` in the C source)."""
+
+
+def _occupancy(medium, nodes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cells, blocks)``: one bit per cell of the grid ``nodes (nx, ny, nz, channels)``, set
+    where any of the cell's 8 corners is non-zero in any channel, and one per block of
+    ``_BLOCK``^3 cells (the last ones cut at the grid's end), set where any of its cells is
+    (x-major, little-endian bits); kept per medium."""
     kept = _occupancies.get(medium)
     if kept is not None and kept[0] is nodes:
         return kept[1]
@@ -346,21 +351,31 @@ def _occupancy(medium, nodes: torch.Tensor) -> torch.Tensor:
     cell = torch.zeros(cx, cy, cz, dtype=torch.bool)
     for dx, dy, dz in itertools.product((0, 1), repeat=3):
         cell |= nonzero[dx : dx + cx, dy : dy + cy, dz : dz + cz]
-    bits = torch.from_numpy(np.packbits(cell.reshape(-1).numpy(), bitorder="little"))
-    _occupancies[medium] = (nodes, bits)
-    return bits
+    pad = [(-n) % _BLOCK for n in (cz, cy, cx)]
+    padded = torch.nn.functional.pad(cell, (0, pad[0], 0, pad[1], 0, pad[2]))
+    bx, by, bz = (s // _BLOCK for s in padded.shape)
+    block = padded.reshape(bx, _BLOCK, by, _BLOCK, bz, _BLOCK).any(5).any(3).any(1)
+
+    def pack(bits: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(np.packbits(bits.reshape(-1).numpy(), bitorder="little"))
+
+    packed = pack(cell), pack(block)
+    _occupancies[medium] = (nodes, packed)
+    return packed
 
 
-def grid_primary(medium, origins, directions, t0, t1, depth: bool = True):
+def grid_primary(medium, origins, directions, t0, t1, depth: bool = True, skip_blocks=True):
     """``(transmittance (N, 3), depth_num (N,))`` of :func:`exact_primary` for a scene whose one
     medium is the grid ``medium`` (``depth_num`` ``None`` with ``depth=False``: the
     transmittance alone, in about a third of the time); ``None`` where the kernels are not
-    available."""
+    available. ``skip_blocks=False`` walks empty blocks cell by cell (for tests)."""
     library = _get()
     if library is None:
         return None
     nodes = medium.extinction_nodes()
-    occupied = _occupancy(medium, nodes)
+    occupied, blocks = _occupancy(medium, nodes)
+    if not skip_blocks:
+        blocks = torch.full_like(blocks, 255)
     o, d, a, b = _f64(origins), _f64(directions), _f64(t0), _f64(t1)
     shape = torch.tensor(nodes.shape[:3], dtype=torch.int64)
     lo, hi = _f64(medium.bbox_min), _f64(medium.bbox_max)
@@ -371,7 +386,7 @@ def grid_primary(medium, origins, directions, t0, t1, depth: bool = True):
         n,
         *map(_ptr, (o, d, a, b, nodes, shape)),
         nodes.shape[3],
-        *map(_ptr, (lo, hi, occupied, trans)),
+        *map(_ptr, (lo, hi, occupied, blocks, trans)),
         None if depth_num is None else depth_num.data_ptr(),
     )
     if failed:

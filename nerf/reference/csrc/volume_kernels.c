@@ -20,7 +20,7 @@
 
 #include "splitmix.h"
 
-#define NERF_VOLUME_ABI 3
+#define NERF_VOLUME_ABI 4
 
 int64_t nerf_volume_abi(void) { return NERF_VOLUME_ABI; }
 
@@ -145,6 +145,8 @@ int64_t nerf_march(int64_t n, const double *origins, const double *directions,
 
 /* ---- exact primary integrals through a trilinear grid ------------------------------------ */
 
+#define BLOCK 4 /* cells per axis of the blocks whose emptiness lets a ray skip them at once */
+
 /* 4-point Gauss-Legendre on [0, 1]. */
 static const double GL4_X[4] = {0.0694318442029737, 0.3300094782075719, 0.6699905217924281,
                                 0.9305681557970263};
@@ -220,15 +222,17 @@ static inline double cell_transmittance_integral(const double *q, double length,
  * float32 resolution of the depth EXRs). with_depth = 0 skips that integral: T alone, as
  * exp(-sum of the cells' optical depths). A ray stops once every channel's T is below 1e-18.
  * occupied: one bit per cell (x-major, little-endian bit order), set where any corner of the
- * cell is non-zero; an empty cell costs the DDA step alone. channels is 1 (gray: one channel for
+ * cell is non-zero; an empty cell costs the DDA step alone. blocks: one bit per block of
+ * BLOCK^3 cells (the same order), set where any of its cells is; a ray crosses an empty block
+ * in one step (the crossings of each axis inside it counted from t_delta). channels is 1 (gray: one channel for
  * all three) or 3. Returns 0 where the walk did not finish.
  */
 static inline int grid_primary_one(const double *o, const double *d, double start, double stop,
                                    const double *nodes, const int64_t *shape, int64_t channels,
                                    const double *bbox_min, const double *spacing,
                                    const double *inv_spacing, const uint8_t *occupied,
-                                   int64_t max_steps, int with_depth, double *trans,
-                                   double *integral)
+                                   const uint8_t *blocks, int64_t max_steps, int with_depth,
+                                   double *trans, double *integral)
 {
     double tau_sum[3] = {0.0, 0.0, 0.0}; /* with_depth = 0: the optical depth so far */
     const int64_t ny = shape[1], nz = shape[2];
@@ -256,19 +260,66 @@ static inline int grid_primary_one(const double *o, const double *d, double star
     }
     int64_t base = ((cell[0] * ny + cell[1]) * nz + cell[2]) * channels;
     int64_t flat = (cell[0] * (ny - 1) + cell[1]) * (nz - 1) + cell[2];
+    const int64_t cells[3] = {shape[0] - 1, ny - 1, nz - 1};
+    const int64_t block_count[3] = {(cells[0] + BLOCK - 1) / BLOCK, (cells[1] + BLOCK - 1) / BLOCK,
+                                    (cells[2] + BLOCK - 1) / BLOCK};
     double tx = t_plane[0], ty = t_plane[1], tz = t_plane[2];
     double t = start;
     int finished = 0;
     for (int64_t step = 0; step < max_steps; ++step) {
+        /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from the
+         * occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
+        const int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
+        const int64_t block = ((cell[0] / BLOCK) * block_count[1] + cell[1] / BLOCK) *
+                                  block_count[2] +
+                              cell[2] / BLOCK;
+        if (empty && !((blocks[block >> 3] >> (block & 7)) & 1)) {
+            /* An empty block of BLOCK^3 cells: one step to where the ray leaves it. */
+            double planes[3] = {tx, ty, tz}, t_leave[3];
+            int64_t within[3]; /* crossings inside the block along each axis */
+            for (int k = 0; k < 3; ++k) {
+                const int64_t lo = cell[k] / BLOCK * BLOCK;
+                const int64_t hi = lo + BLOCK - 1 < cells[k] - 1 ? lo + BLOCK - 1 : cells[k] - 1;
+                within[k] = cell_step[k] > 0 ? hi - cell[k] : (cell_step[k] < 0 ? cell[k] - lo : 0);
+                t_leave[k] = planes[k] + (double)within[k] * t_delta[k];
+            }
+            const int a = t_leave[0] <= t_leave[1] && t_leave[0] <= t_leave[2]
+                              ? 0
+                              : (t_leave[1] <= t_leave[2] ? 1 : 2);
+            double t_next = t_leave[a];
+            const int last = !(t_next < stop);
+            t_next = last ? stop : (t_next < t ? t : t_next);
+            if (with_depth)
+                for (int64_t ch = 0; ch < channels; ++ch)
+                    integral[ch] += trans[ch] * (t_next - t);
+            t = t_next;
+            if (last || left[a] <= within[a]) { /* it ends, or leaves the grid, in the block */
+                finished = 1;
+                break;
+            }
+            for (int k = 0; k < 3; ++k) {
+                int64_t m = 0; /* the crossings along k before t */
+                if (k == a)
+                    m = within[k] + 1;
+                else if (cell_step[k] && planes[k] < t) {
+                    m = (int64_t)floor((t - planes[k]) / t_delta[k]) + 1;
+                    m = m > within[k] ? within[k] : m;
+                }
+                cell[k] += m * cell_step[k];
+                left[k] -= m;
+                planes[k] += (double)m * t_delta[k];
+            }
+            tx = planes[0], ty = planes[1], tz = planes[2];
+            base = ((cell[0] * ny + cell[1]) * nz + cell[2]) * channels;
+            flat = (cell[0] * (ny - 1) + cell[1]) * (nz - 1) + cell[2];
+            continue;
+        }
         const int ax = tx <= ty && tx <= tz, ay = !ax && ty <= tz, az = !ax && !ay;
         double t_next = ax ? tx : (ay ? ty : tz);
         const int last = !(t_next < stop);
         t_next = last ? stop : t_next;
         t_next = t_next < t ? t : t_next;
         const double length = t_next - t;
-        /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from the
-         * occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
-        const int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
         if (length > 0 && empty && with_depth) {
             for (int64_t ch = 0; ch < channels; ++ch)
                 integral[ch] += trans[ch] * length; /* no medium in this cell */
@@ -346,8 +397,8 @@ static inline int grid_primary_one(const double *o, const double *d, double star
 int64_t nerf_grid_primary(int64_t n, const double *origins, const double *directions,
                           const double *t0, const double *t1, const double *nodes,
                           const int64_t *node_shape, int64_t channels, const double *bbox_min,
-                          const double *bbox_max, const uint8_t *occupied, double *transmittance,
-                          double *depth_num)
+                          const double *bbox_max, const uint8_t *occupied, const uint8_t *blocks,
+                          double *transmittance, double *depth_num)
 {
     const int64_t nx = node_shape[0], ny = node_shape[1], nz = node_shape[2];
     const int64_t shape[3] = {nx, ny, nz};
@@ -373,15 +424,15 @@ int64_t nerf_grid_primary(int64_t n, const double *origins, const double *direct
             /* Constant channel counts and modes, so that each walk is compiled for its own. */
             if (channels == 1 && with_depth)
                 finished = grid_primary_one(o, d, start, stop, nodes, shape, 1, bbox_min,
-                                            spacing, inv_spacing, occupied, max_steps, 1, trans,
+                                            spacing, inv_spacing, occupied, blocks, max_steps, 1, trans,
                                             integral);
             else if (channels == 1)
                 finished = grid_primary_one(o, d, start, stop, nodes, shape, 1, bbox_min,
-                                            spacing, inv_spacing, occupied, max_steps, 0, trans,
+                                            spacing, inv_spacing, occupied, blocks, max_steps, 0, trans,
                                             integral);
             else
                 finished = grid_primary_one(o, d, start, stop, nodes, shape, 3, bbox_min,
-                                            spacing, inv_spacing, occupied, max_steps,
+                                            spacing, inv_spacing, occupied, blocks, max_steps,
                                             with_depth, trans, integral);
             if (channels == 1)
                 trans[1] = trans[2] = trans[0], integral[1] = integral[2] = integral[0];
