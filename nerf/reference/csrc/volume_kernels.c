@@ -68,9 +68,14 @@ static inline RayBox ray_in_box(const Rates *g, const double *o, const double *d
 }
 
 /* March one ray from t_start to t_end until the optical depth of the rates reaches target, as
- * MajorantGrid.march (with reciprocals where it divides: the same cells, t within an ulp).
- * Returns 1 on a hit (t_hit, cell set), 0 when the interval ends first, -1 when the walk did
- * not finish within max_steps cells. *depth gets the optical depth walked. */
+ * MajorantGrid.march: its first cell is the one at t + eps, and every exit is at least eps past
+ * the entry. Then it steps cell by cell along the axis whose face comes first (the cell index
+ * advanced, the face's distance recomputed from it), where the PyTorch march finds each cell
+ * again from the position: the same cells and distances within an ulp, except where a ray
+ * passes within eps of an edge (the PyTorch march then jumps the corner cell, this one crosses
+ * it over a length of eps). Returns 1 on a hit (t_hit, cell set), 0 when the interval ends
+ * first, -1 when the walk did not finish within max_steps cells. *depth gets the optical depth
+ * walked. */
 static inline int march_one(const Rates *g, const RayBox *box, const double *o, const double *d,
                             double t_start, double t_end, double target, double *t_hit,
                             int64_t *cell_hit, double *depth)
@@ -81,26 +86,26 @@ static inline int march_one(const Rates *g, const RayBox *box, const double *o, 
     if (!(t < end))
         return 0;
     const int64_t res[3] = {g->r0, g->r1, g->r2};
-    const double inv_cell[3] = {1.0 / g->cell_size[0], 1.0 / g->cell_size[1],
-                                1.0 / g->cell_size[2]};
+    const int64_t stride[3] = {g->r1 * g->r2, g->r2, 1};
+    int64_t ijk[3];
+    int move[3];
+    double t_face[3]; /* where the ray leaves the current cell through each axis's faces */
+    for (int k = 0; k < 3; ++k) {
+        double rel = (o[k] + (t + g->eps) * d[k] - g->bbox_min[k]) / g->cell_size[k];
+        int64_t c = (int64_t)floor(rel);
+        ijk[k] = c < 0 ? 0 : (c > res[k] - 1 ? res[k] - 1 : c);
+        move[k] = fabs(d[k]) < 1e-300 ? 0 : (d[k] > 0 ? 1 : -1);
+        double boundary = (double)(ijk[k] + (d[k] > 0)) * g->cell_size[k] + g->bbox_min[k];
+        t_face[k] = move[k] ? (boundary - o[k]) * box->inv_d[k] : INFINITY;
+    }
+    int64_t flat = (ijk[0] * g->r1 + ijk[1]) * g->r2 + ijk[2];
     double accumulated = 0.0;
     for (int64_t step = 0; step < g->max_steps; ++step) {
-        int64_t ijk[3];
-        double t_exit = INFINITY;
-        for (int k = 0; k < 3; ++k) {
-            double rel = (o[k] + (t + g->eps) * d[k] - g->bbox_min[k]) * inv_cell[k];
-            int64_t c = (int64_t)floor(rel);
-            c = c < 0 ? 0 : (c > res[k] - 1 ? res[k] - 1 : c);
-            ijk[k] = c;
-            if (fabs(d[k]) < 1e-300)
-                continue; /* never crosses the faces of an axis it does not move along */
-            double boundary = (double)(c + (d[k] > 0)) * g->cell_size[k] + g->bbox_min[k];
-            double t_axis = (boundary - o[k]) * box->inv_d[k];
-            t_exit = t_axis < t_exit ? t_axis : t_exit;
-        }
-        t_exit = t_exit > t + g->eps ? t_exit : t + g->eps;
+        const int axis = t_face[0] <= t_face[1] && t_face[0] <= t_face[2]
+                             ? 0
+                             : (t_face[1] <= t_face[2] ? 1 : 2);
+        double t_exit = t_face[axis] > t + g->eps ? t_face[axis] : t + g->eps;
         t_exit = t_exit < end ? t_exit : end;
-        const int64_t flat = (ijk[0] * g->r1 + ijk[1]) * g->r2 + ijk[2];
         const double m = g->rate[flat];
         const double segment = m * (t_exit - t);
         if (accumulated + segment >= target) {
@@ -118,6 +123,13 @@ static inline int march_one(const Rates *g, const RayBox *box, const double *o, 
             return 0;
         }
         t = t_exit;
+        const int64_t next = ijk[axis] + move[axis];
+        if (next >= 0 && next < res[axis]) { /* else: the box's face, within an ulp of end */
+            ijk[axis] = next;
+            flat += move[axis] * stride[axis];
+        }
+        double boundary = (double)(ijk[axis] + (d[axis] > 0)) * g->cell_size[axis];
+        t_face[axis] = (boundary + g->bbox_min[axis] - o[axis]) * box->inv_d[axis];
     }
     return -1;
 }
@@ -145,6 +157,7 @@ int64_t nerf_march(int64_t n, const double *origins, const double *directions,
 
 /* ---- exact primary integrals through a trilinear grid ------------------------------------ */
 
+#define THIRD (1.0 / 3.0)
 #define BLOCK 4 /* cells per axis of the blocks whose emptiness lets a ray skip them at once */
 
 /* 4-point Gauss-Legendre on [0, 1]. */
@@ -331,19 +344,28 @@ static inline int grid_primary_one(const double *o, const double *d, double star
                 rel -= (double)cell[k];
                 u[k] = rel < 0 ? 0 : (rel > 1 ? 1 : rel);
             }
-            double f[3][4], q[3][4], tau_piece[3], tau_max = 0.0;
+            double f[3][4];
             cell_cubic(u, rate, nodes, base, offsets, channels, f);
-            for (int64_t ch = 0; ch < channels; ++ch) {
-                q[ch][0] = f[ch][0];
-                q[ch][1] = f[ch][1] / 2.0;
-                q[ch][2] = f[ch][2] / 3.0;
-                q[ch][3] = f[ch][3] / 4.0;
-                tau_piece[ch] = quartic(q[ch], length);
-                if (tau_piece[ch] < 0)
-                    tau_piece[ch] = 0; /* rounding of a vanishing density */
-                tau_max = tau_piece[ch] > tau_max ? tau_piece[ch] : tau_max;
-            }
-            if (with_depth) {
+            if (!with_depth) { /* the cubic's integral alone (reciprocals: no division) */
+                const double l = length;
+                for (int64_t ch = 0; ch < channels; ++ch) {
+                    const double tau =
+                        l * (f[ch][0] +
+                             l * (f[ch][1] * 0.5 + l * (f[ch][2] * THIRD + l * f[ch][3] * 0.25)));
+                    tau_sum[ch] += tau > 0 ? tau : 0; /* rounding of a vanishing density */
+                }
+            } else {
+                double q[3][4], tau_piece[3], tau_max = 0.0;
+                for (int64_t ch = 0; ch < channels; ++ch) {
+                    q[ch][0] = f[ch][0];
+                    q[ch][1] = f[ch][1] / 2.0;
+                    q[ch][2] = f[ch][2] / 3.0;
+                    q[ch][3] = f[ch][3] / 4.0;
+                    tau_piece[ch] = quartic(q[ch], length);
+                    if (tau_piece[ch] < 0)
+                        tau_piece[ch] = 0; /* rounding of a vanishing density */
+                    tau_max = tau_piece[ch] > tau_max ? tau_piece[ch] : tau_max;
+                }
                 /* Sub-pieces of optical depth <= 1/4, and short enough that the quartic's own
                  * term stays below 0.001 on each: 4 points integrate tau exactly but not the
                  * s^8 term of tau^2 / 2 (a cell's optical depth can be small while its quartic
@@ -362,9 +384,6 @@ static inline int grid_primary_one(const double *o, const double *d, double star
                     integral[ch] += trans[ch] * cell_transmittance_integral(q[ch], length, parts);
                     trans[ch] *= exp(-tau_piece[ch]);
                 }
-            } else {
-                for (int64_t ch = 0; ch < channels; ++ch)
-                    tau_sum[ch] += tau_piece[ch];
             }
         }
         t = t_next;
