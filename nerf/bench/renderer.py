@@ -12,7 +12,10 @@ writer runs every render worker, :mod:`nerf.scene.workers`):
   (mean over pixels of each pixel's sample variance, channel mean), the efficiency
   ``1 / (variance x seconds per path)``, and the agreement with Mitsuba (per-pixel z-scores).
 * **The presets**: the first training view of each path-traced scene preset as
-  ``nerf-make-scene`` renders it (its spp, its pixel sampling), seconds per view and paths/s.
+  ``nerf-make-scene`` renders it (its spp, its pixel sampling), seconds per view and paths/s;
+  presets with media also with every tracker, with the volume walks in PyTorch, and at 8x
+  their spp (issue 17's ``cloud`` at 64 spp, where most of a pixel's rays integrate the
+  transmittance alone: ``render.depth_samples``).
 """
 
 from __future__ import annotations
@@ -140,11 +143,15 @@ def crosscheck_benchmark(resolution: int, spp: int) -> list[dict[str, Any]]:
 
 
 def preset_view(
-    preset: str, resolution: int | None = None, tracking: str | None = None, native: bool = True
+    preset: str,
+    resolution: int | None = None,
+    tracking: str | None = None,
+    native: bool = True,
+    spp: int | None = None,
 ) -> dict[str, Any]:
     """The first training view of a scene preset, rendered as the dataset writer does
-    (``tracking`` overrides the scene's free-flight sampling; ``native=False`` runs the volume
-    walks in PyTorch)."""
+    (``tracking`` overrides the scene's free-flight sampling, ``spp`` its samples per pixel;
+    ``native=False`` runs the volume walks in PyTorch)."""
     from nerf.reference import native as native_walks
     from nerf.resources import find_preset
     from nerf.scene.build import build_scene, make_render_fn
@@ -154,7 +161,7 @@ def preset_view(
 
     description = resolve(
         load_scene_description(find_preset(preset, "scenes")),
-        seed=None, resolution=resolution, spp=None, views=None,
+        seed=None, resolution=resolution, spp=spp, views=None,
     )  # fmt: skip
     if tracking is not None:
         description.render.tracking = tracking
@@ -215,6 +222,8 @@ def renderer_benchmarks(quick: bool, presets: list[str]) -> dict[str, Any]:
                         views.append(preset_view(preset, None, mode))
                 if first["walks"] == "native":  # side by side: the walks in PyTorch
                     views.append(preset_view(preset, None, None, native=False))
+                    # 8x the spp (issue 17's cloud at 64): most rays skip the depth integral
+                    views.append(preset_view(preset, None, None, spp=8 * first["spp"]))
             elif first["walks"] == "native surfaces" and not quick:  # and the PyTorch loop
                 views.append(preset_view(preset, None, None, native=False))
     finally:
