@@ -194,7 +194,7 @@ def test_rig_is_seeded_and_near_far_hold_the_box():
 def test_pixel_samples_give_the_box_filtered_pixel_and_its_standard_error():
     """A vertical edge at u = 8.3: pixel column 8 is 70 % covered. Area sampling estimates the
     coverage (and the colour's spread) without bias; the centre ray sees a point sample."""
-    from nerf.scene.dataset import render_view
+    from nerf.scene.views import render_view
 
     intrinsics = Intrinsics(fx=16.0, fy=16.0, cx=8.3, cy=8.0, width=16, height=16)
     c2w = torch.eye(4)  # looking down -z; image u grows with +x
@@ -226,7 +226,7 @@ def test_depth_samples_average_the_first_passes_distances_and_nothing_else():
     """With ``depth_samples`` D of S passes, the renderer is told which rays' distances are
     wanted (those of passes 0..D-1, whatever the grouping of passes into calls); the pixel's
     distance is their mean, while alpha and colour still average every pass."""
-    from nerf.scene.dataset import render_view
+    from nerf.scene.views import render_view
 
     intrinsics = Intrinsics(fx=8.0, fy=8.0, cx=4.0, cy=4.0, width=8, height=8)
     c2w = torch.eye(4)

@@ -24,9 +24,9 @@ from nerf.cli import make_scene_main
 from nerf.errors import SceneError
 from nerf.scene import mitsuba as backend
 from nerf.scene.build import build_scene
-from nerf.scene.dataset import RayRender, render_view
 from nerf.scene.description import load_scene_description, parse_scene_description, resolve
 from nerf.scene.procedural import CheckerTexture
+from nerf.scene.views import RayRender, render_view
 
 needs_mitsuba = pytest.mark.skipif(
     not backend.mitsuba_available(), reason="Mitsuba 3 is not installed (pip install '.[mitsuba]')"

@@ -155,9 +155,9 @@ def preset_view(
     from nerf.reference import native as native_walks
     from nerf.resources import find_preset
     from nerf.scene.build import build_scene, make_render_fn
-    from nerf.scene.dataset import render_view
     from nerf.scene.description import load_scene_description, resolve
     from nerf.scene.rig import make_rig
+    from nerf.scene.views import render_view
 
     description = resolve(
         load_scene_description(find_preset(preset, "scenes")),

@@ -3,7 +3,7 @@
 This is the only module of ``nerf.scene`` that talks to the reference renderer. It turns each
 volume, surface, light and the environment of a :class:`SceneDescription` into the reference's
 objects, keeps the analytic ground truth (blob parameters, density grids, world-space meshes) for
-the dataset writer, and wraps the integrators into a :data:`nerf.scene.dataset.RenderFn` that
+the dataset writer, and wraps the integrators into a :data:`nerf.scene.views.RenderFn` that
 returns the scene's own radiance (Blender ``film_transparent``: the environment seen directly
 through the volume is removed, while it still lights the scene).
 """
@@ -22,7 +22,6 @@ from nerf import reference as ref
 from nerf.cameras import Rays
 from nerf.errors import SceneError
 
-from .dataset import RayRender
 from .description import SceneDescription
 from .lights import DirectionalLightSpec, GradientEnvironment, PointLightSpec, UniformEnvironment
 from .procedural import (
@@ -51,6 +50,7 @@ from .shapes import (
     Transform,
 )
 from .surfaces import CheckerSpec, MaterialSpec, NoiseSpec
+from .views import RayRender
 from .volumes import CloudVolume, GaussiansVolume, SdfVolume
 
 __all__ = [
@@ -339,7 +339,7 @@ def make_render_fn(built: BuiltScene, spp: int | None = None) -> Callable[[Rays,
 
     ``rgb`` is the integrator's radiance minus the environment seen directly through the scene,
     ``(1 - alpha) L_env(d)``; what remains is the scene's own radiance premultiplied by alpha.
-    ``depth``: the rays whose distance is wanted (:data:`~nerf.scene.dataset.RenderFn`).
+    ``depth``: the rays whose distance is wanted (:data:`~nerf.scene.views.RenderFn`).
     """
     settings = built.description.render
     has_surfaces = bool(built.meshes)

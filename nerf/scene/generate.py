@@ -28,7 +28,7 @@ import trimesh
 from nerf import distributed
 
 from .build import BuiltScene, build_scene, make_render_fn
-from .dataset import RenderFn, write_dataset
+from .dataset import write_dataset
 from .description import (
     SceneDescription,
     load_scene_description,
@@ -38,6 +38,7 @@ from .description import (
 )
 from .mitsuba import MitsubaViews
 from .rig import make_rig
+from .views import RenderFn
 from .workers import available_workers
 
 __all__ = ["density_grid", "make_dataset", "write_ground_truth"]

@@ -54,8 +54,8 @@ from nerf import reference as ref
 from nerf.cameras import Intrinsics, Rays
 from nerf.errors import SceneError
 
-from .dataset import ALPHA_EPSILON, RayRender, ViewImages, render_view
 from .procedural import CheckerTexture, derive_seed
+from .views import ALPHA_EPSILON, RayRender, ViewImages, render_view
 
 __all__ = [
     "ENVIRONMENT_ROWS",
@@ -386,7 +386,7 @@ def _pass_counts(spp: int, passes: int) -> list[int]:
 
 class MitsubaViews:
     """Renders whole views of a reference scene with Mitsuba (the dataset writer calls
-    :meth:`render_view` in place of :func:`nerf.scene.dataset.render_view`).
+    :meth:`render_view` in place of :func:`nerf.scene.views.render_view`).
 
     Args:
         scene: a :class:`nerf.reference.Scene` that :func:`unsupported` accepts.
@@ -484,7 +484,7 @@ class MitsubaViews:
         pixel_samples: int,
         depth_samples: int | None = None,
     ) -> ViewImages:
-        """A view as :func:`nerf.scene.dataset.render_view` makes it (same fields, same
+        """A view as :func:`nerf.scene.views.render_view` makes it (same fields, same
         meaning): the geometry from the primary pass over ``pixel_samples`` area samples, the
         colour from Mitsuba's ``spp`` paths minus the environment seen directly."""
         geometry = render_view(

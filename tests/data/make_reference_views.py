@@ -14,10 +14,10 @@ import numpy as np
 import torch
 
 from nerf.scene.build import build_scene, make_render_fn
-from nerf.scene.dataset import render_view
 from nerf.scene.description import load_scene_description
 from nerf.scene.generate import resolve
 from nerf.scene.rig import make_rig
+from nerf.scene.views import render_view
 
 # preset -> (resolution, samples per pixel) of the fixture: far more samples than the test uses,
 # so the fixture's own noise is a small part of each pixel's z-score.
