@@ -194,6 +194,11 @@ def test_homogeneous_primary_is_exact(which):
     reference = _reference_depth(scene, o[rows], d[rows], t0[rows], t1[rows])
     assert float(reference.max()) > 1.0
     torch.testing.assert_close(depth[rows], reference, rtol=1e-12, atol=1e-12)
+    # Without a cheaper form of the transmittance, unwanted depths are only left out (NaN).
+    wanted = torch.arange(n) % 2 == 0
+    trans_some, depth_some = exact_primary(scene, o, d, t0, t1, depth=wanted)
+    assert torch.equal(trans_some, trans) and torch.equal(depth_some[wanted], depth[wanted])
+    assert depth_some[~wanted].isnan().all()
 
 
 def test_without_a_compiler_the_renderer_warns_once_and_uses_pytorch(tmp_path):

@@ -177,8 +177,8 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
     """Transmittance ``(n, 3)`` at ``t1`` and ``int_{t0}^{t1} t T sigma_t dt`` (channel mean,
     ``(n,)``) for scenes whose media are piecewise cubic along rays (:func:`has_exact_primary`).
     ``depth``: ``(n,)`` bool, the rays whose depth integral is wanted (``None``: all); the
-    others get NaN there, and only their transmittance is computed (a third of the work through
-    a grid).
+    others get NaN there, and where the scene is one grid medium only their transmittance is
+    computed (about 40 % of the work).
 
     The ray is cut at every medium's ``breakpoints`` (node planes of grids, chord ends of
     homogeneous media) and into pieces of majorant optical depth at most 1; on each piece
@@ -191,6 +191,10 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
     the path tracer's primary rays (which took most of a volumetric scene's render time).
     """
     if depth is not None and not bool(depth.all()):
+        one_grid = len(scene.media) == 1 and isinstance(scene.media[0], GridMedium)
+        if not (one_grid and native.available()):  # no cheaper form of the transmittance
+            trans, depth_num = exact_primary(scene, o, d, t0, t1, budget)
+            return trans, torch.where(depth, depth_num, math.nan)
         trans = torch.empty(o.shape[0], 3, dtype=_F64)
         depth_num = torch.full((o.shape[0],), math.nan, dtype=_F64)
         rows = torch.nonzero(depth).squeeze(1)
@@ -199,7 +203,8 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
                 scene, o[rows], d[rows], t0[rows], t1[rows], budget
             )
         rest = torch.nonzero(~depth).squeeze(1)
-        trans[rest] = _exact_transmittance(scene, o[rest], d[rest], t0[rest], t1[rest], budget)
+        walked = native.grid_primary(scene.media[0], o[rest], d[rest], t0[rest], t1[rest], False)
+        trans[rest] = walked[0]  # the transmittance alone
         return trans, depth_num
     if all(getattr(m, "piecewise_constant", False) for m in scene.media):
         return _constant_primary(scene, o, d, t0, t1)
@@ -240,15 +245,6 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
         trans[rows] = t_end
         depth_num[rows] = channel_mean(a[:, None] - b[:, None] * t_end + integral)
     return trans, depth_num
-
-
-def _exact_transmittance(scene: Scene, o, d, t0, t1, budget: int):
-    """The transmittance of :func:`exact_primary` alone."""
-    if len(scene.media) == 1 and isinstance(scene.media[0], GridMedium):
-        walked = native.grid_primary(scene.media[0], o, d, t0, t1, depth=False)
-        if walked is not None:
-            return walked[0]
-    return exact_primary(scene, o, d, t0, t1, budget)[0]
 
 
 def _exponential_integral(tau, sigma_t, length):

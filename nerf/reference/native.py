@@ -367,7 +367,7 @@ def _occupancy(medium, nodes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
 def grid_primary(medium, origins, directions, t0, t1, depth: bool = True, skip_blocks=True):
     """``(transmittance (N, 3), depth_num (N,))`` of :func:`exact_primary` for a scene whose one
     medium is the grid ``medium`` (``depth_num`` ``None`` with ``depth=False``: the
-    transmittance alone, in about a third of the time); ``None`` where the kernels are not
+    transmittance alone, in about 40 % of the time); ``None`` where the kernels are not
     available. ``skip_blocks=False`` walks empty blocks cell by cell (for tests)."""
     library = _get()
     if library is None:

@@ -149,7 +149,7 @@ class RenderConfig:
     those that hit something); ``null``: all of them. Alpha, colour and normals use every ray.
     Beyond a few dozen rays the mean depth hardly changes, while in a scene with media each
     ray's depth costs a second integral along it: the others integrate the transmittance alone
-    (a third of the work through a density grid). Scenes without media compute every depth
+    (about 40 % of the work through a density grid). Scenes without media compute every depth
     anyway, at no cost."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""

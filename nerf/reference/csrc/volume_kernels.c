@@ -240,6 +240,15 @@ static inline double cell_transmittance_integral(const double *q, double length,
  * in one step (the crossings of each axis inside it counted from t_delta). channels is 1 (gray: one channel for
  * all three) or 3. Returns 0 where the walk did not finish.
  */
+/* Whether the block of BLOCK^3 cells holding `cell` has a non-empty cell (its bit in blocks). */
+static inline int block_occupied(const uint8_t *blocks, const int64_t *block_count,
+                                 const int64_t *cell)
+{
+    const int64_t block =
+        ((cell[0] / BLOCK) * block_count[1] + cell[1] / BLOCK) * block_count[2] + cell[2] / BLOCK;
+    return (blocks[block >> 3] >> (block & 7)) & 1;
+}
+
 static inline int grid_primary_one(const double *o, const double *d, double start, double stop,
                                    const double *nodes, const int64_t *shape, int64_t channels,
                                    const double *bbox_min, const double *spacing,
@@ -283,10 +292,7 @@ static inline int grid_primary_one(const double *o, const double *d, double star
         /* A cell whose 8 corners are all 0 (most cells of a cloud's box) is read from the
          * occupancy bits (a few kB, in cache) rather than from its 8 nodes. */
         const int empty = !((occupied[flat >> 3] >> (flat & 7)) & 1);
-        const int64_t block = ((cell[0] / BLOCK) * block_count[1] + cell[1] / BLOCK) *
-                                  block_count[2] +
-                              cell[2] / BLOCK;
-        if (empty && !((blocks[block >> 3] >> (block & 7)) & 1)) {
+        if (empty && !block_occupied(blocks, block_count, cell)) {
             /* An empty block of BLOCK^3 cells: one step to where the ray leaves it. */
             double planes[3] = {tx, ty, tz}, t_leave[3];
             int64_t within[3]; /* crossings inside the block along each axis */
