@@ -211,3 +211,28 @@ def test_every_intersector_backend_finds_the_brute_force_hits(backend):
     assert float(agree.double().mean()) > 0.995  # ties on shared edges may pick either face
     both = agree & exact.hit
     assert torch.allclose(found.t[both], exact.t[both], rtol=1e-9, atol=1e-9)
+
+
+@needs_kernels
+def test_the_compiled_first_hits_are_the_pytorch_ones():
+    """``MeshIntersector.intersect`` with the kernels (the rays converted to Embree's frame and
+    the hits completed in C) gives exactly what it gives without them: the same faces,
+    distances, normals and surfaces, misses and grazing rays included."""
+    if not embree_available():
+        pytest.skip("embreex is not installed")
+    intersector = MeshIntersector(_scene().surfaces, backend="embree")
+    g = torch.Generator().manual_seed(9)
+    origin = (torch.rand(5000, 3, generator=g, dtype=F64) - 0.5) * 6.0
+    direction = torch.nn.functional.normalize(torch.randn(5000, 3, generator=g, dtype=F64), dim=-1)
+    # Rays along a face's plane: Embree may report the face, the plane gives no distance.
+    v0, normal = intersector.triangles[:40, 0], intersector.face_normals[:40]
+    along = torch.nn.functional.normalize(torch.linalg.cross(normal, torch.randn(40, 3, dtype=F64)))
+    origin = torch.cat([origin, v0 - 2.0 * along])
+    direction = torch.cat([direction, along])
+    compiled = intersector.intersect(origin, direction)
+    with native.disabled():
+        assert not native_surfaces.available()
+        reference = intersector.intersect(origin, direction)
+    assert 0.1 < float(compiled.hit.double().mean()) < 0.9
+    for name in ("t", "hit", "face", "normal", "surface"):
+        assert torch.equal(getattr(compiled, name), getattr(reference, name)), name

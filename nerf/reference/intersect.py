@@ -111,6 +111,9 @@ class MeshIntersector:
             if self.backend == "torch":
                 t, face = self._brute_force(origins, directions)
             elif self._embree is not None:
+                hit = self._native_first_hits(origins, directions)
+                if hit is not None:
+                    return hit
                 t, face = self._first_faces(origins, directions)
             else:
                 o = origins.detach().cpu().numpy().astype(np.float64)
@@ -170,6 +173,20 @@ class MeshIntersector:
         origin, scale = frame
         rays = torch.cat([(o - torch.tensor(origin, dtype=_F64)) * scale, d], 1).to(torch.float32)
         return self.embree_faces_in_frame(rays)
+
+    def _native_first_hits(self, origins: torch.Tensor, directions: torch.Tensor) -> Hit | None:
+        """:meth:`intersect` by Embree's first faces, the rays converted to its frame and the
+        hits completed (distance from the face's plane, normal, surface) in compiled code;
+        ``None`` where the native kernels or Embree's frame are not available."""
+        from . import native_surfaces
+
+        if self.embree_frame is None or not native_surfaces.available():
+            return None
+        o = origins.detach().to(_F64).contiguous()
+        d = directions.detach().to(_F64).contiguous()
+        face = self.embree_faces_in_frame(native_surfaces.embree_rays(self, o, d))
+        t, normal, surface = native_surfaces.first_hits(self, o, d, face)
+        return Hit(t, face >= 0, face, normal, surface)
 
     def _first_faces(self, origins: torch.Tensor, directions: torch.Tensor):
         """Embree's first face per ray, the distance in float64 from the face's plane (as

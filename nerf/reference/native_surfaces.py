@@ -26,6 +26,8 @@ from . import native
 __all__ = [
     "SOURCE",
     "available",
+    "embree_rays",
+    "first_hits",
     "hits",
     "python_textures",
     "scatter",
@@ -34,7 +36,7 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("csrc") / "surface_kernels.c"
-_ABI = 1
+_ABI = 2
 _KINDS = {"PointLight": 0, "DirectionalLight": 1, "EnvironmentLight": 2, "AreaLights": 3}
 
 _P = ctypes.c_void_p
@@ -42,6 +44,7 @@ _I = ctypes.c_int64
 _D = ctypes.c_double
 _F64 = torch.float64
 _packs: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # scene -> its packed structs
+_meshes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # intersector -> its Mesh
 
 
 class _Lights(ctypes.Structure):
@@ -96,6 +99,10 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_surface_scatter.argtypes += [_P] * 13
     library.nerf_shadow_add.restype = None
     library.nerf_shadow_add.argtypes = [_I, *[_P] * 8]
+    library.nerf_embree_rays.restype = None
+    library.nerf_embree_rays.argtypes = [_I, *[_P] * 4]
+    library.nerf_first_hits.restype = None
+    library.nerf_first_hits.argtypes = [_I, *[_P] * 7]
 
 
 def _get() -> ctypes.CDLL | None:
@@ -162,18 +169,67 @@ def _packed(scene):
         faces[2] = faces[2].contiguous()
         emission = None if area is None else _f64(area.face_emission)
         tensors += faces + ([] if emission is None else [emission])
-        env = scene.environment
-        top = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.top)
-        bottom = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.bottom)
-        frame_origin, frame_scale = ix.embree_frame or ((0.0, 0.0, 0.0), 1.0)
-        mesh = _Mesh(
-            *(t.data_ptr() for t in faces), None if emission is None else emission.data_ptr(),
-            int(env is not None), (_D * 3)(*top), (_D * 3)(*bottom),
-            (_D * 3)(*frame_origin), frame_scale,
-        )  # fmt: skip
+        mesh = _mesh(ix, faces, emission, scene.environment)
     packed = (lights, materials, mesh, tensors)
     _packs[scene] = packed
     return packed
+
+
+def _mesh(intersector, faces, emission=None, env=None) -> _Mesh:
+    """The C ``Mesh`` of ``intersector``'s faces ``[triangles, normals, surface]`` (float64,
+    float64, int64), with the area lights' ``emission`` and the environment ``env`` if any."""
+    top = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.top)
+    bottom = (0.0, 0.0, 0.0) if env is None else tuple(float(x) for x in env.bottom)
+    frame_origin, frame_scale = intersector.embree_frame or ((0.0, 0.0, 0.0), 1.0)
+    return _Mesh(
+        *(t.data_ptr() for t in faces), None if emission is None else emission.data_ptr(),
+        int(env is not None), (_D * 3)(*top), (_D * 3)(*bottom),
+        (_D * 3)(*frame_origin), frame_scale,
+    )  # fmt: skip
+
+
+def _intersector_mesh(intersector) -> _Mesh:
+    """The C ``Mesh`` of ``intersector``'s faces alone, built once and kept on it."""
+    packed = _meshes.get(intersector)
+    if packed is None:
+        faces = [
+            _f64(intersector.triangles), _f64(intersector.face_normals),
+            intersector.face_surface.to(torch.int64).contiguous(),
+        ]  # fmt: skip
+        packed = _meshes[intersector] = (_mesh(intersector, faces), faces)
+    return packed[0]
+
+
+def embree_rays(intersector, origin, direction) -> torch.Tensor | None:
+    """``(n, 6)`` float32: the rays ``origin, direction (n, 3)`` (float64, contiguous) in the
+    frame of ``intersector``'s Embree scene, as trimesh converts them; ``None`` where the kernels
+    are not available."""
+    library = _get()
+    if library is None:
+        return None
+    out = torch.empty(origin.shape[0], 6, dtype=torch.float32)
+    mesh = _intersector_mesh(intersector)
+    library.nerf_embree_rays(
+        origin.shape[0], _ptr(origin), _ptr(direction), ctypes.byref(mesh), _ptr(out)
+    )
+    return out
+
+
+def first_hits(intersector, origin, direction, face):
+    """``(t, normal, surface)`` of the rays ``origin, direction (n, 3)`` (float64, contiguous)
+    whose first faces Embree found, ``face (n,)`` int64 (set to -1 in place where a ray grazes
+    its face's plane): the float64 distance from the face's plane (``inf`` on a miss), the
+    face's normal (0 on a miss) and surface index (-1 on a miss)."""
+    library = _get()
+    n = origin.shape[0]
+    t = torch.empty(n, dtype=_F64)
+    normal = torch.empty(n, 3, dtype=_F64)
+    surface = torch.empty(n, dtype=torch.int64)
+    library.nerf_first_hits(
+        n, _ptr(origin), _ptr(direction), _ptr(face), ctypes.byref(_intersector_mesh(intersector)),
+        _ptr(t), _ptr(normal), _ptr(surface),
+    )  # fmt: skip
+    return t, normal, surface
 
 
 def surface_vertex(scene, origin, direction, t, normal, surface, albedo, u, eps: float):

@@ -186,9 +186,12 @@ def _path_trace(
         walk=None if guiding is None else GuidedWalk(scene, guiding),
     )
     walk = settings.walk
+    # One path per ray (the dataset writer's calls: a path per point of the pixel): its
+    # radiance is the mean, and one path has no spread.
+    single = spp == 1 and guiding is None
     total = torch.zeros(n_rays, 3, dtype=_F64)
-    total_sq = torch.zeros(n_rays, 3, dtype=_F64)
-    count = torch.zeros(n_rays, dtype=_F64)
+    total_sq = None if single else torch.zeros(n_rays, 3, dtype=_F64)
+    count = torch.zeros(0 if single else n_rays, dtype=_F64)
     seen = torch.zeros(n_rays, 2, dtype=_F64)  # training rounds: summed radiance, paths
     n_paths = n_rays * spp
     rounds = [(0, n_paths)] if guiding is None else round_ranges(n_paths, guiding)
@@ -224,7 +227,9 @@ def _path_trace(
             if not final:
                 ones = torch.ones(end - begin, dtype=_F64)
                 seen.index_add_(0, ray_id, torch.stack([channel_mean(radiance), ones], -1))
-            if keep and isinstance(ray_id, slice):
+            if single:
+                total[ray_id] = radiance
+            elif keep and isinstance(ray_id, slice):
                 total[ray_id] += radiance
                 total_sq[ray_id] += radiance * radiance
                 count[ray_id] += 1.0
@@ -243,10 +248,13 @@ def _path_trace(
             "guiding.combine='discard' left rays without a path of the final round: "
             "raise spp or lower guiding.training_fraction"
         )
-    mean = total / count[:, None]
-    var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
-    var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
-    stderr = (var / count[:, None]).sqrt()
+    if single:
+        mean, stderr = total, torch.zeros_like(total)
+    else:
+        mean = total / count[:, None]
+        var = (total_sq / count[:, None] - mean * mean).clamp_min(0.0)
+        var = var * (count / (count - 1.0).clamp_min(1.0))[:, None]
+        stderr = (var / count[:, None]).sqrt()
     wanted = None if depth is None else torch.as_tensor(depth, dtype=torch.bool).reshape(-1)
     alpha, depth, normals = primary_pass(scene, o_all, d_all, primary_tol, primary_hit, wanted)
     stats = {

@@ -22,7 +22,7 @@
 
 #include "splitmix.h"
 
-#define NERF_SURFACE_ABI 1
+#define NERF_SURFACE_ABI 2
 #define PI 3.14159265358979323846
 
 enum { LIGHT_POINT = 0, LIGHT_DIRECTIONAL = 1, LIGHT_ENVIRONMENT = 2, LIGHT_AREA = 3 };
@@ -492,5 +492,33 @@ void nerf_shadow_add(int64_t s, const int64_t *face, const double *origin,
         }
         for (int k = 0; k < 3; ++k)
             radiance[3 * index[j] + k] += contribution[3 * j + k];
+    }
+}
+
+/* ---- camera rays: their first hits (MeshIntersector.intersect) ---------------------------- */
+
+/* n rays (origin, unit direction, float64) in Embree's frame: 6 floats each (embree_ray). */
+void nerf_embree_rays(int64_t n, const double *origin, const double *direction, const Mesh *mesh,
+                      float *out)
+{
+    for (int64_t i = 0; i < n; ++i)
+        embree_ray(mesh, origin + 3 * i, direction + 3 * i, out + 6 * i, out + 6 * i + 3);
+}
+
+/* The first hits of n rays from Embree's first faces (-1: a miss; set to -1 where the ray
+ * grazes the face's plane): the float64 distance from the face's plane (INFINITY on a miss),
+ * the face's normal (0 on a miss) and its surface index (-1 on a miss). */
+void nerf_first_hits(int64_t n, const double *origin, const double *direction, int64_t *face,
+                     const Mesh *mesh, double *t, double *normal, int64_t *surface)
+{
+    for (int64_t i = 0; i < n; ++i) {
+        t[i] = face[i] >= 0 ? face_distance(mesh, face[i], origin + 3 * i, direction + 3 * i)
+                            : INFINITY;
+        if (!(t[i] < INFINITY))
+            face[i] = -1;
+        const double *n_face = face[i] >= 0 ? mesh->normals + 3 * face[i] : NULL;
+        for (int k = 0; k < 3; ++k)
+            normal[3 * i + k] = n_face != NULL ? n_face[k] : 0.0;
+        surface[i] = face[i] >= 0 ? mesh->surface[face[i]] : -1;
     }
 }
