@@ -13,6 +13,7 @@ from nerf.cameras import Rays
 from nerf.reference import (
     DirectionalLight,
     EnvironmentLight,
+    HomogeneousMedium,
     Material,
     MeshIntersector,
     PointLight,
@@ -23,7 +24,7 @@ from nerf.reference import (
     native_surfaces,
     path_trace,
 )
-from nerf.reference.vertices import surface_vertex
+from nerf.reference.vertices import light_samples, surface_vertex
 
 needs_kernels = pytest.mark.skipif(
     not native_surfaces.available(), reason="no C compiler for the native surface kernels"
@@ -236,3 +237,87 @@ def test_the_compiled_first_hits_are_the_pytorch_ones():
     assert 0.1 < float(compiled.hit.double().mean()) < 0.9
     for name in ("t", "hit", "face", "normal", "surface"):
         assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
+
+
+def _media_scene(gs, lights=True):
+    """Overlapping homogeneous media of Henyey-Greenstein asymmetries ``gs`` under a point
+    light, a sun, an area light and a sky (``lights=False``: none of them)."""
+    media = [
+        HomogeneousMedium(0.2, 1.0 + k, g=g, bbox=((-1.0 - 0.1 * k,) * 3, (1.0,) * 3))
+        for k, g in enumerate(gs)
+    ]
+    lamp = trimesh.creation.box(extents=(0.5, 0.5, 0.05))
+    lamp.apply_translation((0.0, 0.0, 2.0))
+    emitter = Surface(lamp, Material("diffuse", albedo=(0.5,) * 3, emission=(4.0, 3.5, 3.0)))
+    point = [PointLight((1.0, 1.5, 1.2), (2.0, 1.8, 1.5)), DirectionalLight((0.3, 0.2, -1.0), 2.0)]
+    sky = EnvironmentLight("gradient", top=(0.6, 0.7, 0.9), bottom=(0.1, 0.1, 0.05))
+    if not lights:
+        return Scene(media=media)
+    return Scene(media=media, surfaces=[emitter], lights=point, environment=sky)
+
+
+@needs_kernels
+@pytest.mark.parametrize("gs,lights", [((0.4,), True), ((0.6, -0.3, 1e-5), True), ((-0.7,), False)])
+def test_the_medium_vertex_kernel_is_the_pytorch_vertex(gs, lights):
+    """From the same uniform numbers, ``nerf_medium_vertex`` gives the light samples (with the
+    phase function and the MIS weights) of ``vertices.light_samples`` and the continuations of
+    ``Scene.phase_sample``, for one lobe or a mixture, every light group, and no lights."""
+    scene = _media_scene(gs, lights)
+    assert native_surfaces.medium_vertex_applies(scene)
+    g = torch.Generator().manual_seed(5)
+    n, m = 20000, len(gs)
+    points = (torch.rand(n, 3, generator=g, dtype=F64) - 0.5) * 1.8
+    wo = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=F64), dim=-1)
+    weights = torch.rand(n, m, generator=g, dtype=F64)
+    weights = weights / weights.sum(-1, keepdim=True)
+    u_light = torch.rand(n, 4, generator=g, dtype=F64) if lights else None
+    u_phase = torch.rand(n, 3, generator=g, dtype=F64)
+    light_wi, distance, contribution, wi, pdf = native_surfaces.medium_vertex(
+        scene, points, wo, weights, u_light, u_phase
+    )
+    ref_wi, ref_pdf = scene.phase_sample(weights, wo, u_phase)
+    assert torch.allclose(wi, ref_wi, rtol=0, atol=1e-12)
+    assert torch.allclose(pdf, ref_pdf, rtol=1e-11, atol=0)
+    if m > 1:  # every lobe was sampled
+        cdf = torch.cumsum(weights, -1)
+        lobes = (u_phase[:, 2:3] >= cdf).sum(-1).clamp_max(m - 1)
+        assert set(lobes.tolist()) == set(range(m))
+    if not lights:
+        assert float(contribution.abs().max()) == 0.0
+        return
+
+    def phase_eval(w):
+        p = scene.phase_eval(weights, wo, w)
+        return p[:, None].expand(-1, 3), p
+
+    ref = light_samples(scene, points, phase_eval, u_light)
+    n_groups = len(scene.light_groups())
+    assert set((u_light[:, 0] * n_groups).long().tolist()) == set(range(n_groups))
+    assert torch.allclose(light_wi, ref[0], rtol=0, atol=1e-12)
+    assert torch.equal(torch.isinf(distance), torch.isinf(ref[1]))
+    finite = torch.isfinite(ref[1])
+    assert torch.allclose(distance[finite], ref[1][finite], rtol=1e-12, atol=0)
+    assert torch.allclose(contribution, ref[2], rtol=1e-10, atol=1e-14)
+    assert float((ref[2] > 0).any(-1).double().mean()) > 0.5
+
+
+@needs_kernels
+def test_the_compiled_medium_vertices_render_the_pytorch_image():
+    """A path-traced view of a scattering medium with the kernels' medium vertices and without
+    them: the same uniform numbers in the same order, so the same image up to rounding."""
+    scene = _media_scene((0.5,))
+    origin = torch.tensor([0.0, -4.0, 0.3], dtype=F64).expand(600, 3)
+    target = torch.stack(
+        [torch.linspace(-0.9, 0.9, 600, dtype=F64), torch.zeros(600, dtype=F64),
+         torch.linspace(-0.5, 0.5, 600, dtype=F64)], -1,
+    )  # fmt: skip
+    rays = Rays(origin.contiguous(), torch.nn.functional.normalize(target - origin, dim=-1))
+    compiled = path_trace(scene, rays, spp=8, seed=3, progress=False)
+    original = native_surfaces.medium_vertex_applies
+    try:
+        native_surfaces.medium_vertex_applies = lambda scene: False
+        reference = path_trace(scene, rays, spp=8, seed=3, progress=False)
+    finally:
+        native_surfaces.medium_vertex_applies = original
+    assert float(reference.rgb.mean()) > 0.05
+    assert torch.allclose(compiled.rgb, reference.rgb, rtol=1e-9, atol=1e-12)

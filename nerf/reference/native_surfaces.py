@@ -29,6 +29,8 @@ __all__ = [
     "embree_rays",
     "first_hits",
     "hits",
+    "medium_vertex",
+    "medium_vertex_applies",
     "python_textures",
     "scatter",
     "shadow_add",
@@ -103,6 +105,8 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_embree_rays.argtypes = [_I, *[_P] * 4]
     library.nerf_first_hits.restype = None
     library.nerf_first_hits.argtypes = [_I, *[_P] * 7]
+    library.nerf_medium_vertex.restype = None
+    library.nerf_medium_vertex.argtypes = [_I, *[_P] * 3, _I, *[_P] * 9]
 
 
 def _get() -> ctypes.CDLL | None:
@@ -230,6 +234,38 @@ def first_hits(intersector, origin, direction, face):
         _ptr(t), _ptr(normal), _ptr(surface),
     )  # fmt: skip
     return t, normal, surface
+
+
+def medium_vertex_applies(scene) -> bool:
+    """Whether :func:`medium_vertex` computes the medium vertices of ``scene``: the kernels are
+    available and every medium's phase function is Henyey-Greenstein."""
+    from .phase import HenyeyGreenstein
+
+    media = scene.media
+    return bool(media) and available() and all(type(m.phase) is HenyeyGreenstein for m in media)
+
+
+def medium_vertex(scene, points, wo, weights, u_light, u_phase):
+    """The next-event light samples and phase-sampled continuations of medium collisions at
+    ``points (n, 3)`` with ``wo`` back along the arriving rays and the media's lobe ``weights
+    (n, M)``, from the uniforms ``u_light (n, 4)`` (``None`` without lights) and ``u_phase (n,
+    3)``: ``(light_wi, light_distance, contribution, wi, pdf)``, what
+    :func:`~nerf.reference.vertices.light_samples` with the phase function and
+    :meth:`Scene.phase_sample <nerf.reference.scene.Scene.phase_sample>` give from the same
+    numbers (where :func:`medium_vertex_applies`)."""
+    library = _get()
+    lights, _materials, _mesh, _keep = _packed(scene)
+    n, m = points.shape[0], len(scene.media)
+    g = torch.tensor([medium.phase.g for medium in scene.media], dtype=_F64)
+    inputs = [_f64(points), _f64(wo), _f64(weights.reshape(n, m))]
+    u_l = None if u_light is None else _f64(u_light)
+    outputs = [torch.empty(n, k, dtype=_F64) for k in (3, 1, 3, 3, 1)]
+    library.nerf_medium_vertex(
+        n, *map(_ptr, inputs), m, _ptr(g), _ptr(u_l), _ptr(_f64(u_phase)), ctypes.byref(lights),
+        *map(_ptr, outputs),
+    )  # fmt: skip
+    light_wi, distance, contribution, wi, pdf = outputs
+    return light_wi, distance[:, 0], contribution, wi, pdf[:, 0]
 
 
 def surface_vertex(scene, origin, direction, t, normal, surface, albedo, u, eps: float):

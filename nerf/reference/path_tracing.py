@@ -17,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..cameras import Rays
-from . import surface_walk
+from . import native_surfaces, surface_walk
 from .guided import GuidedWalk
 from .guided_distance import guided_flight
 from .guiding import Guiding, round_ranges
@@ -422,6 +422,10 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
         return p[:, None].expand(-1, 3), p
 
     hero = sub.hero
+    if walk is None:
+        compiled = _compiled_medium_vertex(scene, points, wo, weights, radiance, sub, settings)
+        if compiled is not None:
+            return compiled
     direct = direct_light(scene, points, phase_eval, settings)
     radiance.index_add_(0, sub.index, sub.throughput * direct)
     if walk is None:
@@ -436,6 +440,26 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
             sub.index, points, wi, channel_sum(throughput), snapshot, channel_sum(direct)
         )
     return _Paths(sub.index, points, wi, throughput, pdf, hero)
+
+
+def _compiled_medium_vertex(scene, points, wo, weights, radiance, sub, settings) -> _Paths | None:
+    """:func:`_scatter_in_medium` unguided, the light samples and the phase sampling in
+    compiled code from the same uniform numbers, drawn in the same order; ``None`` where the
+    kernels do not apply (:func:`native_surfaces.medium_vertex_applies`)."""
+    if not native_surfaces.medium_vertex_applies(scene):
+        return None
+    n, generator = points.shape[0], settings.generator
+    u_light = None
+    if scene.light_groups() and n:
+        u_light = torch.rand(n, 4, dtype=_F64, generator=generator)
+    u_phase = torch.rand(n, 3, dtype=_F64, generator=generator)
+    light_wi, distance, contribution, wi, pdf = native_surfaces.medium_vertex(
+        scene, points, wo, weights, u_light, u_phase
+    )
+    if u_light is not None:
+        direct = shadow_rays(scene, points, light_wi, distance, contribution, settings)
+        radiance.index_add_(0, sub.index, sub.throughput * direct)
+    return _Paths(sub.index, points, wi, sub.throughput, pdf, sub.hero)
 
 
 def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) -> _Paths:

@@ -219,6 +219,15 @@ def write_dataset(
     transforms = {split: _transforms(rig, split, aabb) for split in SPLITS}
     tasks = [(split, index) for split in SPLITS for index in range(len(rig.splits[split]))]
 
+    def rays_of(task: tuple[str, int]) -> int:
+        samples = pixel_samples[task[0]] if isinstance(pixel_samples, Mapping) else pixel_samples
+        intrinsics = rig.splits[task[0]].intrinsics
+        return intrinsics.width * intrinsics.height * samples
+
+    # The views with the most rays first (the evaluation splits' extra samples), so that the
+    # processes run out of work together instead of one finishing a long view alone.
+    tasks.sort(key=rays_of, reverse=True)
+
     def render_task(task: tuple[str, int]) -> tuple[ViewImages, float]:
         split, index = task
         views = rig.splits[split]

@@ -522,3 +522,87 @@ void nerf_first_hits(int64_t n, const double *origin, const double *direction, i
         surface[i] = face[i] >= 0 ? mesh->surface[face[i]] : -1;
     }
 }
+
+/* ---- medium vertices (path_tracing._scatter_in_medium) ------------------------------------ */
+
+/* The Henyey-Greenstein phase function of nerf/reference/phase.py: its value (= pdf) at the
+ * scattering cosine cos = dot(-wi, wo). */
+static inline double hg_eval_cos(double g, double cos)
+{
+    double denom = fmax(1.0 + g * g - 2.0 * g * cos, 1e-12);
+    return (1.0 - g * g) / (4.0 * PI * denom * sqrt(denom));
+}
+
+/* The mixture sum_k w_k p_k(wo, wi) of the m media's lobes (m = 1: the one lobe). */
+static inline double phase_mixture(int64_t m, const double *g, const double *w, const double *wo,
+                                   const double *wi)
+{
+    const double cos = -dot3(wo, wi);
+    if (m == 1)
+        return hg_eval_cos(g[0], cos);
+    double p = 0.0;
+    for (int64_t k = 0; k < m; ++k)
+        p += w[k] * hg_eval_cos(g[k], cos);
+    return p;
+}
+
+/* n medium collisions at points, wo pointing back along the arriving ray, lobe weights w (n, m)
+ * of the m media's asymmetries g (Scene.phase_eval / phase_sample): next-event estimation's
+ * light sample from u_light (4 per row: the group, then its sample; NULL without lights), as
+ * vertices.light_samples with the phase function for f, and the continuation sampled from
+ * u_phase (3 per row: cosine, azimuth, lobe), as Scene.phase_sample. Writes light_wi (3),
+ * light_distance and contribution (3: phase value / p_select times the MIS weight, before
+ * visibility and throughput), next_direction (3) and next_pdf. */
+void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const double *w,
+                        int64_t m, const double *g, const double *u_light, const double *u_phase,
+                        const Lights *lights, double *light_wi, double *light_distance,
+                        double *contribution, double *next_direction, double *next_pdf)
+{
+    for (int64_t i = 0; i < n; ++i) {
+        const double *o = wo + 3 * i, *wi_w = w + m * i, *up = u_phase + 3 * i;
+        double *c = contribution + 3 * i, *lw = light_wi + 3 * i;
+        c[0] = c[1] = c[2] = 0.0;
+        if (u_light != NULL && lights->n_groups > 0) {
+            const double *ul = u_light + 4 * i;
+            int64_t grp = (int64_t)(ul[0] * (double)lights->n_groups);
+            grp = grp < lights->n_groups - 1 ? grp : lights->n_groups - 1;
+            const double p_select = 1.0 / (double)lights->n_groups;
+            double value[3];
+            double pdf_light = sample_light(lights, grp, points + 3 * i, ul + 1, lw,
+                                            light_distance + i, value);
+            double f = phase_mixture(m, g, wi_w, o, lw);
+            double mis = pdf_light > 0.0 ? power_heuristic(p_select * pdf_light, f) : 1.0;
+            for (int k = 0; k < 3; ++k)
+                c[k] = f * value[k] / p_select * mis;
+        } else {
+            lw[0] = lw[1] = lw[2] = 0.0;
+            light_distance[i] = 0.0;
+        }
+        int64_t lobe = 0; /* the number of cdf entries <= u, clamped */
+        if (m > 1) {
+            double cdf = 0.0;
+            for (int64_t k = 0; k < m; ++k) {
+                cdf += wi_w[k];
+                lobe += up[2] >= cdf;
+            }
+            lobe = lobe < m - 1 ? lobe : m - 1;
+        }
+        const double gk = g[lobe];
+        double cos_theta;
+        if (fabs(gk) < 1e-4) {
+            cos_theta = 1.0 - 2.0 * up[0];
+        } else {
+            double sq = (1.0 - gk * gk) / (1.0 - gk + 2.0 * gk * up[0]);
+            cos_theta = fmin(fmax((1.0 + gk * gk - sq * sq) / (2.0 * gk), -1.0), 1.0);
+        }
+        double axis[3] = {-o[0], -o[1], -o[2]}, s[3], t[3];
+        frame(axis, s, t);
+        double sin_theta = sqrt(fmax(1.0 - cos_theta * cos_theta, 0.0));
+        double phi = 2.0 * PI * up[1];
+        double a = sin_theta * cos(phi), b = sin_theta * sin(phi);
+        double *nd = next_direction + 3 * i;
+        for (int k = 0; k < 3; ++k)
+            nd[k] = a * s[k] + b * t[k] + cos_theta * axis[k];
+        next_pdf[i] = m == 1 ? hg_eval_cos(gk, cos_theta) : phase_mixture(m, g, wi_w, o, nd);
+    }
+}
