@@ -13,6 +13,7 @@ from nerf.cameras import Rays
 from nerf.reference import (
     DirectionalLight,
     EnvironmentLight,
+    GridMedium,
     HomogeneousMedium,
     Material,
     MeshIntersector,
@@ -302,10 +303,21 @@ def test_the_medium_vertex_kernel_is_the_pytorch_vertex(gs, lights):
 
 
 @needs_kernels
-def test_the_compiled_medium_vertices_render_the_pytorch_image():
+@pytest.mark.parametrize("medium", ["homogeneous", "grid"])
+def test_the_compiled_medium_vertices_render_the_pytorch_image(medium):
     """A path-traced view of a scattering medium with the kernels' medium vertices and without
-    them: the same uniform numbers in the same order, so the same image up to rounding."""
+    them: the same uniform numbers in the same order (the light sample's, the shadow rays'
+    ratio tracking through a grid, the phase function's), so the same image up to rounding."""
     scene = _media_scene((0.5,))
+    if medium == "grid":
+        g = torch.Generator().manual_seed(6)
+        density = 1.5 * torch.rand(9, 9, 9, generator=g, dtype=F64)
+        cloud = GridMedium(density, ((-1.0,) * 3, (1.0,) * 3), albedo=(0.9, 0.8, 0.7), g=0.3)
+        scene = Scene(
+            media=[cloud], surfaces=scene.surfaces, lights=scene.lights,
+            environment=scene.environment,
+        )  # fmt: skip
+        assert not scene.has_analytic_optical_depth  # the shadow rays draw numbers
     origin = torch.tensor([0.0, -4.0, 0.3], dtype=F64).expand(600, 3)
     target = torch.stack(
         [torch.linspace(-0.9, 0.9, 600, dtype=F64), torch.zeros(600, dtype=F64),
@@ -321,3 +333,24 @@ def test_the_compiled_medium_vertices_render_the_pytorch_image():
         native_surfaces.medium_vertex_applies = original
     assert float(reference.rgb.mean()) > 0.05
     assert torch.allclose(compiled.rgb, reference.rgb, rtol=1e-9, atol=1e-12)
+
+
+@needs_kernels
+def test_embree_called_from_c_finds_embreexs_faces():
+    """The intersector's own Embree scene, traced from compiled code (``native_embree``), gives
+    the faces embreex's loop gives for the same rays in Embree's frame: every one, misses
+    included, from outside and inside the meshes."""
+    if not embree_available():
+        pytest.skip("embreex is not installed")
+    intersector = MeshIntersector(_scene().surfaces, backend="embree")
+    if intersector._direct is None:
+        pytest.skip("embreex's Embree 4 library is not available to the kernels")
+    g = torch.Generator().manual_seed(10)
+    origin = (torch.rand(20000, 3, generator=g, dtype=F64) - 0.5) * 5.0
+    direction = torch.nn.functional.normalize(torch.randn(20000, 3, generator=g, dtype=F64), dim=-1)
+    rays = native_surfaces.embree_rays(intersector, origin.contiguous(), direction.contiguous())
+    array = rays.numpy()
+    expected = torch.from_numpy(intersector._embree.scene.run(array[:, :3], array[:, 3:]))
+    found = intersector.embree_faces_in_frame(rays)
+    assert 0.2 < float((found >= 0).double().mean()) < 0.9
+    assert torch.equal(found, expected.to(torch.int64))

@@ -12,8 +12,9 @@ per ray until two successive estimates agree within ``tol`` (max over channels, 
 returned ``rgb_error`` is that last difference, an estimate of (for the O(h^2) midpoint rule,
 about three times) the error of the returned value.
 
-The Monte Carlo path tracer (:mod:`nerf.reference.path_tracing`) uses the same quadrature for its
-deterministic primary-ray alpha and depth.
+The Monte Carlo path tracer (:mod:`nerf.reference.path_tracing`) takes its deterministic
+primary-ray alpha, depth and normals from :func:`primary_pass`: :func:`exact_primary` where the
+media are piecewise cubic along rays, this quadrature otherwise.
 """
 
 from __future__ import annotations
@@ -29,9 +30,10 @@ import torch
 from ..cameras import Rays
 from . import native
 from .grid import GridMedium
+from .intersect import Hit
 from .majorant import ray_box
 from .scene import Scene
-from .vectors import channel_mean
+from .vectors import channel_mean, dot
 
 __all__ = [
     "RenderResult",
@@ -40,6 +42,7 @@ __all__ = [
     "flatten_rays",
     "has_exact_primary",
     "media_interval",
+    "primary_pass",
     "render_emission_absorption",
     "torch_threads",
 ]
@@ -398,3 +401,42 @@ def render_emission_absorption(
 
 
 # -- path tracing ---------------------------------------------------------------------------
+
+
+def primary_pass(
+    scene: Scene,
+    o: torch.Tensor,
+    d: torch.Tensor,
+    tol: float = 1e-4,
+    hit: Hit | None = None,
+    depth: torch.Tensor | None = None,
+):
+    """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
+    ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
+    distance of the first interaction (medium or surface), and the first surface's normal
+    facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
+    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
+    surface hits (:meth:`Scene.intersect`) when the caller has them. ``depth``: ``(N,)`` bool,
+    the rays whose depth is wanted (``None``: all); in a scene with media the others' depth is
+    NaN unless nothing is in their way (``inf``), and only their transmittance is integrated."""
+    n = o.shape[0]
+    hit = scene.intersect(o, d) if hit is None else hit
+    normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
+    t_surface = hit.t
+    trans = torch.ones(n, 3, dtype=_F64)
+    depth_num = torch.zeros(n, dtype=_F64)
+    if scene.majorant is not None:
+        t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
+        if has_exact_primary(scene):
+            trans, depth_num = exact_primary(scene, o, d, t0, t1, depth=depth)
+        else:
+            _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
+            if depth is not None:  # as exact_primary: NaN where not wanted
+                depth_num = torch.where(depth, depth_num, math.nan)
+    t_mean = channel_mean(trans)
+    alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
+    surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)
+    depth = torch.where(
+        alpha > 1e-12, (depth_num + surface_term) / alpha.clamp_min(1e-300), float("inf")
+    )
+    return alpha, depth, normals

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import trimesh
 
+from . import native_embree, native_surfaces
 from .surfaces import Surface
 from .vectors import dot
 
@@ -101,6 +102,8 @@ class MeshIntersector:
         self._embree = getattr(getattr(self, "_impl", None), "_scene", None)
         if not callable(getattr(self._embree, "run", None)):
             self._embree = None
+        # The same Embree traced from compiled code, where it can be (the same faces).
+        self._direct = None if self._embree is None else native_embree.build(self)
 
     def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> Hit:
         """First hit along rays ``(N, 3)`` (unit directions)."""
@@ -157,6 +160,8 @@ class MeshIntersector:
         """Embree's first faces ``(N,)`` int64 of ``rays (N, 6)`` float32 (origin, direction)
         already in :attr:`embree_frame`: what :meth:`embree_faces` returns for them, without
         trimesh's per-call conversions."""
+        if self._direct is not None and native_surfaces.available():
+            return self._direct.faces(rays)
         array = rays.numpy()
         faces = self._embree.scene.run(array[:, :3], array[:, 3:])
         return torch.from_numpy(np.asarray(faces, np.int64))
@@ -178,8 +183,6 @@ class MeshIntersector:
         """:meth:`intersect` by Embree's first faces, the rays converted to its frame and the
         hits completed (distance from the face's plane, normal, surface) in compiled code;
         ``None`` where the native kernels or Embree's frame are not available."""
-        from . import native_surfaces
-
         if self.embree_frame is None or not native_surfaces.available():
             return None
         o = origins.detach().to(_F64).contiguous()

@@ -248,8 +248,8 @@ def medium_vertex_applies(scene) -> bool:
 def medium_vertex(scene, points, wo, weights, u_light, u_phase):
     """The next-event light samples and phase-sampled continuations of medium collisions at
     ``points (n, 3)`` with ``wo`` back along the arriving rays and the media's lobe ``weights
-    (n, M)``, from the uniforms ``u_light (n, 4)`` (``None`` without lights) and ``u_phase (n,
-    3)``: ``(light_wi, light_distance, contribution, wi, pdf)``, what
+    (n, M)``, from the uniforms ``u_light (n, 4)`` and ``u_phase (n, 3)`` (either may be
+    ``None``: its outputs are 0): ``(light_wi, light_distance, contribution, wi, pdf)``, what
     :func:`~nerf.reference.vertices.light_samples` with the phase function and
     :meth:`Scene.phase_sample <nerf.reference.scene.Scene.phase_sample>` give from the same
     numbers (where :func:`medium_vertex_applies`)."""
@@ -259,9 +259,10 @@ def medium_vertex(scene, points, wo, weights, u_light, u_phase):
     g = torch.tensor([medium.phase.g for medium in scene.media], dtype=_F64)
     inputs = [_f64(points), _f64(wo), _f64(weights.reshape(n, m))]
     u_l = None if u_light is None else _f64(u_light)
-    outputs = [torch.empty(n, k, dtype=_F64) for k in (3, 1, 3, 3, 1)]
+    u_p = None if u_phase is None else _f64(u_phase)
+    outputs = [torch.zeros(n, k, dtype=_F64) for k in (3, 1, 3, 3, 1)]
     library.nerf_medium_vertex(
-        n, *map(_ptr, inputs), m, _ptr(g), _ptr(u_l), _ptr(_f64(u_phase)), ctypes.byref(lights),
+        n, *map(_ptr, inputs), m, _ptr(g), _ptr(u_l), _ptr(u_p), ctypes.byref(lights),
         *map(_ptr, outputs),
     )  # fmt: skip
     light_wi, distance, contribution, wi, pdf = outputs

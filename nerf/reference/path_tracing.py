@@ -9,7 +9,6 @@ by event, rows dropping out as their paths end.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -23,14 +22,10 @@ from .guided_distance import guided_flight
 from .guiding import Guiding, round_ranges
 from .integrators import (
     RenderResult,
-    ea_integrate,
-    exact_primary,
     flatten_rays,
-    has_exact_primary,
-    media_interval,
+    primary_pass,
     torch_threads,
 )
-from .intersect import Hit
 from .scene import Scene
 from .tracking import (
     ABSORPTION_MODES,
@@ -444,21 +439,21 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
 
 def _compiled_medium_vertex(scene, points, wo, weights, radiance, sub, settings) -> _Paths | None:
     """:func:`_scatter_in_medium` unguided, the light samples and the phase sampling in
-    compiled code from the same uniform numbers, drawn in the same order; ``None`` where the
-    kernels do not apply (:func:`native_surfaces.medium_vertex_applies`)."""
+    compiled code from the same uniform numbers, drawn in the same order (the light's, the
+    shadow rays' ratio tracking, the phase function's); ``None`` where the kernels do not
+    apply (:func:`native_surfaces.medium_vertex_applies`)."""
     if not native_surfaces.medium_vertex_applies(scene):
         return None
     n, generator = points.shape[0], settings.generator
-    u_light = None
     if scene.light_groups() and n:
         u_light = torch.rand(n, 4, dtype=_F64, generator=generator)
-    u_phase = torch.rand(n, 3, dtype=_F64, generator=generator)
-    light_wi, distance, contribution, wi, pdf = native_surfaces.medium_vertex(
-        scene, points, wo, weights, u_light, u_phase
-    )
-    if u_light is not None:
+        light_wi, distance, contribution, _, _ = native_surfaces.medium_vertex(
+            scene, points, wo, weights, u_light, None
+        )
         direct = shadow_rays(scene, points, light_wi, distance, contribution, settings)
         radiance.index_add_(0, sub.index, sub.throughput * direct)
+    u_phase = torch.rand(n, 3, dtype=_F64, generator=generator)
+    *_, wi, pdf = native_surfaces.medium_vertex(scene, points, wo, weights, None, u_phase)
     return _Paths(sub.index, points, wi, sub.throughput, pdf, sub.hero)
 
 
@@ -480,42 +475,3 @@ def _scatter_on_surface(scene, paths, rows, hit, radiance, settings: _Settings) 
         sub.index, vertex.next_origin, vertex.next_direction, sub.throughput * vertex.next_weight,
         vertex.next_pdf, sub.hero,
     )  # fmt: skip
-
-
-def primary_pass(
-    scene: Scene,
-    o: torch.Tensor,
-    d: torch.Tensor,
-    tol: float = 1e-4,
-    hit: Hit | None = None,
-    depth: torch.Tensor | None = None,
-):
-    """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
-    ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
-    distance of the first interaction (medium or surface), and the first surface's normal
-    facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
-    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
-    surface hits (:meth:`Scene.intersect`) when the caller has them. ``depth``: ``(N,)`` bool,
-    the rays whose depth is wanted (``None``: all); in a scene with media the others' depth is
-    NaN unless nothing is in their way (``inf``), and only their transmittance is integrated."""
-    n = o.shape[0]
-    hit = scene.intersect(o, d) if hit is None else hit
-    normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
-    t_surface = hit.t
-    trans = torch.ones(n, 3, dtype=_F64)
-    depth_num = torch.zeros(n, dtype=_F64)
-    if scene.majorant is not None:
-        t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
-        if has_exact_primary(scene):
-            trans, depth_num = exact_primary(scene, o, d, t0, t1, depth=depth)
-        else:
-            _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
-            if depth is not None:  # as exact_primary: NaN where not wanted
-                depth_num = torch.where(depth, depth_num, math.nan)
-    t_mean = channel_mean(trans)
-    alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
-    surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)
-    depth = torch.where(
-        alpha > 1e-12, (depth_num + surface_term) / alpha.clamp_min(1e-300), float("inf")
-    )
-    return alpha, depth, normals

@@ -548,18 +548,19 @@ static inline double phase_mixture(int64_t m, const double *g, const double *w, 
 
 /* n medium collisions at points, wo pointing back along the arriving ray, lobe weights w (n, m)
  * of the m media's asymmetries g (Scene.phase_eval / phase_sample): next-event estimation's
- * light sample from u_light (4 per row: the group, then its sample; NULL without lights), as
- * vertices.light_samples with the phase function for f, and the continuation sampled from
- * u_phase (3 per row: cosine, azimuth, lobe), as Scene.phase_sample. Writes light_wi (3),
- * light_distance and contribution (3: phase value / p_select times the MIS weight, before
- * visibility and throughput), next_direction (3) and next_pdf. */
+ * light sample from u_light (4 per row: the group, then its sample; NULL: none, the outputs
+ * 0), as vertices.light_samples with the phase function for f, and the continuation sampled
+ * from u_phase (3 per row: cosine, azimuth, lobe; NULL: none, next_* untouched), as
+ * Scene.phase_sample. Writes light_wi (3), light_distance and contribution (3: phase value /
+ * p_select times the MIS weight, before visibility and throughput), next_direction (3) and
+ * next_pdf. */
 void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const double *w,
                         int64_t m, const double *g, const double *u_light, const double *u_phase,
                         const Lights *lights, double *light_wi, double *light_distance,
                         double *contribution, double *next_direction, double *next_pdf)
 {
     for (int64_t i = 0; i < n; ++i) {
-        const double *o = wo + 3 * i, *wi_w = w + m * i, *up = u_phase + 3 * i;
+        const double *o = wo + 3 * i, *wi_w = w + m * i, *up = u_phase + 3 * (u_phase ? i : 0);
         double *c = contribution + 3 * i, *lw = light_wi + 3 * i;
         c[0] = c[1] = c[2] = 0.0;
         if (u_light != NULL && lights->n_groups > 0) {
@@ -578,6 +579,8 @@ void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const
             lw[0] = lw[1] = lw[2] = 0.0;
             light_distance[i] = 0.0;
         }
+        if (u_phase == NULL)
+            continue;
         int64_t lobe = 0; /* the number of cdf entries <= u, clamped */
         if (m > 1) {
             double cdf = 0.0;
@@ -604,5 +607,108 @@ void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const
         for (int k = 0; k < 3; ++k)
             nd[k] = a * s[k] + b * t[k] + cos_theta * axis[k];
         next_pdf[i] = m == 1 ? hg_eval_cos(gk, cos_theta) : phase_mixture(m, g, wi_w, o, nd);
+    }
+}
+
+/* ---- Embree 4 called from here (nerf/reference/native_embree.py) -------------------------- */
+
+/* The functions of the libembree4 that embreex bundles, looked up by the caller (this file is
+ * compiled without Embree's headers). */
+typedef struct {
+    void *(*new_device)(const char *config);
+    void *(*new_scene)(void *device);
+    void (*set_scene_flags)(void *scene, int flags);
+    void *(*new_geometry)(void *device, int type);
+    void *(*set_new_geometry_buffer)(void *geometry, int type, unsigned slot, int format,
+                                     size_t byte_stride, size_t count);
+    void (*commit_geometry)(void *geometry);
+    unsigned (*attach_geometry)(void *scene, void *geometry);
+    void (*release_geometry)(void *geometry);
+    void (*commit_scene)(void *scene);
+    void (*intersect1)(void *scene, void *rayhit, void *arguments);
+    void (*release_scene)(void *scene);
+    void (*release_device)(void *device);
+} EmbreeApi;
+
+/* Embree 4's RTCRayHit: the ray (48 bytes), then the hit; the hit's tail (instance ids, whose
+ * number depends on how the library was built) gets spare room. */
+typedef struct {
+    float org[3], tnear, dir[3], time, tfar;
+    uint32_t mask, id, flags;
+    float ng[3], u, v;
+    uint32_t prim_id, geom_id, instance[9];
+} __attribute__((aligned(16))) EmbreeRayHit;
+
+enum { EMBREE_GEOMETRY_TRIANGLE = 0, EMBREE_BUFFER_INDEX = 0, EMBREE_BUFFER_VERTEX = 1 };
+enum { EMBREE_FORMAT_UINT3 = 0x5003, EMBREE_FORMAT_FLOAT3 = 0x9003, EMBREE_SCENE_ROBUST = 4 };
+#define EMBREE_INVALID 0xFFFFFFFFu
+
+int64_t nerf_embree_rayhit_size(void) { return (int64_t)sizeof(EmbreeRayHit); }
+
+/* A robust scene (the flag embreex sets: the same faces as its scene) of nv float32 vertices
+ * (3 each) and nf triangles; writes the device to *device; returns the scene or NULL. */
+void *nerf_embree_scene(const EmbreeApi *api, int64_t nv, const float *vertices, int64_t nf,
+                        const int64_t *faces, void **device)
+{
+    *device = api->new_device(NULL);
+    if (*device == NULL)
+        return NULL;
+    void *scene = api->new_scene(*device);
+    void *geometry = api->new_geometry(*device, EMBREE_GEOMETRY_TRIANGLE);
+    float *vb = api->set_new_geometry_buffer(geometry, EMBREE_BUFFER_VERTEX, 0,
+                                             EMBREE_FORMAT_FLOAT3, 3 * sizeof(float), nv);
+    uint32_t *ib = api->set_new_geometry_buffer(geometry, EMBREE_BUFFER_INDEX, 0,
+                                                EMBREE_FORMAT_UINT3, 3 * sizeof(uint32_t), nf);
+    if (scene == NULL || geometry == NULL || vb == NULL || ib == NULL) {
+        if (geometry != NULL)
+            api->release_geometry(geometry);
+        if (scene != NULL)
+            api->release_scene(scene);
+        api->release_device(*device);
+        *device = NULL;
+        return NULL;
+    }
+    for (int64_t i = 0; i < 3 * nv; ++i)
+        vb[i] = vertices[i];
+    for (int64_t i = 0; i < 3 * nf; ++i)
+        ib[i] = (uint32_t)faces[i];
+    api->commit_geometry(geometry);
+    api->attach_geometry(scene, geometry);
+    api->release_geometry(geometry);
+    api->set_scene_flags(scene, EMBREE_SCENE_ROBUST);
+    api->commit_scene(scene);
+    return scene;
+}
+
+void nerf_embree_release(const EmbreeApi *api, void *scene, void *device)
+{
+    if (scene != NULL)
+        api->release_scene(scene);
+    if (device != NULL)
+        api->release_device(device);
+}
+
+/* The first face along each of n rays (6 floats: origin, direction, in the scene's frame) from
+ * t = 0 on, -1 where none: what embreex's EmbreeScene.run returns. */
+void nerf_embree_faces(const EmbreeApi *api, void *scene, int64_t n, const float *rays,
+                       int64_t *face)
+{
+    for (int64_t i = 0; i < n; ++i) {
+        const float *r = rays + 6 * i;
+        EmbreeRayHit rh;
+        for (int k = 0; k < 3; ++k) {
+            rh.org[k] = r[k];
+            rh.dir[k] = r[3 + k];
+        }
+        rh.tnear = 0.0f;
+        rh.time = 0.0f;
+        rh.tfar = INFINITY;
+        rh.mask = EMBREE_INVALID;
+        rh.id = 0;
+        rh.flags = 0;
+        rh.geom_id = EMBREE_INVALID;
+        rh.prim_id = EMBREE_INVALID;
+        api->intersect1(scene, &rh, NULL);
+        face[i] = rh.geom_id == EMBREE_INVALID ? -1 : (int64_t)rh.prim_id;
     }
 }
