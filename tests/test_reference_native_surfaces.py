@@ -22,6 +22,7 @@ from nerf.reference import (
     Surface,
     embree_available,
     native,
+    native_embree,
     native_surfaces,
     path_trace,
 )
@@ -336,13 +337,16 @@ def test_the_compiled_medium_vertices_render_the_pytorch_image(medium):
 
 
 @needs_kernels
-def test_embree_called_from_c_finds_embreexs_faces():
+def test_embree_called_from_c_finds_embreexs_faces(monkeypatch):
     """The intersector's own Embree scene, traced from compiled code (``native_embree``), gives
     the faces embreex's loop gives for the same rays in Embree's frame: every one, misses
-    included, from outside and inside the meshes."""
+    included, from outside and inside the meshes; with it switched off (``NERF_EMBREE_DIRECT=0``)
+    or the kernels off, embreex traces them."""
     if not embree_available():
         pytest.skip("embreex is not installed")
     intersector = MeshIntersector(_scene().surfaces, backend="embree")
+    if native_embree._library() is not None:  # embreex's wheel ships Embree 4: it must be used
+        assert intersector._direct is not None
     if intersector._direct is None:
         pytest.skip("embreex's Embree 4 library is not available to the kernels")
     g = torch.Generator().manual_seed(10)
@@ -354,3 +358,11 @@ def test_embree_called_from_c_finds_embreexs_faces():
     found = intersector.embree_faces_in_frame(rays)
     assert 0.2 < float((found >= 0).double().mean()) < 0.9
     assert torch.equal(found, expected.to(torch.int64))
+    with pytest.raises(ValueError, match=r"\(N, 6\)"):
+        intersector._direct.faces(rays[:, :3])
+    with native.disabled():
+        assert torch.equal(intersector.embree_faces_in_frame(rays), found)
+    monkeypatch.setenv("NERF_EMBREE_DIRECT", "0")
+    switched_off = MeshIntersector(_scene().surfaces, backend="embree")
+    assert switched_off._direct is None
+    assert torch.equal(switched_off.embree_faces_in_frame(rays), found)

@@ -15,12 +15,12 @@ scattering point (:mod:`nerf.reference.phase`).
 """
 
 from .grid import GridMedium, bake_medium
-from .integrators import RenderResult, render_emission_absorption
+from .integrators import RenderResult, primary_pass, render_emission_absorption
 from .intersect import Hit, MeshIntersector, embree_available
 from .lights import AreaLights, DirectionalLight, EnvironmentLight, LightSample, PointLight
 from .majorant import MajorantGrid
 from .media import GaussianMixtureMedium, HomogeneousMedium, Medium
-from .path_tracing import path_trace, primary_pass
+from .path_tracing import path_trace
 from .phase import HenyeyGreenstein
 from .scene import MediumCoefficients, Scene
 from .surfaces import Material, Surface

@@ -414,8 +414,8 @@ def primary_pass(
     """Deterministic ``alpha``, ``depth_distance`` and ``normals`` of the primary rays
     ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
     distance of the first interaction (medium or surface), and the first surface's normal
-    facing the ray (0 on a miss). What :func:`path_trace` returns beside its radiance; also the
-    geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
+    facing the ray (0 on a miss). What :func:`~nerf.reference.path_tracing.path_trace`
+    returns beside its radiance; also the geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
     surface hits (:meth:`Scene.intersect`) when the caller has them. ``depth``: ``(N,)`` bool,
     the rays whose depth is wanted (``None``: all); in a scene with media the others' depth is
     NaN unless nothing is in their way (``inf``), and only their transmittance is integrated."""

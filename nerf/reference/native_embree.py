@@ -10,8 +10,8 @@ the faces are those of :meth:`MeshIntersector.embree_faces_in_frame
 wheel, or the kernels are not available, :func:`build` returns ``None`` and embreex traces
 (``NERF_EMBREE_DIRECT=0`` asks for that).
 
-The scene is built where the intersector is (in the parent before render workers fork, as
-embreex's own); the workers only trace.
+The scene is built with the intersector, in the process that builds the scene (the dataset
+writer's parent, before its render workers fork); the workers only trace.
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ _I = ctypes.c_int64
 _FUNCTIONS = (
     "rtcNewDevice", "rtcNewScene", "rtcSetSceneFlags", "rtcNewGeometry",
     "rtcSetNewGeometryBuffer", "rtcCommitGeometry", "rtcAttachGeometry", "rtcReleaseGeometry",
-    "rtcCommitScene", "rtcIntersect1", "rtcReleaseScene", "rtcReleaseDevice",
+    "rtcCommitScene", "rtcIntersect1", "rtcReleaseScene", "rtcReleaseDevice", "rtcGetDeviceError",
 )  # fmt: skip
+_VERSION_MAJOR = 1  # RTC_DEVICE_PROPERTY_VERSION_MAJOR
 
 
 class _Api(ctypes.Structure):
@@ -62,11 +63,31 @@ def _library() -> ctypes.CDLL | None:
 _API: list = []  # [api or None], filled on first use
 
 
+def _major_version(library: ctypes.CDLL) -> int | None:
+    """The major version the library reports of itself (a device made and released)."""
+    library.rtcNewDevice.restype = _P
+    library.rtcNewDevice.argtypes = [ctypes.c_char_p]
+    library.rtcGetDeviceProperty.restype = ctypes.c_ssize_t
+    library.rtcGetDeviceProperty.argtypes = [_P, ctypes.c_int]
+    library.rtcReleaseDevice.argtypes = [_P]
+    device = library.rtcNewDevice(None)
+    if not device:
+        return None
+    try:
+        return int(library.rtcGetDeviceProperty(device, _VERSION_MAJOR))
+    finally:
+        library.rtcReleaseDevice(device)
+
+
 def _api():
+    """The C ``EmbreeApi`` of embreex's library where it is Embree 4 (whose ray structs and
+    ``rtcIntersect1`` the kernels are written for), else ``None``."""
     if not _API:
         library, api = _library(), None
-        if library is not None and all(hasattr(library, name) for name in _FUNCTIONS):
-            api = _Api(*(ctypes.cast(getattr(library, name), _P).value for name in _FUNCTIONS))
+        names = (*_FUNCTIONS, "rtcGetDeviceProperty")
+        if library is not None and all(hasattr(library, name) for name in names):
+            if _major_version(library) == 4:
+                api = _Api(*(ctypes.cast(getattr(library, name), _P).value for name in _FUNCTIONS))
         _API.append(api)
     return _API[0]
 
@@ -98,6 +119,10 @@ class EmbreeFaces:
 
     def faces(self, rays: torch.Tensor) -> torch.Tensor:
         """First faces ``(N,)`` int64 (-1 for none) of ``rays (N, 6)`` float32 in the frame."""
+        if rays.ndim != 2 or rays.shape[1] != 6 or rays.device.type != "cpu":
+            raise ValueError(
+                f"rays must be (N, 6) on the CPU, got {tuple(rays.shape)} on {rays.device}"
+            )
         rays = rays.to(torch.float32).contiguous()
         face = torch.empty(rays.shape[0], dtype=torch.int64)
         self._kernels.nerf_embree_faces(
@@ -125,8 +150,8 @@ def _declare(library: ctypes.CDLL) -> None:
 def build(intersector) -> EmbreeFaces | None:
     """An :class:`EmbreeFaces` of ``intersector``'s mesh in its Embree frame, or ``None`` where
     that is not available (no frame, no kernels, not embreex's Embree 4, or
-    ``NERF_EMBREE_DIRECT=0``). Called where the intersector is built: Embree's builder runs on
-    TBB threads, which a forked worker does not have."""
+    ``NERF_EMBREE_DIRECT=0``). Called where the intersector is built, so that render workers
+    forked afterwards only trace."""
     frame = intersector.embree_frame
     if os.environ.get("NERF_EMBREE_DIRECT", "1") == "0" or frame is None:
         return None

@@ -37,7 +37,7 @@ from .tracking import (
 from .vectors import channel_mean, channel_sum, dot
 from .vertices import direct_light, power_heuristic, shadow_rays, surface_vertex
 
-__all__ = ["path_trace", "primary_pass"]
+__all__ = ["path_trace"]
 
 _F64 = torch.float64
 

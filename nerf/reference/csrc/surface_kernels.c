@@ -560,7 +560,7 @@ void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const
                         double *contribution, double *next_direction, double *next_pdf)
 {
     for (int64_t i = 0; i < n; ++i) {
-        const double *o = wo + 3 * i, *wi_w = w + m * i, *up = u_phase + 3 * (u_phase ? i : 0);
+        const double *o = wo + 3 * i, *wi_w = w + m * i;
         double *c = contribution + 3 * i, *lw = light_wi + 3 * i;
         c[0] = c[1] = c[2] = 0.0;
         if (u_light != NULL && lights->n_groups > 0) {
@@ -581,6 +581,7 @@ void nerf_medium_vertex(int64_t n, const double *points, const double *wo, const
         }
         if (u_phase == NULL)
             continue;
+        const double *up = u_phase + 3 * i;
         int64_t lobe = 0; /* the number of cdf entries <= u, clamped */
         if (m > 1) {
             double cdf = 0.0;
@@ -628,6 +629,7 @@ typedef struct {
     void (*intersect1)(void *scene, void *rayhit, void *arguments);
     void (*release_scene)(void *scene);
     void (*release_device)(void *device);
+    int (*get_device_error)(void *device);
 } EmbreeApi;
 
 /* Embree 4's RTCRayHit: the ray (48 bytes), then the hit; the hit's tail (instance ids, whose
@@ -642,8 +644,6 @@ typedef struct {
 enum { EMBREE_GEOMETRY_TRIANGLE = 0, EMBREE_BUFFER_INDEX = 0, EMBREE_BUFFER_VERTEX = 1 };
 enum { EMBREE_FORMAT_UINT3 = 0x5003, EMBREE_FORMAT_FLOAT3 = 0x9003, EMBREE_SCENE_ROBUST = 4 };
 #define EMBREE_INVALID 0xFFFFFFFFu
-
-int64_t nerf_embree_rayhit_size(void) { return (int64_t)sizeof(EmbreeRayHit); }
 
 /* A robust scene (the flag embreex sets: the same faces as its scene) of nv float32 vertices
  * (3 each) and nf triangles; writes the device to *device; returns the scene or NULL. */
@@ -677,6 +677,12 @@ void *nerf_embree_scene(const EmbreeApi *api, int64_t nv, const float *vertices,
     api->release_geometry(geometry);
     api->set_scene_flags(scene, EMBREE_SCENE_ROBUST);
     api->commit_scene(scene);
+    if (api->get_device_error(*device) != 0) { /* e.g. out of memory: embreex traces instead */
+        api->release_scene(scene);
+        api->release_device(*device);
+        *device = NULL;
+        return NULL;
+    }
     return scene;
 }
 
