@@ -415,10 +415,11 @@ def primary_pass(
     ``o, d (N, 3)`` (float64, unit ``d``): ``alpha = 1 - T`` (1 on a surface), the mean
     distance of the first interaction (medium or surface), and the first surface's normal
     facing the ray (0 on a miss). What :func:`~nerf.reference.path_tracing.path_trace`
-    returns beside its radiance; also the geometry of the Mitsuba backend's views (:mod:`nerf.scene.mitsuba`). ``hit``: the rays'
-    surface hits (:meth:`Scene.intersect`) when the caller has them. ``depth``: ``(N,)`` bool,
-    the rays whose depth is wanted (``None``: all); in a scene with media the others' depth is
-    NaN unless nothing is in their way (``inf``), and only their transmittance is integrated."""
+    returns beside its radiance; also the geometry of the Mitsuba backend's views
+    (:mod:`nerf.scene.mitsuba`). ``hit``: the rays' surface hits (:meth:`Scene.intersect`) when
+    the caller has them. ``depth``: ``(N,)`` bool, the rays whose depth is wanted (``None``:
+    all); in a scene with media the others' depth is NaN unless nothing is in their way
+    (``inf``), and only their transmittance is integrated."""
     n = o.shape[0]
     hit = scene.intersect(o, d) if hit is None else hit
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]

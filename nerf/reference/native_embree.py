@@ -17,6 +17,7 @@ writer's parent, before its render workers fork); the workers only trace.
 from __future__ import annotations
 
 import ctypes
+import functools
 import glob
 import os
 import weakref
@@ -29,7 +30,6 @@ from . import native_surfaces
 __all__ = ["EmbreeFaces", "build"]
 
 _P = ctypes.c_void_p
-_I = ctypes.c_int64
 _FUNCTIONS = (
     "rtcNewDevice", "rtcNewScene", "rtcSetSceneFlags", "rtcNewGeometry",
     "rtcSetNewGeometryBuffer", "rtcCommitGeometry", "rtcAttachGeometry", "rtcReleaseGeometry",
@@ -60,9 +60,6 @@ def _library() -> ctypes.CDLL | None:
         return None
 
 
-_API: list = []  # [api or None], filled on first use
-
-
 def _major_version(library: ctypes.CDLL) -> int | None:
     """The major version the library reports of itself (a device made and released)."""
     library.rtcNewDevice.restype = _P
@@ -79,17 +76,17 @@ def _major_version(library: ctypes.CDLL) -> int | None:
         library.rtcReleaseDevice(device)
 
 
-def _api():
+@functools.cache
+def _api() -> _Api | None:
     """The C ``EmbreeApi`` of embreex's library where it is Embree 4 (whose ray structs and
     ``rtcIntersect1`` the kernels are written for), else ``None``."""
-    if not _API:
-        library, api = _library(), None
-        names = (*_FUNCTIONS, "rtcGetDeviceProperty")
-        if library is not None and all(hasattr(library, name) for name in names):
-            if _major_version(library) == 4:
-                api = _Api(*(ctypes.cast(getattr(library, name), _P).value for name in _FUNCTIONS))
-        _API.append(api)
-    return _API[0]
+    library = _library()
+    names = (*_FUNCTIONS, "rtcGetDeviceProperty")
+    if library is None or not all(hasattr(library, name) for name in names):
+        return None
+    if _major_version(library) != 4:
+        return None
+    return _Api(*(ctypes.cast(getattr(library, name), _P).value for name in _FUNCTIONS))
 
 
 class EmbreeFaces:
@@ -99,10 +96,9 @@ class EmbreeFaces:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self._kernels = native_surfaces._get()
-        self._api, self.scene, self._device = _api(), None, None
+        self._api, self.scene = _api(), None
         if self._kernels is None or self._api is None:
             return
-        _declare(self._kernels)
         v = np.ascontiguousarray(vertices, dtype=np.float32)
         f = np.ascontiguousarray(faces, dtype=np.int64)
         device = _P()
@@ -110,7 +106,7 @@ class EmbreeFaces:
             ctypes.byref(self._api), len(v), v.ctypes.data, len(f), f.ctypes.data,
             ctypes.byref(device),
         )  # fmt: skip
-        self.scene, self._device = scene, device.value
+        self.scene = scene
         if scene is not None:  # released with the intersector (the system frees it at exit)
             release = weakref.finalize(
                 self, _release, self._kernels, self._api, scene, device.value
@@ -133,18 +129,6 @@ class EmbreeFaces:
 
 def _release(kernels, api, scene, device) -> None:
     kernels.nerf_embree_release(ctypes.byref(api), scene, device)
-
-
-def _declare(library: ctypes.CDLL) -> None:
-    if getattr(library, "_embree_declared", False):
-        return
-    library.nerf_embree_scene.restype = _P
-    library.nerf_embree_scene.argtypes = [_P, _I, _P, _I, _P, _P]
-    library.nerf_embree_faces.restype = None
-    library.nerf_embree_faces.argtypes = [_P, _P, _I, _P, _P]
-    library.nerf_embree_release.restype = None
-    library.nerf_embree_release.argtypes = [_P, _P, _P]
-    library._embree_declared = True
 
 
 def build(intersector) -> EmbreeFaces | None:

@@ -107,6 +107,13 @@ def _declare(library: ctypes.CDLL) -> None:
     library.nerf_first_hits.argtypes = [_I, *[_P] * 7]
     library.nerf_medium_vertex.restype = None
     library.nerf_medium_vertex.argtypes = [_I, *[_P] * 3, _I, *[_P] * 9]
+    # Embree called from here (native_embree): its EmbreeApi struct comes first.
+    library.nerf_embree_scene.restype = _P
+    library.nerf_embree_scene.argtypes = [_P, _I, _P, _I, _P, _P]
+    library.nerf_embree_faces.restype = None
+    library.nerf_embree_faces.argtypes = [_P, _P, _I, _P, _P]
+    library.nerf_embree_release.restype = None
+    library.nerf_embree_release.argtypes = [_P, _P, _P]
 
 
 def _get() -> ctypes.CDLL | None:
@@ -254,7 +261,7 @@ def medium_vertex(scene, points, wo, weights, u_light, u_phase):
     :meth:`Scene.phase_sample <nerf.reference.scene.Scene.phase_sample>` give from the same
     numbers (where :func:`medium_vertex_applies`)."""
     library = _get()
-    lights, _materials, _mesh, _keep = _packed(scene)
+    lights = _packed(scene)[0]
     n, m = points.shape[0], len(scene.media)
     g = torch.tensor([medium.phase.g for medium in scene.media], dtype=_F64)
     inputs = [_f64(points), _f64(wo), _f64(weights.reshape(n, m))]
