@@ -176,12 +176,14 @@ def pixel_rays(
         c2w: ``(4, 4)`` or ``(3, 4)`` camera-to-world pose.
         pixel_center: ``True`` puts rays through pixel centres ``(i + 0.5, j + 0.5)``; ``False``
             uses the corner ``(i, j)`` like the original NeRF code.
-        offsets: optional ``(H, W, 2)`` points inside each pixel, ``(du, dv)`` in ``[0, 1)``
-            (e.g. uniform jitter for area sampling); replaces ``pixel_center``.
+        offsets: optional ``(..., H, W, 2)`` points inside each pixel, ``(du, dv)`` in
+            ``[0, 1)`` (e.g. uniform jitter for area sampling); replaces ``pixel_center``.
+            Leading axes give several sets of rays in one call (the passes of an area-sampled
+            view), each the rays its own offsets would give alone.
         dtype: floating type of the result.
 
     Returns:
-        Rays of shape ``(height, width)``: origins and unit directions ``(H, W, 3)``.
+        Rays of shape ``(..., height, width)``: origins and unit directions ``(..., H, W, 3)``.
     """
     c2w = _as_c2w(c2w).to(torch.float64)
     if c2w.ndim != 2:
@@ -191,10 +193,10 @@ def pixel_rays(
     v = torch.arange(intrinsics.height, dtype=torch.float64) + offset
     vv, uu = torch.meshgrid(v, u, indexing="ij")  # (H, W)
     if offsets is not None:
-        if offsets.shape != (intrinsics.height, intrinsics.width, 2):
+        if offsets.ndim < 3 or offsets.shape[-3:] != (intrinsics.height, intrinsics.width, 2):
             raise ValueError(
-                f"offsets must be (H, W, 2) = ({intrinsics.height}, {intrinsics.width}, 2), "
-                f"got {tuple(offsets.shape)}"
+                f"offsets must be (..., H, W, 2) with (H, W) = ({intrinsics.height}, "
+                f"{intrinsics.width}), got {tuple(offsets.shape)}"
             )
         uu = uu - offset + offsets[..., 0].to(torch.float64)
         vv = vv - offset + offsets[..., 1].to(torch.float64)

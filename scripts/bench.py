@@ -3,9 +3,7 @@
 The same as the ``nerf-bench`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import bench_main
+from nerf.console import bench
 
 if __name__ == "__main__":
-    sys.exit(bench_main())
+    bench()

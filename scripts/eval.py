@@ -3,9 +3,7 @@
 The same as the ``nerf-eval`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import eval_main
+from nerf.console import evaluate
 
 if __name__ == "__main__":
-    sys.exit(eval_main())
+    evaluate()

@@ -3,9 +3,7 @@
 The same as the ``nerf-export`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import export_main
+from nerf.console import export
 
 if __name__ == "__main__":
-    sys.exit(export_main())
+    export()

@@ -3,9 +3,7 @@
 The same as the ``nerf-gallery`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import gallery_main
+from nerf.console import gallery
 
 if __name__ == "__main__":
-    sys.exit(gallery_main())
+    gallery()

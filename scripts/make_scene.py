@@ -3,9 +3,7 @@
 The same as the ``nerf-make-scene`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import make_scene_main
+from nerf.console import make_scene
 
 if __name__ == "__main__":
-    sys.exit(make_scene_main())
+    make_scene()

@@ -3,9 +3,7 @@
 The same as the ``nerf-train`` console script (see nerf/cli.py).
 """
 
-import sys
-
-from nerf.cli import train_main
+from nerf.console import train
 
 if __name__ == "__main__":
-    sys.exit(train_main())
+    train()

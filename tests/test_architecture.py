@@ -27,6 +27,7 @@ STAGES = [
     ("nerf.evaluate", "nerf.export"),
     ("nerf.bench", "nerf.gallery"),
     ("nerf.cli",),
+    ("nerf.console",),
 ]
 """Pipeline stages from the bottom up: a module may import its own stage (without loops) and
 the stages below it, never one above."""

@@ -81,6 +81,29 @@ def test_pixel_corner_convention_is_half_a_pixel_off():
     assert torch.allclose(uv[3, 5], torch.tensor([5.0, 3.0], dtype=torch.float64))
 
 
+def test_offset_rays_pass_through_their_points_and_batch_without_changing():
+    """Rays through points inside the pixels project back to those points; a stack of offsets
+    gives, bit for bit, the rays of each set alone (the dataset writer's passes, in one call)."""
+    k = Intrinsics(fx=70.0, fy=65.0, cx=31.0, cy=22.5, width=64, height=48)
+    c2w = look_at((2.0, -3.0, 1.5), (0.1, 0.2, 0.0))
+    offsets = torch.rand(
+        5, 48, 64, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64
+    )
+    batched = pixel_rays(k, c2w, offsets=offsets)
+    assert batched.shape == (5, 48, 64)
+    v, u = torch.meshgrid(torch.arange(48.0), torch.arange(64.0), indexing="ij")
+    for s in range(5):
+        alone = pixel_rays(k, c2w, offsets=offsets[s])
+        assert torch.equal(batched.origins[s], alone.origins)
+        assert torch.equal(batched.directions[s], alone.directions)
+        uv, _ = project_points(alone.origins.double() + 2.0 * alone.directions.double(), k, c2w)
+        torch.testing.assert_close(
+            uv, torch.stack([u, v], -1).double() + offsets[s], atol=1e-5, rtol=0
+        )
+    with pytest.raises(ValueError, match="offsets must be"):
+        pixel_rays(k, c2w, offsets=offsets[..., :1])
+
+
 def test_image_orientation_plus_y_is_up():
     """World +Z is up for a level camera: the top image row sees higher points."""
     k = Intrinsics.from_camera_angle_x(0.8, 20, 20)

@@ -170,6 +170,41 @@ def test_point_light_on_plane_inverse_square():
     assert torch.allclose(out.rgb, expected, rtol=1e-6)
 
 
+def test_primary_pass_of_surfaces_alone_is_the_general_forms():
+    """A scene of surfaces alone skips the media's integrals: its alpha, distance and normals are
+    the closed forms (a plane z = 0 seen from z = 3), and bit for bit what the general form
+    gives once the scene holds a medium that no ray crosses."""
+    plane = trimesh.Trimesh(
+        vertices=[[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], faces=[[0, 1, 2], [0, 2, 3]]
+    )
+    g = _gen(11)
+    o = torch.tensor([0.0, 0.0, 3.0], dtype=F64) + 0.3 * torch.randn(400, 3, generator=g, dtype=F64)
+    d = torch.cat(
+        [torch.rand(400, 2, generator=g, dtype=F64) - 0.5, -torch.ones(400, 1, dtype=F64)], 1
+    )
+    d[:50] *= -1.0  # away from the plane
+    d = torch.nn.functional.normalize(d, dim=-1)
+    surface = Surface(plane, Material(albedo=(0.5, 0.5, 0.5)))
+    unseen = HomogeneousMedium(1.0, 1.0, bbox=((5.0, 5.0, 5.0), (6.0, 6.0, 6.0)))
+    runs = [
+        path_trace(scene, Rays(o, d), spp=1, max_depth=0, seed=3, progress=False)
+        for scene in (Scene(surfaces=[surface]), Scene(surfaces=[surface], media=[unseen]))
+    ]
+    t = -o[:, 2] / d[:, 2]
+    x = o + t[:, None] * d
+    hit = (t > 0) & (x[:, :2].abs() < 1).all(-1)
+    assert 100 < int(hit.sum()) < 350
+    alone = runs[0]
+    assert torch.equal(alone.alpha, hit.to(F64))
+    assert torch.allclose(alone.depth_distance[hit], t[hit], rtol=1e-12)
+    assert bool(torch.isinf(alone.depth_distance[~hit]).all())
+    facing = torch.zeros(400, 3, dtype=F64)
+    facing[hit, 2] = 1.0  # every ray that hits comes from above
+    assert torch.allclose(alone.normals, facing, atol=1e-12)
+    for field in ("alpha", "depth_distance", "normals"):
+        assert torch.equal(getattr(alone, field), getattr(runs[1], field)), field
+
+
 def test_glossy_brdf_conserves_energy_and_pdf_matches_sampling():
     material = Material("glossy", albedo=(1.0, 1.0, 1.0), specular=0.5, roughness=0.4)
     n = 100_000

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import matplotlib
 import numpy as np
 import torch
 
@@ -65,6 +64,8 @@ def apply_colormap(
     else:
         u = values
     u = torch.where(finite, u, torch.zeros_like(u)).clamp(0.0, 1.0)
+    import matplotlib  # here: 0.2 s of every command's start-up, for the commands that draw
+
     # matplotlib's colour maps are 256-entry tables; a 0-d input would come back as a tuple.
     rgba = matplotlib.colormaps[name](u.reshape(-1).numpy())  # (n, 4) float64
     rgb = torch.from_numpy(np.ascontiguousarray(rgba[:, :3])).reshape(*u.shape, 3)

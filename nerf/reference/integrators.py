@@ -424,6 +424,8 @@ def primary_pass(
     hit = scene.intersect(o, d) if hit is None else hit
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
     t_surface = hit.t
+    if scene.majorant is None:  # surfaces alone: what the general form below reduces to
+        return hit.hit.to(_F64), torch.where(hit.hit, t_surface, math.inf), normals
     trans = torch.ones(n, 3, dtype=_F64)
     depth_num = torch.zeros(n, dtype=_F64)
     if scene.majorant is not None:

@@ -166,16 +166,12 @@ def render_view(
         normal_sum = None
         for first in range(0, pixel_samples, group):
             indices = range(first, min(first + group, pixel_samples))
-            ray_sets = []
-            for index in indices:
+            offsets = torch.empty(len(indices), height, width, 2, dtype=torch.float64)
+            for row, index in enumerate(indices):
                 g = torch.Generator().manual_seed(derive_seed(seed, "pixel", index))
-                offsets = torch.rand(height, width, 2, generator=g, dtype=torch.float64)
-                ray_sets.append(pixel_rays(intrinsics, c2w, offsets=offsets).reshape(-1))
-            rays = Rays(
-                torch.cat([r.origins for r in ray_sets]),
-                torch.cat([r.directions for r in ray_sets]),
-            )
-            k = len(ray_sets)
+                torch.rand(height, width, 2, generator=g, dtype=torch.float64, out=offsets[row])
+            rays = pixel_rays(intrinsics, c2w, offsets=offsets).reshape(-1)  # the passes in turn
+            k = len(indices)
             wanted = None  # the rays whose distance is wanted, where not all are
             if depth_samples is not None and first + k > depth_samples:
                 wanted = (torch.arange(first, first + k) < depth_samples).repeat_interleave(n)
