@@ -193,7 +193,7 @@ def pixel_rays(
     v = torch.arange(intrinsics.height, dtype=torch.float64) + offset
     vv, uu = torch.meshgrid(v, u, indexing="ij")  # (H, W)
     if offsets is not None:
-        if offsets.ndim < 3 or offsets.shape[-3:] != (intrinsics.height, intrinsics.width, 2):
+        if offsets.shape[-3:] != (intrinsics.height, intrinsics.width, 2):
             raise ValueError(
                 f"offsets must be (..., H, W, 2) with (H, W) = ({intrinsics.height}, "
                 f"{intrinsics.width}), got {tuple(offsets.shape)}"

@@ -8,6 +8,7 @@ the exit status and leave the interpreter running.
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
 import sys
 import threading
@@ -20,24 +21,32 @@ from nerf import cli
 def exit_without_teardown(status: int) -> NoReturn:
     """``sys.exit(status)`` for a command that has finished, less Python's teardown.
 
-    Waits for the threads that are not daemons, runs the ``atexit`` handlers (the worker
-    pools', logging's, coverage's) and flushes the standard streams, as an interpreter exit
-    does; then ends the process at once. The teardown it skips frees, one by one, the ~240,000
-    objects that importing torch, trimesh and the rest creates: 0.5-0.8 s at the end of every
-    command on a 2-core machine, for memory the OS reclaims whole. Every file a command writes
-    is closed (and renamed into place) before it returns.
+    Does what an interpreter exit does before its teardown: stops the thread pools and waits for
+    the threads that are not daemons (``threading._shutdown``), runs the ``atexit`` handlers
+    (the worker pools', logging's, coverage's), flushes the standard streams and C's stdio
+    buffers (output of native code); then ends the process at once. The teardown it skips
+    frees, one by one, the ~220,000 objects that importing torch, trimesh and the rest creates:
+    0.5-0.8 s at the end of every command on a 2-core machine, for memory the OS reclaims whole.
+    Every file a command writes is closed (and renamed into place) before it returns.
     """
-    main = threading.main_thread()
-    for thread in threading.enumerate():
-        if thread is not main and not thread.daemon:
-            thread.join()
+    threading._shutdown()
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:  # None: no console (pythonw, a closed descriptor)
+                stream.flush()
         except (OSError, ValueError):  # a closed or broken pipe: nothing left to flush into
             pass
+    _flush_c_stdio()
     os._exit(status)
+
+
+def _flush_c_stdio() -> None:
+    """``fflush(NULL)``: what C's ``exit`` would write of native code's buffered output."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):  # no C library by that name (Windows)
+        pass
 
 
 def _command(main: Callable[[], int]) -> Callable[[], NoReturn]:
@@ -45,6 +54,7 @@ def _command(main: Callable[[], int]) -> Callable[[], NoReturn]:
         exit_without_teardown(main())
 
     run.__name__ = run.__qualname__ = main.__name__.removesuffix("_main")
+    run.__wrapped__ = main
     run.__doc__ = f"The console script of :func:`{main.__name__}` (:func:`exit_without_teardown`)."
     return run
 

@@ -1,6 +1,6 @@
 """Benchmark training and rendering on this machine: ``python scripts/bench.py DATASET... --out DIR``.
 
-The same as the ``nerf-bench`` console script (see nerf/cli.py).
+The same as the ``nerf-bench`` console script (see nerf/console.py and nerf/cli.py).
 """
 
 from nerf.console import bench

@@ -1,6 +1,6 @@
 """Evaluate a run: ``python scripts/eval.py RUN_DIR [--split test]``.
 
-The same as the ``nerf-eval`` console script (see nerf/cli.py).
+The same as the ``nerf-eval`` console script (see nerf/console.py and nerf/cli.py).
 """
 
 from nerf.console import evaluate

@@ -102,6 +102,13 @@ def test_offset_rays_pass_through_their_points_and_batch_without_changing():
         )
     with pytest.raises(ValueError, match="offsets must be"):
         pixel_rays(k, c2w, offsets=offsets[..., :1])
+    distorted = Intrinsics(
+        70.0, 65.0, 31.0, 22.5, 64, 48, distortion=(-0.1, 0.02, 1e-3, -5e-4, 0.0)
+    )
+    batched = pixel_rays(distorted, c2w, offsets=offsets, dtype=torch.float64)
+    for s in range(5):
+        alone = pixel_rays(distorted, c2w, offsets=offsets[s], dtype=torch.float64)
+        assert torch.equal(batched.directions[s], alone.directions)
 
 
 def test_image_orientation_plus_y_is_up():

@@ -1,5 +1,6 @@
 """The console scripts: each runs its ``nerf.cli`` entry point and exits without Python's
-teardown, having done all an interpreter exit does that a user can see."""
+teardown, having done what an interpreter exit does before it: thread pools stopped, threads
+joined, ``atexit`` handlers run, Python's and C's output buffers flushed."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from conftest import REPO
 from nerf import cli, console
 
 _PROGRAM = """
-import atexit, sys, threading, time
+import atexit, concurrent.futures, ctypes, sys, threading, time
 from pathlib import Path
 
 out = Path(sys.argv[1])
@@ -29,7 +30,10 @@ def late():
     (out / "thread").write_text("done")
 
 threading.Thread(target=late).start()
+pool = concurrent.futures.ThreadPoolExecutor(1)  # left open: the exit must stop it
+pool.submit(time.sleep, 0.1)
 print("buffered line", end="")  # a pipe: block-buffered, lost unless flushed
+ctypes.CDLL(None).printf(b" and C's")  # C's stdio buffer, flushed by exit() alone
 if sys.argv[2] == "fast":
     from nerf.console import exit_without_teardown
     exit_without_teardown(3)
@@ -43,7 +47,7 @@ def _run(tmp_path, mode: str) -> subprocess.CompletedProcess:
         [sys.executable, "-c", _PROGRAM, str(tmp_path / mode), mode],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=30,
         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
     )
 
@@ -52,7 +56,8 @@ def test_exit_without_teardown_keeps_what_an_exit_does_and_skips_the_teardown(tm
     fast, normal = _run(tmp_path, "fast"), _run(tmp_path, "normal")
     for mode, result in (("fast", fast), ("normal", normal)):
         assert result.returncode == 3, result.stderr
-        assert result.stdout == "buffered line"  # flushed
+        # Both buffers flushed, in an order that depends on the interpreter's exit.
+        assert result.stdout in ("buffered line and C's", " and C'sbuffered line")
         assert (tmp_path / mode / "atexit").read_text() == "ran"
         assert (tmp_path / mode / "thread").read_text() == "done"  # joined, not cut off
     # The control shows the teardown frees module globals; the fast exit does not run it.
@@ -68,9 +73,8 @@ def test_every_console_script_runs_its_cli_entry_point():
         module, _, attribute = target.partition(":")
         assert module == "nerf.console", name
         command = getattr(console, attribute)
-        main = getattr(cli, f"{command.__name__}_main")
         assert command.__name__ == name.removeprefix("nerf-").replace("-", "_"), name
-        assert main.__name__ in command.__doc__
+        assert command.__wrapped__ is getattr(cli, f"{command.__name__}_main"), name
 
 
 def test_a_console_script_keeps_the_exit_status_and_the_one_line_error(tmp_path):

@@ -420,22 +420,18 @@ def primary_pass(
     the caller has them. ``depth``: ``(N,)`` bool, the rays whose depth is wanted (``None``:
     all); in a scene with media the others' depth is NaN unless nothing is in their way
     (``inf``), and only their transmittance is integrated."""
-    n = o.shape[0]
     hit = scene.intersect(o, d) if hit is None else hit
     normals = hit.normal * torch.where(dot(hit.normal, d) > 0, -1.0, 1.0)[:, None]
     t_surface = hit.t
-    if scene.majorant is None:  # surfaces alone: what the general form below reduces to
+    if scene.majorant is None:  # surfaces alone: T = 1, what the form below reduces to
         return hit.hit.to(_F64), torch.where(hit.hit, t_surface, math.inf), normals
-    trans = torch.ones(n, 3, dtype=_F64)
-    depth_num = torch.zeros(n, dtype=_F64)
-    if scene.majorant is not None:
-        t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
-        if has_exact_primary(scene):
-            trans, depth_num = exact_primary(scene, o, d, t0, t1, depth=depth)
-        else:
-            _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
-            if depth is not None:  # as exact_primary: NaN where not wanted
-                depth_num = torch.where(depth, depth_num, math.nan)
+    t0, t1 = media_interval(scene, o, d, 0.0, t_surface)
+    if has_exact_primary(scene):
+        trans, depth_num = exact_primary(scene, o, d, t0, t1, depth=depth)
+    else:
+        _, trans, depth_num, _ = ea_integrate(scene, o, d, t0, t1, tol, 10, 1 << 21)
+        if depth is not None:  # as exact_primary: NaN where not wanted
+            depth_num = torch.where(depth, depth_num, math.nan)
     t_mean = channel_mean(trans)
     alpha = torch.where(hit.hit, 1.0, 1.0 - t_mean)
     surface_term = torch.where(hit.hit, hit.t.clamp_max(1e300) * t_mean, 0.0)
