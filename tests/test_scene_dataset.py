@@ -258,3 +258,42 @@ def test_depth_samples_average_the_first_passes_distances_and_nothing_else():
     assert masks == []
     with pytest.raises(ValueError, match="depth_samples"):
         render_view(ramp, intrinsics, c2w, 0, 3 * n, samples, depth_samples=0)
+
+
+def test_a_pixel_that_its_first_depth_passes_miss_takes_its_depth_from_later_ones():
+    """An edge covering a tenth of a column of pixels: most of those pixels' first D passes
+    miss it. Their later passes' distances are wanted until one hits, so every pixel with
+    alpha has the edge's distance; pixels hit early keep their first D passes alone."""
+    from nerf.scene.views import ALPHA_EPSILON, render_view
+
+    intrinsics = Intrinsics(fx=8.0, fy=8.0, cx=4.0, cy=4.0, width=8, height=8)
+    c2w = torch.eye(4)
+    n, samples, depth_samples = 64, 32, 4
+    masks = []
+
+    def edge(rays: Rays, seed: int, depth: torch.Tensor | None = None) -> RayRender:
+        """Opaque at distance 2 right of image column u = 5.9; NaN distance where not wanted."""
+        d = rays.directions.double()
+        u = intrinsics.cx + intrinsics.fx * d[:, 0] / -d[:, 2]
+        hit = u > 5.9
+        distance = torch.where(hit, 2.0, math.inf)
+        if depth is not None:
+            masks.append(depth.clone())
+            distance = torch.where(depth, distance, math.nan)
+        alpha = hit.double()
+        return RayRender(alpha[:, None].expand(-1, 3), alpha, distance)
+
+    view = render_view(edge, intrinsics, c2w, 3, 2 * n, samples, depth_samples=depth_samples)
+    every = render_view(edge, intrinsics, c2w, 3, 2 * n, samples)
+    assert torch.equal(view.alpha, every.alpha) and torch.equal(view.rgb, every.rgb)
+    seen = view.alpha > ALPHA_EPSILON
+    assert bool(seen[:, 6:].all()) and not bool(seen[:, :5].any())
+    assert float(view.alpha[:, 5].max()) < 0.5  # the column the edge crosses: partly covered
+    assert torch.equal(view.distance[seen], torch.full_like(view.distance[seen], 2.0))
+    assert bool(torch.isinf(view.distance[~seen]).all())
+    # Beyond the first D passes, distances were asked for in the edge's column and the empty
+    # columns (no hit yet), and never in the columns the first passes hit.
+    later = torch.cat(masks).reshape(-1, 8, 8)  # groups of 2 passes: the first 2 ask all
+    assert later.shape[0] == samples - depth_samples
+    assert bool(later[:, :, 5].any()) and not bool(later[:, :, 6:].any())
+    assert bool(later[:, :, :5].all())

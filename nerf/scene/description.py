@@ -149,8 +149,9 @@ class RenderConfig:
     those that hit something); ``null``: all of them. Alpha, colour and normals use every ray.
     Beyond a few dozen rays the mean depth hardly changes, while in a scene with media each
     ray's depth costs a second integral along it: the others integrate the transmittance alone
-    (about 40 % of the work through a density grid). Scenes without media compute every depth
-    anyway, at no cost."""
+    (about 40 % of the work through a density grid). A pixel that none of its first rays hit
+    takes its depth from its later ones, so a pixel with alpha has a depth. Scenes without media
+    compute every depth anyway, at no cost."""
     max_depth: int = 8
     """Maximum scattering/bounce events per path."""
     tracking: Literal["delta", "spectral", "decomposition"] = "delta"

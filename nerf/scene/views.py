@@ -129,11 +129,13 @@ def render_view(
     averaged: the box-filtered pixel, the area average of the radiance that a camera pixel (and
     Blender's renderer) records, rather than a point sample that aliases edges and textures.
     Colour, alpha (so edges get fractional coverage) and normals are averaged over the passes;
-    distance and z-depth over the passes that hit something, among the first ``depth_samples``
-    (all when ``None``) and any later ones whose distance ``render_fn`` computed anyway (see
-    :data:`RenderFn`; a pixel that none of those passes hit has no depth, whatever its alpha). The standard error then comes from
-    the spread of the ``S`` passes (it includes the variation over the pixel); with one pass it
-    is the integrator's own.
+    distance and z-depth over the passes that hit something, among those whose distance is
+    wanted (see :data:`RenderFn`) or that ``render_fn`` computed anyway. The distance is wanted of
+    every pass when ``depth_samples`` is ``None``; else of the first ``depth_samples`` and, after
+    them, of each pass of a pixel that no pass of an earlier group has hit, so that a pixel with
+    alpha has a depth (groups: the passes rendered in one call). The standard error then comes
+    from the spread of the ``S`` passes (it includes the variation over the pixel); with one pass
+    it is the integrator's own.
 
     Each chunk gets its own seed, so the image depends on nothing but ``seed``, ``chunk_rays``
     and ``pixel_samples``. z-depth is ``distance * <d, -z_cam>``.
@@ -174,7 +176,9 @@ def render_view(
             k = len(indices)
             wanted = None  # the rays whose distance is wanted, where not all are
             if depth_samples is not None and first + k > depth_samples:
-                wanted = (torch.arange(first, first + k) < depth_samples).repeat_interleave(n)
+                # The first depth_samples passes, and later ones of pixels no pass has hit yet.
+                later = torch.arange(first, first + k) >= depth_samples
+                wanted = (~later[:, None] | (sums["hits"] == 0)[None, :]).reshape(-1)
             pass_seed = derive_seed(seed, "passes", first)
             out = _render_rays(render_fn, rays, pass_seed, chunk_rays, wanted)
             value = out.rgb.double().reshape(k, n, 3)
