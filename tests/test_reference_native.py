@@ -154,6 +154,47 @@ def test_grid_primary_is_exact(chromatic, layout):
 
 
 @needs_native
+@pytest.mark.parametrize("chromatic", [False, True])
+def test_shadow_rays_through_one_grid_carry_its_exact_transmittance(chromatic):
+    """Shadow rays through a scene's one density grid are weighted by its exact transmittance:
+    the PyTorch exact primary pass's (an independent quadrature) to 1e-12, the same on every
+    call (no noise); without the kernels, ratio tracking's estimate, unbiased around it."""
+    from types import SimpleNamespace
+
+    from nerf.reference.vertices import shadow_rays
+
+    grid = _grid((12, 10, 14), chromatic, seed=3)
+    scene = ref.Scene(media=[grid])
+    n = 2000
+    o, d = _rays(n, 5)
+    dist = 6.0 * torch.rand(n, generator=torch.Generator().manual_seed(6), dtype=F64)
+    dist[::5] = math.inf  # a light at infinity
+    contribution = 0.5 + torch.rand(n, 3, generator=torch.Generator().manual_seed(7), dtype=F64)
+
+    def settings(seed: int) -> SimpleNamespace:
+        return SimpleNamespace(
+            eps=1e-6, tracking="delta", generator=torch.Generator().manual_seed(seed)
+        )
+
+    exact = shadow_rays(scene, o, d, dist, contribution, settings(1))
+    assert torch.equal(exact, shadow_rays(scene, o, d, dist, contribution, settings(2)))
+    with native.disabled():
+        t0, t1 = media_interval(scene, o, d, 0.0, dist)
+        trans, _ = exact_primary(scene, o, d, t0, t1)
+        expected = contribution * trans
+        crossing = (trans < 0.999).any(-1)
+        assert int(crossing.sum()) > n // 3 and float(trans.min()) < 0.05
+        torch.testing.assert_close(exact, expected, rtol=1e-12, atol=1e-14)
+        tracked = torch.stack(
+            [shadow_rays(scene, o, d, dist, contribution, settings(10 + k)) for k in range(8)]
+        )
+    assert not torch.equal(tracked[0], tracked[1])  # ratio tracking: an estimate per call
+    error = tracked.std(0) / math.sqrt(8)
+    z = float((tracked.mean(0) - expected).sum() / error.square().sum().sqrt())
+    assert abs(z) < 4.0
+
+
+@needs_native
 def test_path_trace_skips_only_the_depths_it_is_told_to():
     """``path_trace(depth=mask)``: the radiance (same seed, same paths) and alpha of every ray
     are those of the full render; the depth of the wanted rays too, NaN for the others that

@@ -6,7 +6,7 @@
 # translucent boundaries with a surface that shows through them: the hardest geometry here.
 # Path tracing a scattering volume is the expensive case on a CPU: the preset renders 40/4/6
 # views at 8 spp (17-24 s on 2 cores), so its images carry Monte Carlo noise (a GT noise
-# ceiling of about 32 dB on the test views); --spp 64 takes 87-122 s for about 40 dB.
+# ceiling of about 32 dB on the test views); --spp 64 takes 87-122 s for about 42 dB.
 #
 #   nerf-make-scene cloud data/cloud
 seed: 0
