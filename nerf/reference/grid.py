@@ -12,7 +12,7 @@ from .majorant import MajorantGrid, cover_ranges, ray_box, reduce_ranges
 from .media import Medium, box_tensors, rgb_coefficient
 from .phase import HenyeyGreenstein
 
-__all__ = ["GridMedium", "bake_medium"]
+__all__ = ["GridMedium", "bake_medium", "sole_grid"]
 
 _F64 = torch.float64
 
@@ -255,6 +255,13 @@ class GridMedium(Medium):
             reduce_ranges(top, ranges, "max"),
             reduce_ranges(bottom, ranges, "min"),
         )
+
+
+def sole_grid(scene) -> GridMedium | None:
+    """The scene's medium where it has one and that one is a :class:`GridMedium` (what the
+    compiled grid walks take whole), else ``None``."""
+    media = scene.media
+    return media[0] if len(media) == 1 and isinstance(media[0], GridMedium) else None
 
 
 def bake_medium(

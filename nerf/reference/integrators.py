@@ -29,7 +29,7 @@ import torch
 
 from ..cameras import Rays
 from . import native
-from .grid import GridMedium
+from .grid import sole_grid
 from .intersect import Hit
 from .majorant import ray_box
 from .scene import Scene
@@ -194,8 +194,8 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
     the path tracer's primary rays (which took most of a volumetric scene's render time).
     """
     if depth is not None and not bool(depth.all()):
-        one_grid = len(scene.media) == 1 and isinstance(scene.media[0], GridMedium)
-        if not (one_grid and native.available()):  # no cheaper form of the transmittance
+        grid = sole_grid(scene)
+        if grid is None or not native.available():  # no cheaper form of the transmittance
             trans, depth_num = exact_primary(scene, o, d, t0, t1, budget)
             return trans, torch.where(depth, depth_num, math.nan)
         trans = torch.empty(o.shape[0], 3, dtype=_F64)
@@ -206,13 +206,13 @@ def exact_primary(scene: Scene, o, d, t0, t1, budget: int = 1 << 20, depth=None)
                 scene, o[rows], d[rows], t0[rows], t1[rows], budget
             )
         rest = torch.nonzero(~depth).squeeze(1)
-        walked = native.grid_primary(scene.media[0], o[rest], d[rest], t0[rest], t1[rest], False)
+        walked = native.grid_primary(grid, o[rest], d[rest], t0[rest], t1[rest], False)
         trans[rest] = walked[0]  # the transmittance alone
         return trans, depth_num
     if all(getattr(m, "piecewise_constant", False) for m in scene.media):
         return _constant_primary(scene, o, d, t0, t1)
-    if len(scene.media) == 1 and isinstance(scene.media[0], GridMedium):
-        walked = native.grid_primary(scene.media[0], o, d, t0, t1)
+    if (grid := sole_grid(scene)) is not None:
+        walked = native.grid_primary(grid, o, d, t0, t1)
         if walked is not None:
             return walked
     n = o.shape[0]

@@ -439,8 +439,8 @@ def _scatter_in_medium(scene, paths, rows, flight, radiance, settings: _Settings
 
 def _compiled_medium_vertex(scene, points, wo, weights, radiance, sub, settings) -> _Paths | None:
     """:func:`_scatter_in_medium` unguided, the light samples and the phase sampling in
-    compiled code from the same uniform numbers, drawn in the same order (the light's, the
-    shadow rays' ratio tracking, the phase function's); ``None`` where the kernels do not
+    compiled code from the same uniform numbers, drawn in the same order (the light's, any the
+    shadow rays' ratio tracking draws, the phase function's); ``None`` where the kernels do not
     apply (:func:`native_surfaces.medium_vertex_applies`)."""
     if not native_surfaces.medium_vertex_applies(scene):
         return None

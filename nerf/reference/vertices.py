@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from . import native
-from .grid import GridMedium
+from .grid import sole_grid
 from .scene import Scene
 from .surfaces import lobes_eval, lobes_sample
 from .tracking import transmittance
@@ -102,13 +102,14 @@ def shadow_rays(scene: Scene, origin, wi, dist, contribution, settings) -> torch
         tau = scene.optical_depth(origin, wi, torch.zeros_like(dist), dist[:, None])[:, 0]
         visible = visible * torch.exp(-tau)
     elif scene.majorant is not None:
-        # One density grid: its exact transmittance by the compiled walk, which costs about
-        # what ratio tracking does and takes its noise away (a grid cloud: 14 % less variance
-        # per sample at the same time); the tracking mode only concerns free flights.
+        # One density grid: its exact transmittance by the compiled walk, without ratio
+        # tracking's noise for a little more time (the cross-check's grid cloud: 14 % less
+        # variance per sample, the same time; `cloud` at 64 spp: a 1.4 dB higher noise ceiling
+        # for up to 17 % more); the tracking mode only concerns free flights.
+        grid = sole_grid(scene)
         walked = None
-        if len(scene.media) == 1 and isinstance(scene.media[0], GridMedium):
-            start = torch.zeros_like(dist)
-            walked = native.grid_primary(scene.media[0], origin, wi, start, dist, False)
+        if grid is not None:
+            walked = native.grid_primary(grid, origin, wi, torch.zeros_like(dist), dist, False)
         if walked is not None:
             visible = visible * walked[0]
         else:
